@@ -1,0 +1,1 @@
+"""Sub-commands of ``pgo-chordal`` (see :mod:`pgo_chordal.cli`)."""
