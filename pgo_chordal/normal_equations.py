@@ -1,0 +1,123 @@
+"""Block-sparse normal equations ``H dx = -b`` of a pose graph, pattern built once per topology.
+
+Vertices held constant (the gauge) have no unknowns. Every other vertex owns a 6x6
+diagonal block; every edge between two free vertices owns one off-diagonal block of
+the lower triangle. :class:`NormalEquationsPattern` fixes, once per topology:
+
+* the lower-triangular CSC pattern of ``H`` handed to the sparse Cholesky;
+* for each edge, the flat positions its four 6x6 contributions are added to
+  (``np.bincount`` over a block store, so no Python loop per edge), with the
+  transposition of an off-diagonal block folded into the positions;
+* the gather from the block store to the CSC value array.
+
+Per iteration only values are computed: :meth:`assemble` takes the per-edge blocks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["NormalEquationsPattern"]
+
+_ENTRIES = np.arange(36)
+# entry (r, c) of a 6x6 block read as entry (c, r): adds a block's transpose in place
+_TRANSPOSED_ENTRIES = (np.arange(36) % 6) * 6 + np.arange(36) // 6
+
+
+class NormalEquationsPattern:
+    """Sparsity pattern and scatter indices of ``H`` for one graph topology."""
+
+    def __init__(self, num_vertices: int, edge_i: np.ndarray, edge_j: np.ndarray,
+                 gauge_indices: np.ndarray) -> None:
+        edge_i = np.asarray(edge_i, dtype=np.int64)
+        edge_j = np.asarray(edge_j, dtype=np.int64)
+        free = np.ones(num_vertices, dtype=bool)
+        free[np.asarray(gauge_indices, dtype=np.int64)] = False
+        self.num_vertices = num_vertices
+        self.free_vertices = np.flatnonzero(free)
+        self.num_free = int(self.free_vertices.size)
+        self.dim = 6 * self.num_free
+        free_index = np.full(num_vertices, -1, dtype=np.int64)
+        free_index[self.free_vertices] = np.arange(self.num_free)
+        a, b = free_index[edge_i], free_index[edge_j]
+        self.i_free = a >= 0
+        self.j_free = b >= 0
+        both = self.i_free & self.j_free
+        self.both_free = both
+
+        # off-diagonal blocks: (row block, col block) with row > col, one per distinct vertex pair
+        hi, lo = np.maximum(a[both], b[both]), np.minimum(a[both], b[both])
+        pair_key = hi * max(self.num_free, 1) + lo
+        unique_keys, off_slot = np.unique(pair_key, return_inverse=True)
+        off_rows, off_cols = unique_keys // max(self.num_free, 1), unique_keys % max(self.num_free, 1)
+        n_diag = self.num_free
+        n_blocks = n_diag + unique_keys.size
+        self.block_store_size = 36 * n_blocks
+
+        # scatter positions into the block store (block id * 36 + entry)
+        self.scatter_ii = (a[self.i_free][:, None] * 36 + _ENTRIES).ravel()
+        self.scatter_jj = (b[self.j_free][:, None] * 36 + _ENTRIES).ravel()
+        # H_ij (rows of i, cols of j) lands in block (max, min): as is when i is the row block, transposed otherwise
+        i_is_row = (a[both] > b[both])[:, None]
+        entries = np.where(i_is_row, _ENTRIES, _TRANSPOSED_ENTRIES)
+        self.scatter_ij = ((n_diag + off_slot)[:, None] * 36 + entries).ravel()
+
+        # gradient positions (free vertex * 6 + k)
+        self.gradient_i = (a[self.i_free][:, None] * 6 + np.arange(6)).ravel()
+        self.gradient_j = (b[self.j_free][:, None] * 6 + np.arange(6)).ravel()
+
+        # lower-triangular CSC of H and the gather from the block store
+        r6, c6 = np.divmod(_ENTRIES, 6)
+        lower_diag = r6 >= c6
+        diag_blocks = np.arange(n_diag)
+        rows = np.concatenate([
+            (diag_blocks[:, None] * 6 + r6[lower_diag]).ravel(),
+            (off_rows[:, None] * 6 + r6).ravel(),
+        ])
+        cols = np.concatenate([
+            (diag_blocks[:, None] * 6 + c6[lower_diag]).ravel(),
+            (off_cols[:, None] * 6 + c6).ravel(),
+        ])
+        store = np.concatenate([
+            (diag_blocks[:, None] * 36 + _ENTRIES[lower_diag]).ravel(),
+            ((n_diag + np.arange(unique_keys.size))[:, None] * 36 + _ENTRIES).ravel(),
+        ])
+        order = np.lexsort((rows, cols))
+        self.rows = rows[order]
+        self.cols = cols[order]
+        self.gather = store[order]
+        self.indptr = np.searchsorted(self.cols, np.arange(self.dim + 1))
+        self.diagonal_positions = np.flatnonzero(self.rows == self.cols)
+
+    @property
+    def nnz_lower(self) -> int:
+        return int(self.rows.size)
+
+    def assemble(self, H_ii: np.ndarray, H_jj: np.ndarray, H_ij: np.ndarray,
+                 g_i: np.ndarray, g_j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """CSC lower values of ``H`` and the dense gradient ``b`` from per-edge blocks.
+
+        ``H_ii``, ``H_jj``, ``H_ij``: ``(M, 6, 6)``; ``g_i``, ``g_j``: ``(M, 6)``, over *all*
+        edges in graph order (the pattern drops the parts that touch gauge vertices).
+        """
+        weights = np.concatenate([H_ii[self.i_free].ravel(), H_jj[self.j_free].ravel(),
+                                  H_ij[self.both_free].ravel()])
+        positions = np.concatenate([self.scatter_ii, self.scatter_jj, self.scatter_ij])
+        store = np.bincount(positions, weights=weights, minlength=self.block_store_size)
+        gradient = np.bincount(np.concatenate([self.gradient_i, self.gradient_j]),
+                               weights=np.concatenate([g_i[self.i_free].ravel(), g_j[self.j_free].ravel()]),
+                               minlength=self.dim)
+        return store[self.gather], gradient
+
+    def assemble_symmetric_pair(self, A: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Assembly when ``J_i = -J_j`` (chordal error): one block ``A = J^T Omega J`` per edge.
+
+        ``H_ii = H_jj = A``, ``H_ij = -A``, ``g_j = J^T Omega e = g``, ``g_i = -g``.
+        """
+        return self.assemble(A, A, -A, -g, g)
+
+    def expand_step(self, dx_free: np.ndarray) -> np.ndarray:
+        """Per-vertex ``(N, 6)`` increments from the solution over free vertices (gauge: zero)."""
+        dx = np.zeros((self.num_vertices, 6))
+        dx[self.free_vertices] = dx_free.reshape(-1, 6)
+        return dx

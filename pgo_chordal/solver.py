@@ -1,0 +1,353 @@
+"""Gauss-Newton and Levenberg-Marquardt over the chordal or the standard error.
+
+Conventions:
+
+* The gauge is fixed by holding the FIX-marked vertices (else the first vertex)
+  constant: they have no unknowns in the normal equations.
+* ``standard``: g2o ``EDGE_SE3:QUAT`` error, increments on the right
+  (``X <- X v2t(dx)``); ``chordal``: paper eq. 13 with the 12x12 information
+  projected by the unscented transform (:mod:`pgo_chordal.information`), Euler
+  increments on the left (``X <- ev2t(dx) X``); ``chordal-then-standard``: the chordal
+  run, then ``finish_iterations`` standard iterations from its result.
+* Every iteration records the **standard chi2** (for chordal runs: the paper's
+  "chordal reprojected chi2") besides the optimised error's own chi2.
+* A step that produces non-finite numbers, or a system matrix that is not positive
+  definite, ends the run with status ``fatal``; the result then holds the last
+  finite estimate. Nothing numerical raises.
+
+Stopping: ``max_iterations``, relative change of the optimised chi2 below
+``relative_chi2_tolerance``, or step norm below ``step_tolerance`` (status ``converged``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from . import chordal_error, standard_error
+from .errors import SolverError
+from .graph import PoseGraph
+from .information import project_information_12d
+from .linear_solver import NotPositiveDefiniteError, make_solver
+from .normal_equations import NormalEquationsPattern
+
+__all__ = ["ERRORS", "IterationRecord", "OptimizationResult", "Optimizer", "SolverOptions", "optimize"]
+
+ERRORS = ("chordal", "standard", "chordal-then-standard")
+ALGORITHMS = ("gn", "lm")
+STATUS_CONVERGED = "converged"
+STATUS_MAX_ITERATIONS = "max_iterations"
+STATUS_FATAL = "fatal"
+
+
+@dataclass
+class SolverOptions:
+    """Options of one optimisation run."""
+
+    error: str = "chordal"
+    algorithm: str = "gn"
+    max_iterations: int = 30
+    epsilon: float = 0.1
+    relative_chi2_tolerance: float = 1e-9
+    step_tolerance: float = 1e-9
+    linear_solver: str = "auto"
+    finish_iterations: int = 5
+    lm_initial_lambda_factor: float = 1e-5
+    lm_max_trials: int = 10
+
+    def validate(self) -> None:
+        if self.error not in ERRORS:
+            raise SolverError(f"error must be one of {', '.join(ERRORS)}, got {self.error!r}")
+        if self.algorithm not in ALGORITHMS:
+            raise SolverError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
+        if self.max_iterations < 0 or self.finish_iterations < 0:
+            raise SolverError("iteration counts must be >= 0")
+        if not (self.epsilon > 0 and np.isfinite(self.epsilon)):
+            raise SolverError(f"epsilon must be a positive finite number, got {self.epsilon!r}")
+
+
+@dataclass
+class IterationRecord:
+    iteration: int
+    error: str
+    chi2: float
+    error_chi2: float
+    seconds: float
+    linearize_seconds: float
+    factorize_seconds: float
+    solve_seconds: float
+    step_norm: float
+    lm_lambda: float | None = None
+
+
+@dataclass
+class OptimizationResult:
+    status: str
+    message: str
+    error: str
+    algorithm: str
+    backend: str
+    initial_chi2: float
+    final_chi2: float
+    initial_error_chi2: float
+    final_error_chi2: float
+    rotations: np.ndarray = field(repr=False)
+    translations: np.ndarray = field(repr=False)
+    iterations: list[IterationRecord] = field(default_factory=list)
+
+    @property
+    def num_iterations(self) -> int:
+        return len(self.iterations)
+
+    @property
+    def seconds_per_iteration(self) -> list[float]:
+        return [it.seconds for it in self.iterations]
+
+    @property
+    def total_seconds(self) -> float:
+        return float(sum(self.seconds_per_iteration))
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary (no pose arrays)."""
+        return {
+            "status": self.status,
+            "message": self.message,
+            "error": self.error,
+            "algorithm": self.algorithm,
+            "linear_solver": self.backend,
+            "iterations": self.num_iterations,
+            "initial_chi2": self.initial_chi2,
+            "final_chi2": self.final_chi2,
+            "initial_error_chi2": self.initial_error_chi2,
+            "final_error_chi2": self.final_error_chi2,
+            "seconds_per_iteration": self.seconds_per_iteration,
+            "per_iteration": [asdict(it) for it in self.iterations],
+        }
+
+
+def _edge_poses(R: np.ndarray, t: np.ndarray, graph: PoseGraph):
+    i, j = graph.edge_i, graph.edge_j
+    return R[i], t[i], R[j], t[j], graph.measurement_rotations, graph.measurement_translations
+
+
+def _chi2(e: np.ndarray, information: np.ndarray) -> float:
+    return float(np.einsum("mi,mij,mj->", e, information, e))
+
+
+class _Problem:
+    """One error function bound to a graph: chi2, linearisation, assembly, retraction."""
+
+    def __init__(self, error: str, graph: PoseGraph, information: np.ndarray) -> None:
+        self.error = error
+        self.graph = graph
+        self.information = information
+        self.module = chordal_error if error == "chordal" else standard_error
+
+    def error_chi2(self, R, t) -> float:
+        return _chi2(self.module.residuals(*_edge_poses(R, t, self.graph)), self.information)
+
+    def standard_chi2(self, R, t) -> float:
+        if self.error == "standard":
+            return self.error_chi2(R, t)
+        return _chi2(standard_error.residuals(*_edge_poses(R, t, self.graph)), self.graph.information)
+
+    def linear_system(self, R, t, pattern: NormalEquationsPattern):
+        args = _edge_poses(R, t, self.graph)
+        Omega = self.information
+        if self.error == "chordal":
+            e, J = chordal_error.linearize_single(*args)
+            OJ = Omega @ J
+            A = np.swapaxes(J, 1, 2) @ OJ
+            g = np.einsum("mki,mk->mi", OJ, e)
+            return pattern.assemble_symmetric_pair(A, g), e
+        e, Ji, Jj = standard_error.linearize(*args)
+        OJi, OJj = Omega @ Ji, Omega @ Jj
+        Jit, Jjt = np.swapaxes(Ji, 1, 2), np.swapaxes(Jj, 1, 2)
+        H_ii, H_jj, H_ij = Jit @ OJi, Jjt @ OJj, Jit @ OJj
+        g_i = np.einsum("mki,mk->mi", OJi, e)
+        g_j = np.einsum("mki,mk->mi", OJj, e)
+        return pattern.assemble(H_ii, H_jj, H_ij, g_i, g_j), e
+
+    def retract(self, R, t, dx):
+        return self.module.retract(R, t, dx)
+
+
+class Optimizer:
+    """Runs optimisations and caches what depends only on the graph.
+
+    Cached across calls: the normal-equation pattern and linear solver (symbolic
+    factorisation, ordering) while the topology is unchanged, and the projected 12x12
+    information of every edge already seen (edges are immutable once added, so a
+    growing graph only projects its new edges).
+    """
+
+    def __init__(self, options: SolverOptions | None = None) -> None:
+        self.options = options or SolverOptions()
+        self.options.validate()
+        self._pattern_key = None
+        self._pattern: NormalEquationsPattern | None = None
+        self._linear_solver = None
+        self._info12_key = None
+        self._info12 = np.zeros((0, 12, 12))
+
+    # ----------------------------------------------------------------- caches
+    def information_12d(self, graph: PoseGraph) -> np.ndarray:
+        key = (id(graph), self.options.epsilon)
+        if key != self._info12_key:
+            self._info12_key, self._info12 = key, np.zeros((0, 12, 12))
+        done, m = self._info12.shape[0], graph.num_edges
+        if done < m:
+            new = project_information_12d(graph.measurement_rotations[done:], graph.measurement_translations[done:],
+                                          graph.information[done:], epsilon=self.options.epsilon)
+            self._info12 = np.concatenate([self._info12, new]) if done else new
+        return self._info12[:m]
+
+    def _pattern_for(self, graph: PoseGraph) -> tuple[NormalEquationsPattern, object]:
+        gauge = graph.gauge_indices()
+        key = (id(graph), graph.num_vertices, graph.num_edges, tuple(gauge.tolist()))
+        if key != self._pattern_key:
+            pattern = NormalEquationsPattern(graph.num_vertices, graph.edge_i, graph.edge_j, gauge)
+            self._linear_solver = make_solver(self.options.linear_solver, pattern.dim, pattern.rows,
+                                              pattern.indptr)
+            self._pattern, self._pattern_key = pattern, key
+        return self._pattern, self._linear_solver
+
+    # ------------------------------------------------------------------- runs
+    def optimize(self, graph: PoseGraph, rotations: np.ndarray | None = None,
+                 translations: np.ndarray | None = None,
+                 callback: Callable[[IterationRecord], None] | None = None) -> OptimizationResult:
+        """Optimise from the graph's poses (or the given ones); the graph is not modified."""
+        opts = self.options
+        R = np.array(graph.rotations if rotations is None else rotations, dtype=float)
+        t = np.array(graph.translations if translations is None else translations, dtype=float)
+        if opts.error == "chordal-then-standard":
+            first = self._run("chordal", graph, R, t, opts.max_iterations, callback)
+            if first.status == STATUS_FATAL:
+                first.error = opts.error
+                return first
+            second = self._run("standard", graph, first.rotations, first.translations,
+                               opts.finish_iterations, callback, offset=first.num_iterations)
+            second.iterations = first.iterations + second.iterations
+            second.initial_chi2, second.initial_error_chi2 = first.initial_chi2, first.initial_error_chi2
+            second.error = opts.error
+            return second
+        return self._run(opts.error, graph, R, t, opts.max_iterations, callback)
+
+    def _run(self, error: str, graph: PoseGraph, R: np.ndarray, t: np.ndarray, max_iterations: int,
+             callback, offset: int = 0) -> OptimizationResult:
+        opts = self.options
+        information = self.information_12d(graph) if error == "chordal" else graph.information
+        problem = _Problem(error, graph, information)
+        pattern, linear_solver = self._pattern_for(graph)
+        result = OptimizationResult(
+            status=STATUS_MAX_ITERATIONS, message="", error=error, algorithm=opts.algorithm,
+            backend=linear_solver.name, initial_chi2=np.nan, final_chi2=np.nan,
+            initial_error_chi2=np.nan, final_error_chi2=np.nan, rotations=R, translations=t)
+        with np.errstate(all="ignore"):
+            error_chi2 = problem.error_chi2(R, t)
+            result.initial_chi2 = result.final_chi2 = problem.standard_chi2(R, t)
+        result.initial_error_chi2 = result.final_error_chi2 = error_chi2
+        if not (np.isfinite(error_chi2) and np.isfinite(result.initial_chi2)):
+            return self._fatal(result, "initial chi2 is not finite")
+        if pattern.dim == 0:
+            result.status, result.message = STATUS_CONVERGED, "no free vertices"
+            return result
+        lm_lambda = None
+        lm_nu = 2.0
+        for iteration in range(max_iterations):
+            t0 = time.perf_counter()
+            with np.errstate(all="ignore"):
+                (H_values, gradient), _ = problem.linear_system(R, t, pattern)
+            t1 = time.perf_counter()
+            if not (np.all(np.isfinite(H_values)) and np.all(np.isfinite(gradient))):
+                return self._fatal(result, f"iteration {offset + iteration}: non-finite linear system")
+            factorize_s = solve_s = 0.0
+            if opts.algorithm == "gn":
+                try:
+                    ta = time.perf_counter()
+                    linear_solver.factorize(H_values)
+                    tb = time.perf_counter()
+                    dx = linear_solver.solve(-gradient)
+                    solve_s, factorize_s = time.perf_counter() - tb, tb - ta
+                except NotPositiveDefiniteError as exc:
+                    return self._fatal(result, f"iteration {offset + iteration}: {exc}")
+                with np.errstate(all="ignore"):
+                    R_new, t_new = problem.retract(R, t, pattern.expand_step(dx))
+                    new_error_chi2 = problem.error_chi2(R_new, t_new)
+                if not (np.all(np.isfinite(dx)) and np.isfinite(new_error_chi2)):
+                    return self._fatal(result, f"iteration {offset + iteration}: non-finite step")
+            else:
+                if lm_lambda is None:
+                    lm_lambda = opts.lm_initial_lambda_factor * float(np.max(H_values[pattern.diagonal_positions]))
+                accepted = False
+                for _trial in range(opts.lm_max_trials):
+                    damped = H_values.copy()
+                    damped[pattern.diagonal_positions] += lm_lambda
+                    try:
+                        ta = time.perf_counter()
+                        linear_solver.factorize(damped)
+                        tb = time.perf_counter()
+                        dx = linear_solver.solve(-gradient)
+                        solve_s += time.perf_counter() - tb
+                        factorize_s += tb - ta
+                    except NotPositiveDefiniteError:
+                        lm_lambda *= lm_nu
+                        lm_nu *= 2.0
+                        continue
+                    with np.errstate(all="ignore"):
+                        R_new, t_new = problem.retract(R, t, pattern.expand_step(dx))
+                        new_error_chi2 = problem.error_chi2(R_new, t_new)
+                    # g2o's gain ratio: actual / predicted decrease of the optimised chi2
+                    predicted = float(dx @ (lm_lambda * dx - gradient))
+                    rho = (error_chi2 - new_error_chi2) / predicted if predicted > 0 else -1.0
+                    if np.isfinite(new_error_chi2) and rho > 0:
+                        lm_lambda *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                        lm_nu = 2.0
+                        accepted = True
+                        break
+                    lm_lambda *= lm_nu
+                    lm_nu *= 2.0
+                if not accepted:
+                    # no damping improves the cost: the current estimate is a minimum for LM
+                    result.status, result.message = STATUS_CONVERGED, "LM: no improving step found"
+                    return result
+            step_norm = float(np.linalg.norm(dx))
+            R, t = R_new, t_new
+            with np.errstate(all="ignore"):
+                std_chi2 = problem.standard_chi2(R, t) if error != "standard" else new_error_chi2
+            seconds = time.perf_counter() - t0
+            record = IterationRecord(
+                iteration=offset + iteration, error=error, chi2=float(std_chi2), error_chi2=float(new_error_chi2),
+                seconds=seconds, linearize_seconds=t1 - t0, factorize_seconds=factorize_s,
+                solve_seconds=solve_s, step_norm=step_norm, lm_lambda=lm_lambda)
+            result.iterations.append(record)
+            result.rotations, result.translations = R, t
+            result.final_chi2, result.final_error_chi2 = float(std_chi2), float(new_error_chi2)
+            if callback is not None:
+                callback(record)
+            relative_change = abs(error_chi2 - new_error_chi2) / max(error_chi2, 1e-300)
+            error_chi2 = new_error_chi2
+            if relative_change < opts.relative_chi2_tolerance:
+                result.status, result.message = STATUS_CONVERGED, "relative chi2 change below tolerance"
+                return result
+            if step_norm < opts.step_tolerance:
+                result.status, result.message = STATUS_CONVERGED, "step norm below tolerance"
+                return result
+        result.message = f"stopped after {max_iterations} iterations"
+        return result
+
+    @staticmethod
+    def _fatal(result: OptimizationResult, message: str) -> OptimizationResult:
+        result.status, result.message = STATUS_FATAL, message
+        return result
+
+
+def optimize(graph: PoseGraph, options: SolverOptions | None = None, **kwargs) -> OptimizationResult:
+    """One-shot :class:`Optimizer` run; keyword arguments override ``options`` fields."""
+    opts = options or SolverOptions()
+    if kwargs:
+        opts = SolverOptions(**{**asdict(opts), **kwargs})
+    return Optimizer(opts).optimize(graph)
