@@ -1,0 +1,38 @@
+# Two entry points on a fresh machine (each sets itself up first):
+#   make demo   replay the default sample bag through pgo_node, write MCAP + Rerun logs, print the summary
+#   make test   ruff + the whole pytest suite
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+PGO_DATASETS ?= $(abspath ../shared/datasets)
+BAG ?= bags/garage_sim.mcap
+OUT ?= out
+
+export PGO_DATASETS
+# private DDS domain on loopback, so parallel runs on one machine never hear each other
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+
+.PHONY: setup test lint demo bench clean
+
+setup: $(STAMP)
+
+$(STAMP): requirements.txt requirements-test.txt setup.py
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip setuptools wheel
+	$(PY) -m pip install --quiet -r requirements-test.txt
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	touch $(STAMP)
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+test: lint
+	$(PY) -m pytest -q test
+
+demo: setup
+	mkdir -p $(OUT)
+	$(VENV)/bin/pgo-chordal replay $(BAG) --fast --mcap $(OUT)/demo.mcap --rerun $(OUT)/demo.rrd
+
+clean:
+	rm -rf $(VENV) build install log $(OUT) *.egg-info
