@@ -1,0 +1,100 @@
+"""The standard error function: g2o ``EDGE_SE3:QUAT`` semantics (the baseline).
+
+Conventions:
+
+* Edge ``<Z, Omega>`` measures ``X_i^-1 X_j``. The residual is
+  ``e = t2v_quat(E)`` with ``E = Z^-1 X_i^-1 X_j``: ``(t_E, q_x, q_y, q_z)`` of the
+  unit quaternion of ``R_E`` normalised to ``q_w >= 0`` (g2o ``toVectorMQT``).
+* Increments ``dx = (dt, dq_x, dq_y, dq_z)`` are composed on the RIGHT of each
+  vertex, ``X <- X v2t_quat(dx)`` (g2o ``VertexSE3::oplusImpl``).
+* ``Omega`` is the 6x6 information over ``(x, y, z, q_x, q_y, q_z)``; chi2 is
+  ``sum_k e_k^T Omega_k e_k``, identical to g2o's ``activeChi2``.
+
+The Jacobians are the closed form of g2o's ``computeEdgeSE3Gradient`` at
+``dx = 0``. With ``q_E = (v, w)`` (``w >= 0``) the quaternion of ``R_E``,
+``A = X_i^-1 X_j`` and Hamilton products:
+
+* ``J_j``: ``E(dx) = E v2t(dx)``, so ``dt_E/d dt = R_E``, ``dq_E/d dq = w I + [v]_x``.
+* ``J_i``: ``E(dx) = (Z^-1 v2t(dx)^-1 Z) E``, so ``dt_E/d dt = -R_Z^T``,
+  ``dt_E/d dq = 2 R_Z^T [t_A]_x``, ``dq_E/d dq = -(w I - [v]_x) R_Z^T``.
+
+Because the residual uses the ``q_w >= 0`` representative and the Jacobians are
+built from that same representative, residuals and Jacobians agree wherever the
+residual is differentiable, i.e. everywhere except at relative rotations of
+exactly pi (``w = 0``), where the normalisation flips the sign of ``q_v``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .se3 import relative, rotmat_to_quat, skew, v2t_quat
+
+__all__ = ["DIM", "NAME", "chi2", "chi2_per_edge", "linearize", "residuals", "retract"]
+
+NAME = "standard"
+DIM = 6
+
+
+def _measurement_error(Ri, ti, Rj, tj, ZR, Zt):
+    """``A = X_i^-1 X_j`` and ``E = Z^-1 A`` as ``(R_A, t_A, R_E, t_E)``."""
+    RA, tA = relative(Ri, ti, Rj, tj)
+    ZRt = np.swapaxes(ZR, -1, -2)
+    RE = ZRt @ RA
+    tE = np.einsum("...ij,...j->...i", ZRt, tA - Zt)
+    return RA, tA, RE, tE
+
+
+def residuals(Ri, ti, Rj, tj, ZR, Zt) -> np.ndarray:
+    """``e = t2v_quat(Z^-1 X_i^-1 X_j)``, shape ``(M, 6)``."""
+    _, _, RE, tE = _measurement_error(Ri, ti, Rj, tj, ZR, Zt)
+    return np.concatenate([tE, rotmat_to_quat(RE)[..., :3]], axis=-1)
+
+
+def linearize(Ri, ti, Rj, tj, ZR, Zt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residuals and their Jacobians w.r.t. right increments of ``X_i`` and ``X_j`` at ``dx = 0``.
+
+    Returns ``(e (M, 6), J_i (M, 6, 6), J_j (M, 6, 6))``; Jacobian columns are
+    ``(dt, dq_x, dq_y, dq_z)``.
+    """
+    _, tA, RE, tE = _measurement_error(Ri, ti, Rj, tj, ZR, Zt)
+    q = rotmat_to_quat(RE)
+    v = q[..., :3]
+    w = q[..., 3, None, None]
+    e = np.concatenate([tE, v], axis=-1)
+
+    eye = np.eye(3)
+    skew_v = skew(v)
+    ZRt = np.swapaxes(ZR, -1, -2)
+    batch = e.shape[:-1]
+
+    Jj = np.zeros(batch + (6, 6))
+    Jj[..., :3, :3] = RE
+    Jj[..., 3:, 3:] = w * eye + skew_v
+
+    Ji = np.zeros(batch + (6, 6))
+    Ji[..., :3, :3] = -ZRt
+    Ji[..., :3, 3:] = 2.0 * (ZRt @ skew(tA))
+    Ji[..., 3:, 3:] = (skew_v - w * eye) @ ZRt
+    return e, Ji, Jj
+
+
+def retract(R, t, dx) -> tuple[np.ndarray, np.ndarray]:
+    """``X <- X v2t_quat(dx)`` (g2o ``VertexSE3::oplusImpl``), ``dx = (dt, dq_xyz)`` of shape ``(N, 6)``.
+
+    The product of two rotation matrices stays orthonormal to rounding; like
+    g2o (which re-orthonormalises only every 1000 updates) no projection is done.
+    """
+    dR, dt = v2t_quat(dx)
+    return R @ dR, t + np.einsum("...ij,...j->...i", R, dt)
+
+
+def chi2_per_edge(Ri, ti, Rj, tj, ZR, Zt, information) -> np.ndarray:
+    """``e_k^T Omega_k e_k`` for every edge, shape ``(M,)``; ``information`` is ``(M, 6, 6)``."""
+    e = residuals(Ri, ti, Rj, tj, ZR, Zt)
+    return np.einsum("...i,...ij,...j->...", e, information, e)
+
+
+def chi2(Ri, ti, Rj, tj, ZR, Zt, information) -> float:
+    """``sum_k e_k^T Omega_k e_k``: g2o's ``activeChi2`` of the same graph and state."""
+    return float(np.sum(chi2_per_edge(Ri, ti, Rj, tj, ZR, Zt, information)))
