@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["G2oFormatError", "GraphError", "PgoError", "SolverError"]
+__all__ = ["BagError", "G2oFormatError", "GraphError", "PgoError", "SolverError"]
 
 
 class PgoError(Exception):
@@ -25,3 +25,16 @@ class G2oFormatError(PgoError):
 
 class SolverError(PgoError):
     """Invalid solver configuration (bad option values). Numerical failures are a status, not this."""
+
+
+class BagError(PgoError):
+    """An unreadable or unwritable bag (missing, truncated, corrupt, unsupported).
+
+    ``str()`` is ``"<file>: <reason>"``; ``path`` is ``None`` for a problem that has no file
+    (a message type that cannot be imported, say).
+    """
+
+    def __init__(self, path: str | None, reason: str) -> None:
+        self.path = None if path is None else str(path)
+        self.reason = reason
+        super().__init__(reason if self.path is None else f"{self.path}: {reason}")
