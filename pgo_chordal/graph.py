@@ -66,6 +66,67 @@ class PoseGraph:
         self.topology_version = 0
 
     # ----------------------------------------------------------------- building
+    @classmethod
+    def from_arrays(cls, ids, rotations, translations, fixed, edge_from_ids, edge_to_ids,
+                    measurement_rotations, measurement_translations, information,
+                    kinds=None) -> PoseGraph:
+        """Build a whole graph at once from arrays (no per-vertex / per-edge Python work).
+
+        ``ids (N,)``, ``rotations (N,3,3)``, ``translations (N,3)``, ``fixed (N,)``;
+        edges refer to vertices by *id* (``edge_from_ids``, ``edge_to_ids`` of shape ``(M,)``),
+        ``measurement_rotations (M,3,3)``, ``measurement_translations (M,3)``,
+        ``information (M,6,6)``, ``kinds (M,)`` (default :data:`EDGE_KIND_OTHER`).
+        Vertex and edge order is the order of the arrays. The result is the graph that the
+        same sequence of :meth:`add_vertex` / :meth:`add_edge` calls would produce, and the
+        same :class:`GraphError` conditions are checked (duplicate ids, unknown ids, self loops).
+        """
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        n = ids.shape[0]
+        ei_ids = np.asarray(edge_from_ids, dtype=np.int64).reshape(-1)
+        ej_ids = np.asarray(edge_to_ids, dtype=np.int64).reshape(-1)
+        m = ei_ids.shape[0]
+        R = np.array(rotations, dtype=float).reshape(n, 3, 3)
+        t = np.array(translations, dtype=float).reshape(n, 3)
+        fixed_arr = np.array(fixed, dtype=bool).reshape(n)
+        ZR = np.array(measurement_rotations, dtype=float).reshape(m, 3, 3)
+        Zt = np.array(measurement_translations, dtype=float).reshape(m, 3)
+        info = np.array(information, dtype=float).reshape(m, 6, 6)
+        kind = (np.full(m, EDGE_KIND_OTHER, dtype=np.int8) if kinds is None
+                else np.array(kinds, dtype=np.int8).reshape(m))
+        if ej_ids.shape[0] != m:
+            raise GraphError(f"from_arrays: {m} edge start ids but {ej_ids.shape[0]} end ids")
+
+        order = np.argsort(ids, kind="stable")
+        sorted_ids = ids[order]
+        dup = np.flatnonzero(sorted_ids[1:] == sorted_ids[:-1])
+        if dup.size:
+            raise GraphError(f"duplicate vertex id {int(sorted_ids[dup[0]])}")
+
+        def indices_of(edge_ids: np.ndarray) -> np.ndarray:
+            pos = np.minimum(np.searchsorted(sorted_ids, edge_ids), max(n - 1, 0))
+            known = (sorted_ids[pos] == edge_ids) if n else np.zeros(m, dtype=bool)
+            if not known.all():
+                k = int(np.flatnonzero(~known)[0])
+                raise GraphError(f"edge {int(ei_ids[k])}->{int(ej_ids[k])} refers to unknown vertex "
+                                 f"{int(edge_ids[k])}")
+            return order[pos]
+
+        ei, ej = indices_of(ei_ids), indices_of(ej_ids)
+        loops = np.flatnonzero(ei == ej)
+        if loops.size:
+            k = int(loops[0])
+            raise GraphError(f"edge {int(ei_ids[k])}->{int(ej_ids[k])} connects a vertex to itself")
+
+        g = cls()
+        g._n, g._m = n, m
+        g._ids = ids.tolist()
+        g._index = dict(zip(g._ids, range(n)))
+        g._R, g._t, g._fixed = R, t, fixed_arr
+        g._ei, g._ej = ei.astype(np.int64), ej.astype(np.int64)
+        g._ZR, g._Zt, g._info, g._kind = ZR, Zt, info, kind
+        g.topology_version = n + m  # what n add_vertex + m add_edge calls would give
+        return g
+
     def add_vertex(self, vertex_id: int, rotation, translation, fixed: bool = False) -> int:
         """Add a vertex; returns its index. Raises :class:`GraphError` on a duplicate id."""
         vertex_id = int(vertex_id)

@@ -1,0 +1,455 @@
+"""Reading and writing 3D pose graphs in the g2o text format.
+
+Supported lines (fields separated by white space, one element a line):
+
+* ``VERTEX_SE3:QUAT id x y z qx qy qz qw`` -- a pose, quaternion ``(x, y, z, w)``.
+* ``VERTEX3 id x y z roll pitch yaw`` -- a pose with ``R = Rz(yaw) Ry(pitch) Rx(roll)``
+  (the tag of the gtsam / HOG-Man data files; g2o's ``VertexSE3Euler``).
+* ``EDGE_SE3:QUAT i j x y z qx qy qz qw I11 I12 .. I16 I22 .. I66`` -- the measurement
+  ``Z_ij`` of ``X_i^-1 X_j`` and the 21 upper-triangular entries, row by row, of the 6x6
+  information matrix over ``(x, y, z, qx, qy, qz)`` (g2o ``EdgeSE3``).
+* ``EDGE3 i j x y z roll pitch yaw I11 .. I66`` -- the same with the measurement in Euler
+  angles and the information over ``(x, y, z, roll, pitch, yaw)`` (g2o ``EdgeSE3Euler``).
+  The information is converted to the quaternion parametrisation exactly as g2o's
+  ``EdgeSE3Euler::read`` does: ``Omega = J^T Omega_euler J`` with ``J`` the Jacobian of
+  ``(t, roll, pitch, yaw)`` with respect to ``(t, qx, qy, qz)`` of the (normalised)
+  measurement quaternion, ``qw`` held. This reproduces the ``EDGE_SE3:QUAT`` version of
+  ``sphere2500`` distributed with SE-Sync from gtsam's ``sphere2500.txt`` to the printed
+  digits. gtsam's own ``readG2o`` reads the same measurement but uses the 6x6 unchanged as
+  an information over its tangent space ordered *rotation first*, so its translation and
+  rotation weights are swapped with respect to g2o's on that file.
+* ``FIX id [id ...]`` -- vertices held constant (the gauge).
+
+Conventions of the reader:
+
+* Quaternions are normalised on read (as g2o and gtsam do); a (near-)zero one is an error.
+* Vertices may be declared anywhere in the file (gtsam accepts this; g2o itself needs
+  them before the edges that use them); every id an edge or ``FIX`` names must be
+  declared by some ``VERTEX`` line, else the error names the edge's (or FIX's) line.
+  Vertex order in the graph is the order of the ``VERTEX`` lines, edge order that of
+  the ``EDGE`` lines.
+* Edge kinds: an edge ``i -> j`` is :data:`EDGE_KIND_ODOMETRY` when ``j == i + 1``
+  (vertex *ids*, not indices), otherwise :data:`EDGE_KIND_LOOP_CLOSURE`.
+* Blank lines and everything after a ``#`` are ignored. Lines with any other tag
+  (``VERTEX_SE2``, ``PARAMS_SE3OFFSET``, ...) are skipped, and reported once per file by
+  a single warning that counts them per tag: passed to ``on_warning(message)`` when given,
+  else issued with :func:`warnings.warn` as :class:`G2oSkippedLinesWarning`.
+* Malformed input raises :class:`~pgo_chordal.errors.G2oFormatError` whose message is
+  ``"<file>:<line>: <reason>"``. Numbers are parsed in bulk per tag, so errors are found
+  in two passes: syntax (field counts, numbers that do not parse or are not finite)
+  first, then meaning (quaternion norm, information not positive definite, duplicate
+  ids, unknown ids, self loops); within a pass the earliest line is reported.
+
+The writer emits ``VERTEX_SE3:QUAT``, one ``FIX`` line for the fixed vertices, and
+``EDGE_SE3:QUAT`` lines, every number with ``repr`` (shortest exact round trip), so a
+graph written and read back has the same poses and information up to the
+rotation -> quaternion -> rotation round off (~1e-16).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections import Counter
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import G2oFormatError, GraphError
+from .graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, PoseGraph
+from .se3 import euler_to_rotmat, quat_to_rotmat, rotmat_to_quat
+
+__all__ = [
+    "G2oSkippedLinesWarning",
+    "format_g2o",
+    "parse_g2o_lines",
+    "read_g2o",
+    "write_g2o",
+]
+
+VERTEX_QUAT = "VERTEX_SE3:QUAT"
+VERTEX_EULER = "VERTEX3"
+EDGE_QUAT = "EDGE_SE3:QUAT"
+EDGE_EULER = "EDGE3"
+FIX = "FIX"
+
+# tag -> (number of integer ids, number of real values) after the tag
+_LAYOUT = {
+    VERTEX_QUAT: (1, 7),
+    VERTEX_EULER: (1, 6),
+    EDGE_QUAT: (2, 7 + 21),
+    EDGE_EULER: (2, 6 + 21),
+}
+_UPPER = np.triu_indices(6)
+_MIN_QUATERNION_NORM = 1e-12
+_MIN_COS_PITCH = 1e-6
+
+WarningCallback = Callable[[str], None]
+
+
+class G2oSkippedLinesWarning(UserWarning):
+    """Lines with tags this reader does not handle were skipped."""
+
+
+@dataclass
+class _TagLines:
+    """The lines of one tag: 1-based line numbers and their fields (tag excluded)."""
+
+    line_numbers: list[int] = field(default_factory=list)
+    fields: list[list[str]] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """Bulk-parsed numeric lines of one tag."""
+
+    tag: str
+    lines: np.ndarray  # (K,) line numbers
+    ids: np.ndarray  # (K, n_ids) int64
+    values: np.ndarray  # (K, n_values) float
+
+
+class _Problems:
+    """Collects candidate errors of one pass and raises the earliest."""
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+        self.found: list[tuple[int, str]] = []
+
+    def add(self, line: int, reason: str) -> None:
+        self.found.append((int(line), reason))
+
+    def add_first(self, bad: np.ndarray, lines: np.ndarray, reason: Callable[[int], str]) -> None:
+        """Record the first row flagged by the boolean mask ``bad`` (rows in line order)."""
+        rows = np.flatnonzero(bad)
+        if rows.size:
+            k = int(rows[np.argmin(lines[rows])])
+            self.add(lines[k], reason(k))
+
+    def raise_earliest(self) -> None:
+        if self.found:
+            line, reason = min(self.found, key=lambda p: p[0])
+            raise G2oFormatError(self.source, line, reason)
+
+
+# ------------------------------------------------------------------------- reading
+def read_g2o(path: str | os.PathLike, *, on_warning: WarningCallback | None = None) -> PoseGraph:
+    """Read a g2o file into a :class:`PoseGraph` (see the module docstring for the rules).
+
+    Raises :class:`G2oFormatError` on malformed input and :class:`OSError` if the file
+    cannot be read. Bytes that are not UTF-8 become U+FFFD, so they surface as a
+    line-numbered format error rather than a decoding error.
+    """
+    with open(path, encoding="utf-8", errors="replace") as stream:
+        text = stream.read()
+    return _parse(text.splitlines(), str(path), on_warning, stacklevel=3)
+
+
+def parse_g2o_lines(lines: Iterable[str], source_name: str = "<g2o>", *,
+                    on_warning: WarningCallback | None = None) -> PoseGraph:
+    """Parse g2o lines (without or with their newlines); ``source_name`` prefixes errors."""
+    return _parse(lines, source_name, on_warning, stacklevel=3)
+
+
+def _parse(lines: Iterable[str], source: str, on_warning: WarningCallback | None,
+           stacklevel: int) -> PoseGraph:
+    by_tag, skipped = _split_by_tag(lines)
+    if skipped:
+        _report_skipped(source, skipped, on_warning, stacklevel + 1)
+
+    syntax = _Problems(source)
+    rows = {tag: _parse_numeric(tag, by_tag[tag], syntax) for tag in _LAYOUT}
+    fix_lines, fix_ids = _parse_fix(by_tag[FIX], syntax)
+    syntax.raise_earliest()
+
+    semantic = _Problems(source)
+    vertex_lines, ids, R, t = _vertices(rows[VERTEX_QUAT], rows[VERTEX_EULER], semantic)
+    edge_lines, ei_ids, ej_ids, ZR, Zt, info = _edges(rows[EDGE_QUAT], rows[EDGE_EULER], semantic)
+    sorted_ids, order = _check_vertex_ids(vertex_lines, ids, semantic)
+    _check_references(edge_lines, ei_ids, ej_ids, fix_lines, fix_ids, sorted_ids, semantic)
+    semantic.raise_earliest()
+
+    fixed = np.zeros(ids.shape[0], dtype=bool)
+    if fix_ids.size:
+        fixed[order[np.searchsorted(sorted_ids, fix_ids)]] = True
+    kinds = np.where(ej_ids == ei_ids + 1, EDGE_KIND_ODOMETRY, EDGE_KIND_LOOP_CLOSURE)
+    return PoseGraph.from_arrays(ids, R, t, fixed, ei_ids, ej_ids, ZR, Zt, info, kinds)
+
+
+def _split_by_tag(lines: Iterable[str]) -> tuple[dict[str, _TagLines], Counter]:
+    """Tokenise once; group the lines of the known tags, count the others."""
+    by_tag = {tag: _TagLines() for tag in (*_LAYOUT, FIX)}
+    skipped: Counter = Counter()
+    for number, line in enumerate(lines, start=1):
+        comment = line.find("#")
+        fields = (line if comment < 0 else line[:comment]).split()
+        if not fields:
+            continue
+        group = by_tag.get(fields[0])
+        if group is None:
+            skipped[fields[0]] += 1
+            continue
+        group.line_numbers.append(number)
+        group.fields.append(fields[1:])
+    return by_tag, skipped
+
+
+def _report_skipped(source: str, skipped: Counter, on_warning: WarningCallback | None,
+                    stacklevel: int) -> None:
+    total = sum(skipped.values())
+    per_tag = ", ".join(f"{tag} x{count}" for tag, count in sorted(skipped.items()))
+    message = f"{source}: skipped {total} line(s) with unsupported tags: {per_tag}"
+    if on_warning is not None:
+        on_warning(message)
+    else:
+        warnings.warn(message, G2oSkippedLinesWarning, stacklevel=stacklevel)
+
+
+def _parse_numeric(tag: str, group: _TagLines, problems: _Problems) -> _Rows:
+    """Field counts, then ids and values converted per tag in one numpy call each."""
+    n_ids, n_values = _LAYOUT[tag]
+    lines = np.asarray(group.line_numbers, dtype=np.int64)
+    empty = _Rows(tag, lines[:0], np.zeros((0, n_ids), np.int64), np.zeros((0, n_values)))
+    if not group.fields:
+        return empty
+    counts = np.fromiter(map(len, group.fields), dtype=np.int64, count=len(group.fields))
+    expected = n_ids + n_values
+    bad_count = counts != expected
+    if bad_count.any():
+        problems.add_first(bad_count, lines, lambda k: (
+            f"{tag} needs {expected} fields after the tag, found {int(counts[k])}"))
+        return empty
+    try:
+        ids = np.array([f[:n_ids] for f in group.fields], dtype=np.int64)
+    except (ValueError, OverflowError):
+        k, token = _first_bad_token(group.fields, slice(0, n_ids), int)
+        problems.add(lines[k], f"{tag}: vertex id {token!r} is not an integer")
+        return empty
+    try:
+        values = np.array([f[n_ids:] for f in group.fields], dtype=float)
+    except ValueError:
+        k, token = _first_bad_token(group.fields, slice(n_ids, None), float)
+        problems.add(lines[k], f"{tag}: {token!r} is not a number")
+        return empty
+    not_finite = ~np.isfinite(values).all(axis=1)
+    if not_finite.any():
+        def reason(k: int) -> str:
+            column = n_ids + int(np.flatnonzero(~np.isfinite(values[k]))[0])
+            return f"{tag}: non-finite value {group.fields[k][column]!r}"
+
+        problems.add_first(not_finite, lines, reason)
+        return empty
+    return _Rows(tag, lines, ids, values)
+
+
+def _first_bad_token(fields: list[list[str]], columns: slice, convert) -> tuple[int, str]:
+    """Slow path, only after a bulk conversion failed: locate the offending token."""
+    for k, row in enumerate(fields):
+        for token in row[columns]:
+            try:
+                convert(token)
+            except (ValueError, OverflowError):
+                return k, token
+    raise AssertionError("bulk conversion failed but every token converts")  # pragma: no cover
+
+
+def _parse_fix(group: _TagLines, problems: _Problems) -> tuple[np.ndarray, np.ndarray]:
+    """``FIX`` lines, flattened to one (line, id) pair per fixed id."""
+    lines: list[int] = []
+    ids: list[int] = []
+    for number, fields in zip(group.line_numbers, group.fields):
+        if not fields:
+            problems.add(number, "FIX needs at least one vertex id")
+            continue
+        for token in fields:
+            try:
+                ids.append(int(token))
+            except ValueError:
+                problems.add(number, f"FIX: vertex id {token!r} is not an integer")
+                break
+            lines.append(number)
+    return np.asarray(lines, dtype=np.int64), np.asarray(ids, dtype=np.int64)
+
+
+def _unit_quaternions(rows: _Rows, columns: slice, problems: _Problems, what: str) -> np.ndarray:
+    q = rows.values[:, columns]
+    norm = np.linalg.norm(q, axis=1)
+    small = norm < _MIN_QUATERNION_NORM
+    problems.add_first(small, rows.lines, lambda k: (
+        f"{rows.tag}: {what} quaternion has zero norm ({norm[k]:.3g})"))
+    # rows with an error get the identity, only so that the rest of the pass stays finite
+    return np.where(small[:, None], np.array([0.0, 0.0, 0.0, 1.0]), q / np.where(small, 1.0, norm)[:, None])
+
+
+def _vertices(quat: _Rows, euler: _Rows, problems: _Problems):
+    """Both vertex tags merged back into file order: ``(lines, ids, R, t)``."""
+    q = _unit_quaternions(quat, slice(3, 7), problems, "vertex")
+    R = np.concatenate([quat_to_rotmat(q), euler_to_rotmat(euler.values[:, 3:6])])
+    t = np.concatenate([quat.values[:, :3], euler.values[:, :3]])
+    lines = np.concatenate([quat.lines, euler.lines])
+    ids = np.concatenate([quat.ids[:, 0], euler.ids[:, 0]])
+    order = np.argsort(lines, kind="stable")
+    return lines[order], ids[order], R[order], t[order]
+
+
+def _symmetric_from_upper(upper: np.ndarray) -> np.ndarray:
+    """``(K, 21)`` row-major upper triangles to ``(K, 6, 6)`` symmetric matrices."""
+    M = np.zeros((upper.shape[0], 6, 6))
+    M[:, _UPPER[0], _UPPER[1]] = upper
+    M[:, _UPPER[1], _UPPER[0]] = upper
+    return M
+
+
+def euler_wrt_quaternion_jacobian(q: np.ndarray) -> np.ndarray:
+    """``d (roll, pitch, yaw) / d (qx, qy, qz)`` at unit quaternions ``q (..., 4)``, ``qw`` held.
+
+    The Euler angles are those of the *normalised* perturbed quaternion (g2o's
+    ``fromVectorQT`` normalises), which is why the pitch row carries the ``-s * 2q``
+    term of the normalisation; roll and yaw are ratios and do not see it.
+    """
+    x, y, z, w = (q[..., k] for k in range(4))
+    a_r, b_r = 2 * (y * z + w * x), w * w - x * x - y * y + z * z
+    a_y, b_y = 2 * (x * y + w * z), w * w + x * x - y * y - z * z
+    s = 2 * (w * y - x * z)
+    d_roll = (b_r[..., None] * np.stack([2 * w, 2 * z, 2 * y], -1)
+              - a_r[..., None] * np.stack([-2 * x, -2 * y, 2 * z], -1)) / (a_r * a_r + b_r * b_r)[..., None]
+    d_s = np.stack([-2 * z, 2 * w, -2 * x], -1) - s[..., None] * np.stack([2 * x, 2 * y, 2 * z], -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d_pitch = d_s / np.sqrt(1.0 - s * s)[..., None]
+    d_yaw = (b_y[..., None] * np.stack([2 * y, 2 * x, 2 * w], -1)
+             - a_y[..., None] * np.stack([2 * x, -2 * y, -2 * z], -1)) / (a_y * a_y + b_y * b_y)[..., None]
+    return np.stack([d_roll, d_pitch, d_yaw], axis=-2)
+
+
+def euler_information_to_quaternion(information_euler: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    """g2o ``EdgeSE3Euler``: information over ``(t, rpy)`` to one over ``(t, qx, qy, qz)``.
+
+    ``Omega = J^T Omega_euler J``, ``J = blockdiag(I_3, d rpy / d q_xyz)`` evaluated at the
+    measurement rotation. Singular at pitch = +-90 degrees (the reader refuses
+    ``|cos(pitch)| < 1e-6``).
+    """
+    J = np.zeros(information_euler.shape[:-2] + (6, 6))
+    J[..., :3, :3] = np.eye(3)
+    J[..., 3:, 3:] = euler_wrt_quaternion_jacobian(rotmat_to_quat(rotations))
+    return np.einsum("...ki,...kl,...lj->...ij", J, information_euler, J)
+
+
+def _edges(quat: _Rows, euler: _Rows, problems: _Problems):
+    """Both edge tags merged back into file order: ``(lines, from, to, ZR, Zt, Omega)``."""
+    q = _unit_quaternions(quat, slice(3, 7), problems, "measurement")
+    ZR_euler = euler_to_rotmat(euler.values[:, 3:6])
+    info_quat = _symmetric_from_upper(quat.values[:, 7:])
+    info_euler = _symmetric_from_upper(euler.values[:, 6:])
+    _check_positive_definite(info_quat, quat, problems)
+    if _check_positive_definite(info_euler, euler, problems):
+        # d pitch / d q grows like 1 / cos(pitch): the conversion is meaningless at the pole
+        cos_pitch = np.hypot(ZR_euler[:, 2, 1], ZR_euler[:, 2, 2])
+        singular = cos_pitch < _MIN_COS_PITCH
+        problems.add_first(singular, euler.lines, lambda k: (
+            f"{EDGE_EULER}: Euler-angle information cannot be converted at pitch "
+            f"{np.degrees(euler.values[k, 4]):.6g} deg (gimbal lock, |cos(pitch)| < {_MIN_COS_PITCH:g})"))
+        if not singular.any():
+            info_euler = euler_information_to_quaternion(info_euler, ZR_euler)
+            _check_positive_definite(info_euler, euler, problems, converted=True)
+    lines = np.concatenate([quat.lines, euler.lines])
+    order = np.argsort(lines, kind="stable")
+    return (lines[order],
+            np.concatenate([quat.ids[:, 0], euler.ids[:, 0]])[order],
+            np.concatenate([quat.ids[:, 1], euler.ids[:, 1]])[order],
+            np.concatenate([quat_to_rotmat(q), ZR_euler])[order],
+            np.concatenate([quat.values[:, :3], euler.values[:, :3]])[order],
+            np.concatenate([info_quat, info_euler])[order])
+
+
+def _check_positive_definite(info: np.ndarray, rows: _Rows, problems: _Problems,
+                             converted: bool = False) -> bool:
+    """Batched Cholesky; the per-matrix search for the culprit runs only when it fails."""
+    if info.shape[0] == 0:
+        return True
+    try:
+        np.linalg.cholesky(info)
+        return True
+    except np.linalg.LinAlgError:
+        pass
+    bad = np.zeros(info.shape[0], dtype=bool)
+    for k in range(info.shape[0]):
+        try:
+            np.linalg.cholesky(info[k])
+        except np.linalg.LinAlgError:
+            bad[k] = True
+    note = " after conversion to the quaternion parametrisation" if converted else ""
+    problems.add_first(bad, rows.lines, lambda k: (
+        f"{rows.tag}: information matrix is not symmetric positive definite{note} "
+        f"(smallest eigenvalue {np.linalg.eigvalsh(info[k])[0]:.6g})"))
+    return False
+
+
+def _check_vertex_ids(lines: np.ndarray, ids: np.ndarray, problems: _Problems):
+    """Duplicate ids (error at the later line, naming the first); returns the id lookup."""
+    order = np.argsort(ids, kind="stable")  # ties stay in line order
+    sorted_ids = ids[order]
+    dup = np.flatnonzero(sorted_ids[1:] == sorted_ids[:-1]) + 1
+    if dup.size:
+        k = dup[np.argmin(lines[order[dup]])]
+        vertex_id = int(sorted_ids[k])
+        first = int(lines[order[np.searchsorted(sorted_ids, vertex_id)]])
+        problems.add(lines[order[k]], f"duplicate vertex id {vertex_id} (first declared at line {first})")
+    return sorted_ids, order
+
+
+def _known(sorted_ids: np.ndarray, query: np.ndarray) -> np.ndarray:
+    if sorted_ids.size == 0:
+        return np.zeros(query.shape, dtype=bool)
+    pos = np.minimum(np.searchsorted(sorted_ids, query), sorted_ids.size - 1)
+    return sorted_ids[pos] == query
+
+
+def _check_references(edge_lines, ei_ids, ej_ids, fix_lines, fix_ids, sorted_ids, problems) -> None:
+    known_i, known_j = _known(sorted_ids, ei_ids), _known(sorted_ids, ej_ids)
+    problems.add_first(~(known_i & known_j), edge_lines, lambda k: (
+        f"edge {int(ei_ids[k])}->{int(ej_ids[k])} refers to vertex "
+        f"{int(ei_ids[k] if not known_i[k] else ej_ids[k])}, which no VERTEX line declares"))
+    problems.add_first(ei_ids == ej_ids, edge_lines, lambda k: (
+        f"edge {int(ei_ids[k])}->{int(ej_ids[k])} connects a vertex to itself"))
+    problems.add_first(~_known(sorted_ids, fix_ids), fix_lines, lambda k: (
+        f"FIX refers to vertex {int(fix_ids[k])}, which no VERTEX line declares"))
+
+
+# ------------------------------------------------------------------------- writing
+def format_g2o(graph: PoseGraph) -> str:
+    """The graph as g2o text: ``VERTEX_SE3:QUAT`` lines, a ``FIX`` line, ``EDGE_SE3:QUAT`` lines.
+
+    Numbers are written with ``repr`` (shortest string that reads back to the same
+    double). Raises :class:`GraphError` on a non-finite pose, measurement or information,
+    which the reader would reject.
+    """
+    ids = graph.ids
+    vertex_values = np.concatenate([graph.translations, rotmat_to_quat(graph.rotations)], axis=1)
+    edge_values = np.concatenate([
+        graph.measurement_translations,
+        rotmat_to_quat(graph.measurement_rotations),
+        graph.information[:, _UPPER[0], _UPPER[1]],
+    ], axis=1)
+    for what, values, names in (("vertex", vertex_values, ids),
+                                ("edge", edge_values, np.arange(graph.num_edges))):
+        bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
+        if bad.size:
+            raise GraphError(f"cannot write {what} {int(names[bad[0]])}: non-finite values")
+
+    out = [f"{VERTEX_QUAT} {vid} {' '.join(map(repr, row))}"
+           for vid, row in zip(ids.tolist(), vertex_values.tolist())]
+    fixed_ids = ids[graph.fixed]
+    if fixed_ids.size:
+        out.append(f"{FIX} {' '.join(map(str, fixed_ids.tolist()))}")
+    out.extend(f"{EDGE_QUAT} {i} {j} {' '.join(map(repr, row))}"
+               for i, j, row in zip(ids[graph.edge_i].tolist(), ids[graph.edge_j].tolist(),
+                                    edge_values.tolist()))
+    return "\n".join(out) + "\n" if out else ""
+
+
+def write_g2o(graph: PoseGraph, path: str | os.PathLike) -> None:
+    """Write :func:`format_g2o` of the graph to ``path`` (overwritten)."""
+    text = format_g2o(graph)
+    with open(path, "w", encoding="utf-8", newline="\n") as stream:
+        stream.write(text)
