@@ -1,0 +1,773 @@
+"""The ROS-free logic of the pose-graph back-end node: keyframes, matching, optimisation jobs.
+
+The rclpy node only wires topics, services and timers to :class:`PoseGraphBackend`;
+messages are converted to plain values by ``msg_adapters`` first. Everything here is
+plain numpy and can be driven from tests or an offline replay.
+
+Conventions
+-----------
+
+* Stamps are integer nanoseconds; every duration in :class:`BackendConfig` is in
+  nanoseconds too (the node converts its seconds-valued parameters).
+* Poses are ``(R (3, 3), t (3,))`` as in :mod:`pgo_chordal.se3`. An odometry input is
+  the cumulative pose ``odom_T_base`` at its stamp. A loop closure is the pose of the
+  robot at ``t_j`` expressed in the robot frame at ``t_i``: it becomes an edge
+  ``kf(t_i) -> kf(t_j)`` measuring ``X_i^-1 X_j``.
+* Covariances arrive in the *standard* parametrisation ``(x, y, z, q_x, q_y, q_z)``
+  (``msg_adapters`` converts ROS's ``(x, y, z, rot_x, rot_y, rot_z)``); ``None`` means
+  the message had none, and a configured default is used and counted. Information
+  matrices are their inverses, in the same parametrisation (the graph's convention).
+  A rotation standard deviation ``s`` rad is a quaternion-vector standard deviation
+  ``s / 2``.
+* Vertex ids are keyframe indices ``0, 1, 2, ...`` in stamp order; keyframe 0 (the
+  first odometry message) is the gauge, fixed at its odometry pose, so ``map`` and
+  ``odom`` coincide until the first correction.
+
+Keyframes and insertion (the "sealed / pending" design)
+------------------------------------------------------
+
+The graph is append-only, so an odometry edge cannot be split once it exists. A
+keyframe therefore goes through two stages:
+
+1. **pending**: the keyframe policy (travelled path length, rotation angle or elapsed
+   time since the latest keyframe, whichever first reaches its threshold) picks an
+   odometry sample; it waits in a small sorted list, not yet in the graph;
+2. **sealed**: once it is ``seal_delay_ns`` older than the newest odometry (or as soon
+   as a loop closure needs it), it is appended to the graph as a vertex, with the
+   odometry edge from the previous sealed keyframe.
+
+A loop-closure stamp is matched to the nearest keyframe (sealed or pending) within
+``stamp_tolerance_ns``. If none is that close, a keyframe is *inserted* at the stamp,
+provided the stamp is later than the last sealed keyframe and the odometry buffer
+holds a sample within the tolerance of it: the pose is interpolated between the two
+buffered neighbours (``R = R_a exp(tau log(R_a^T R_b))``, ``t`` linear: the pose
+interpolation on SO(3) x R^3, exact for motion that is linear in translation with a
+constant angular velocity, and within the odometry's own accuracy at its usual
+rates), or the nearest sample when the stamp is just outside the buffer's span.
+The inserted keyframe joins the pending list, and the keyframes up to it are sealed
+in stamp order, so every odometry edge in the graph joins two keyframes that are
+consecutive in time and nothing is ever split. Stamps older than the last sealed
+keyframe can only match an existing keyframe: ``seal_delay_ns`` is the window in
+which insertion is exact, set it above the loop-closure front-end's latency
+(``seal_delay_ns = 0`` seals at once). The stamp offset between a loop-closure stamp
+and its matched keyframe (at most the tolerance) is not compensated.
+
+Odometry edge information
+-------------------------
+
+``odometry_covariance_source = "config"``, per-axis sigmas
+``odometry_sigma_translation_m`` (x, y, z) and ``odometry_sigma_rotation_rad``
+(roll, pitch, yaw) with ``odometry_noise_model``:
+
+* ``"fixed"``: ``Sigma = diag(s_t^2, (s_r / 2)^2)`` for every edge, whatever its length;
+* ``"distance"``: the sigmas are per square-root metre of travelled path, the variance
+  grows linearly with the path length ``d`` of the edge (a random walk):
+  ``Sigma = max(d, odometry_distance_floor_m) * diag(s_t^2, (s_r / 2)^2)``. The chain's
+  total covariance is then independent of where keyframes are put; the floor keeps
+  turning on the spot from becoming overconfident.
+
+``odometry_covariance_source = "message"``: the messages carry the *cumulative*
+covariance ``C_k`` of ``odom_T_base`` (standard parametrisation, odom-frame axes). The
+edge ``i -> j`` gets ``Sigma = max_L(B (C_j - C_i) B^T, F)`` with ``B = diag(R_i^T, R_i^T)``
+(odom axes into the frame of keyframe i, where the edge is expressed) and ``max_L`` the
+Loewner-order maximum with the floor ``F = diag(floor sigmas^2)``: the eigenvalues of
+``F^-1/2 (.) F^-1/2`` are clipped at 1. This is the increment covariance of a random
+walk whose per-step noise is independent of the past; it ignores the coupling of the
+rotation uncertainty at ``i`` into the position at ``j`` (lever arm), and a front-end
+that publishes a constant covariance gives the floor. If either endpoint's message had
+no covariance, the config model is used for that edge and counted as a default.
+
+Optimisation jobs
+-----------------
+
+Each accepted loop closure makes the graph *dirty*; :meth:`PoseGraphBackend.optimization_due`
+says when to run. :meth:`~PoseGraphBackend.start_optimization` takes, under the lock, a
+snapshot: the solver's own copy of the graph (grown by the edges added since the last
+run, so the one :class:`~pgo_chordal.solver.Optimizer` keeps its cached projected
+information) and the current estimate as the warm start. :meth:`~PoseGraphBackend.run_job`
+runs the optimiser without the lock, on any thread. :meth:`~PoseGraphBackend.finish_optimization`
+applies the result under the lock: the snapshot's vertices take the optimised poses,
+keyframes sealed meanwhile are carried over by odometry,
+``X_new = X*_a odom_a^-1 odom_new`` with ``a`` the last keyframe of the snapshot, and
+loop closures accepted meanwhile stay pending, so any number of them are coalesced into
+one next run. A fatal result (or a non-finite one, or an exception in the optimiser)
+leaves the estimate unchanged and is counted. Only one job runs at a time.
+"""
+
+from __future__ import annotations
+
+import bisect
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import se3
+from .errors import PgoError
+from .graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, PoseGraph
+from .solver import STATUS_FATAL, OptimizationResult, Optimizer, SolverOptions
+
+__all__ = [
+    "BackendConfig",
+    "OptimizationJob",
+    "Outcome",
+    "PoseGraphBackend",
+    "interpolate_pose",
+    "loewner_max",
+]
+
+COVARIANCE_SOURCES = ("config", "message")
+NOISE_MODELS = ("fixed", "distance")
+
+# reason codes (also the keys of the per-reason counters)
+REASON_NON_FINITE = "non_finite"
+REASON_NOT_A_ROTATION = "not_a_rotation"
+REASON_BAD_COVARIANCE = "bad_covariance"
+REASON_STAMP_NOT_INCREASING = "stamp_not_increasing"
+REASON_NO_ODOMETRY = "no_odometry"
+REASON_UNMATCHED_STAMP_I = "unmatched_stamp_i"
+REASON_UNMATCHED_STAMP_J = "unmatched_stamp_j"
+REASON_SAME_KEYFRAME = "same_keyframe"
+
+_ROTATION_TOLERANCE = 1e-6
+
+
+@dataclass
+class BackendConfig:
+    """Every tunable of the back-end. Durations are integer nanoseconds.
+
+    Defaults suit a ground robot with wheel or visual odometry at 10-100 Hz.
+    """
+
+    # -- keyframe policy: a new keyframe when ANY threshold is reached since the latest keyframe
+    keyframe_distance_m: float = 0.5
+    """Travelled path length (sum of odometry steps) since the latest keyframe; 0 disables."""
+    keyframe_angle_rad: float = 0.26
+    """Rotation angle of the odometry since the latest keyframe (about 15 degrees); 0 disables."""
+    keyframe_interval_ns: int = 5_000_000_000
+    """Time since the latest keyframe (keeps a stationary robot's graph alive); 0 disables."""
+    seal_delay_ns: int = 1_000_000_000
+    """How long a keyframe stays pending (insertable-before) before it joins the graph."""
+
+    # -- odometry buffer and loop-closure stamp matching
+    stamp_tolerance_ns: int = 50_000_000
+    """A loop-closure stamp matches a keyframe, or buffered odometry, at most this far away."""
+    odometry_buffer_duration_ns: int = 10_000_000_000
+    """Odometry kept for keyframe insertion, measured back from the newest sample (keep it >= seal_delay_ns)."""
+    odometry_buffer_max_samples: int = 2000
+    """Hard bound on the buffer length (memory), whatever the rate."""
+
+    # -- odometry edge covariance
+    odometry_covariance_source: str = "config"
+    """``"config"``: the noise model below; ``"message"``: from the messages' cumulative covariances."""
+    odometry_noise_model: str = "distance"
+    """``"fixed"`` (sigmas per edge) or ``"distance"`` (sigmas per sqrt(metre) of travelled path)."""
+    odometry_sigma_translation_m: tuple[float, float, float] = (0.05, 0.05, 0.02)
+    """Standard deviation of x, y, z (base frame)."""
+    odometry_sigma_rotation_rad: tuple[float, float, float] = (0.01, 0.01, 0.03)
+    """Standard deviation of roll, pitch, yaw (quaternion-vector sigma is half of it)."""
+    odometry_distance_floor_m: float = 0.1
+    """``"distance"`` model: an edge counts as at least this long (turning on the spot)."""
+    odometry_message_floor_sigma_translation_m: float = 1e-3
+    """``"message"`` source: lower bound (Loewner order) of the edge covariance, translation."""
+    odometry_message_floor_sigma_rotation_rad: float = 1e-3
+    """``"message"`` source: lower bound (Loewner order) of the edge covariance, rotation."""
+
+    # -- loop closures
+    loop_closure_sigma_translation_m: tuple[float, float, float] = (0.1, 0.1, 0.1)
+    """Default for a loop closure without covariance: standard deviation of x, y, z."""
+    loop_closure_sigma_rotation_rad: tuple[float, float, float] = (0.05, 0.05, 0.05)
+    """Default for a loop closure without covariance: standard deviation of roll, pitch, yaw."""
+    loop_closures_per_optimization: int = 1
+    """Accepted loop closures that make an optimisation due."""
+
+    # -- solver
+    solver_error: str = "chordal"
+    """``"chordal"``, ``"standard"`` or ``"chordal-then-standard"``."""
+    solver_algorithm: str = "gn"
+    """``"gn"`` or ``"lm"``."""
+    max_iterations: int = 20
+    epsilon: float = 0.1
+    """Singular-value floor of the 12-D information projection (paper V-E)."""
+
+    def solver_options(self) -> SolverOptions:
+        return SolverOptions(error=self.solver_error, algorithm=self.solver_algorithm,
+                             max_iterations=self.max_iterations, epsilon=self.epsilon)
+
+    def validate(self) -> None:
+        """Raise :class:`PgoError` naming the first invalid field."""
+        if min(self.keyframe_distance_m, self.keyframe_angle_rad, self.keyframe_interval_ns) < 0:
+            raise PgoError("keyframe thresholds must be >= 0")
+        if not (self.keyframe_distance_m > 0 or self.keyframe_angle_rad > 0 or self.keyframe_interval_ns > 0):
+            raise PgoError("at least one keyframe threshold must be positive")
+        for name in ("seal_delay_ns", "stamp_tolerance_ns", "odometry_buffer_duration_ns"):
+            if getattr(self, name) < 0:
+                raise PgoError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.odometry_buffer_max_samples < 2:
+            raise PgoError("odometry_buffer_max_samples must be >= 2")
+        if self.odometry_covariance_source not in COVARIANCE_SOURCES:
+            raise PgoError(f"odometry_covariance_source must be one of {COVARIANCE_SOURCES}, "
+                           f"got {self.odometry_covariance_source!r}")
+        if self.odometry_noise_model not in NOISE_MODELS:
+            raise PgoError(f"odometry_noise_model must be one of {NOISE_MODELS}, got {self.odometry_noise_model!r}")
+        for name in ("odometry_sigma_translation_m", "odometry_sigma_rotation_rad",
+                     "loop_closure_sigma_translation_m", "loop_closure_sigma_rotation_rad"):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.shape != (3,) or not np.all(np.isfinite(value) & (value > 0)):
+                raise PgoError(f"{name} must be three positive numbers, got {getattr(self, name)!r}")
+        for name in ("odometry_distance_floor_m", "odometry_message_floor_sigma_translation_m",
+                     "odometry_message_floor_sigma_rotation_rad"):
+            if not getattr(self, name) > 0:
+                raise PgoError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.loop_closures_per_optimization < 1:
+            raise PgoError("loop_closures_per_optimization must be >= 1")
+        self.solver_options().validate()
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What an input did. ``reason`` is a short code (counted), ``detail`` a sentence for the log."""
+
+    accepted: bool
+    reason: str = ""
+    detail: str = ""
+    keyframes_sealed: int = 0
+    """Keyframes appended to the graph by this call (the node republishes the path when > 0)."""
+
+
+@dataclass
+class OptimizationJob:
+    """A snapshot to optimise off the lock: the solver's graph and the warm start."""
+
+    sequence: int
+    graph: PoseGraph = field(repr=False)
+    rotations: np.ndarray = field(repr=False)
+    translations: np.ndarray = field(repr=False)
+    num_vertices: int
+    num_edges: int
+    loop_closures_coalesced: int
+    """Loop closures accepted since the previous snapshot (all handled by this one run)."""
+    run_seconds: float = 0.0
+    """Wall time of :meth:`PoseGraphBackend.run_job` (includes the information projection of new edges)."""
+
+
+@dataclass(eq=False)  # identity: two keyframes are never the same object's copies
+class _Keyframe:
+    stamp_ns: int
+    odom_R: np.ndarray
+    odom_t: np.ndarray
+    covariance: np.ndarray | None
+    path_length_m: float
+    inserted: bool = False
+    vertex_id: int | None = None
+    """Set when sealed; ``None`` while pending or not inserted yet."""
+
+
+@dataclass(frozen=True)
+class _Sample:
+    stamp_ns: int
+    R: np.ndarray
+    t: np.ndarray
+    covariance: np.ndarray | None
+    path_length_m: float
+
+
+# ---------------------------------------------------------------------------- pure helpers
+def interpolate_pose(Ra: np.ndarray, ta: np.ndarray, Rb: np.ndarray, tb: np.ndarray, tau: float):
+    """Pose at fraction ``tau`` in [0, 1] from ``a`` to ``b`` on SO(3) x R^3.
+
+    ``R = R_a exp(tau log(R_a^T R_b))`` (slerp), ``t = (1 - tau) t_a + tau t_b``.
+    """
+    R = Ra @ se3.exp_so3(tau * se3.log_so3(Ra.T @ Rb))
+    return se3.project_to_so3(R), (1.0 - tau) * ta + tau * tb
+
+
+def loewner_max(covariance: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """Smallest-change symmetric matrix ``>= floor`` (Loewner order) from ``covariance``.
+
+    ``floor`` is a positive diagonal matrix ``F``: the eigenvalues of the whitened
+    ``F^-1/2 S F^-1/2`` (``S`` the symmetrised input) are clipped at 1, then un-whitened.
+    """
+    S = 0.5 * (covariance + covariance.T)
+    f = np.sqrt(np.diag(floor))
+    W = S / np.outer(f, f)
+    values, vectors = np.linalg.eigh(W)
+    W_clipped = (vectors * np.maximum(values, 1.0)) @ vectors.T
+    return W_clipped * np.outer(f, f)
+
+
+def _standard_covariance(sigma_translation, sigma_rotation) -> np.ndarray:
+    """``diag(s_t^2, (s_r / 2)^2)``: rotation sigmas in rad to quaternion-vector sigmas."""
+    sigmas = np.concatenate([np.asarray(sigma_translation, float), 0.5 * np.asarray(sigma_rotation, float)])
+    return np.diag(sigmas**2)
+
+
+def _information(covariance: np.ndarray) -> np.ndarray:
+    information = np.linalg.inv(covariance)
+    return 0.5 * (information + information.T)
+
+
+def _pose_problem(R, t) -> tuple[str, str] | None:
+    R = np.asarray(R, dtype=float)
+    t = np.asarray(t, dtype=float)
+    if R.shape != (3, 3) or t.shape != (3,):
+        return REASON_NON_FINITE, f"pose has shapes {R.shape} and {t.shape}, expected (3, 3) and (3,)"
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        return REASON_NON_FINITE, "pose has non-finite values"
+    if np.max(np.abs(R.T @ R - np.eye(3))) > _ROTATION_TOLERANCE or np.linalg.det(R) <= 0:
+        return REASON_NOT_A_ROTATION, "rotation matrix is not orthonormal with determinant +1"
+    return None
+
+
+def _covariance_problem(covariance, need_definite: bool) -> tuple[str, str] | None:
+    if covariance is None:
+        return None
+    C = np.asarray(covariance, dtype=float)
+    if C.shape != (6, 6):
+        return REASON_BAD_COVARIANCE, f"covariance has shape {C.shape}, expected (6, 6)"
+    if not np.all(np.isfinite(C)):
+        return REASON_NON_FINITE, "covariance has non-finite values"
+    scale = max(float(np.max(np.abs(C))), 1e-300)
+    if np.max(np.abs(C - C.T)) > 1e-9 * scale:
+        return REASON_BAD_COVARIANCE, "covariance is not symmetric"
+    smallest = float(np.linalg.eigvalsh(0.5 * (C + C.T))[0])
+    if need_definite and smallest <= 1e-12 * scale:
+        return REASON_BAD_COVARIANCE, "covariance is not positive definite"
+    if smallest < -1e-9 * scale:
+        return REASON_BAD_COVARIANCE, "covariance is not positive semi-definite"
+    return None
+
+
+class PoseGraphBackend:
+    """Incremental pose graph fed by odometry and loop closures; optimised by jobs.
+
+    All public methods are thread-safe (one re-entrant lock around every mutation and
+    read of the live state), except :meth:`run_job`, which takes no lock and works on its
+    job's snapshot only.
+    """
+
+    def __init__(self, config: BackendConfig | None = None) -> None:
+        self.config = config or BackendConfig()
+        self.config.validate()
+        self.lock = threading.RLock()
+        self._optimizer = Optimizer(self.config.solver_options())
+        self._graph = PoseGraph()
+        self._solver_graph = PoseGraph()  # the optimiser's mirror: touched only while no job runs
+        self._stamps: list[int] = []  # of sealed keyframes, increasing
+        self._odom_R_store = np.zeros((16, 3, 3))  # raw odometry poses of the sealed keyframes, grown by doubling
+        self._odom_t_store = np.zeros((16, 3))
+        self._sealed: list[_Keyframe] = []
+        self._pending: list[_Keyframe] = []  # sorted by stamp, all later than the last sealed
+        self._buffer: deque[_Sample] = deque(maxlen=self.config.odometry_buffer_max_samples)
+        self._latest: _Sample | None = None
+        self._running: OptimizationJob | None = None
+        self._job_sequence = 0
+        self._loop_closures_since_snapshot = 0
+        self._optimization_requested = False
+        self._counts: Counter[str] = Counter()
+        self._odometry_rejected: Counter[str] = Counter()
+        self._loop_rejected: Counter[str] = Counter()
+        self._history: list[dict] = []
+
+    # ================================================================== inputs
+    def add_odometry(self, stamp_ns: int, R, t, covariance_standard=None) -> Outcome:
+        """Feed one cumulative odometry pose ``odom_T_base`` at ``stamp_ns``."""
+        with self.lock:
+            self._counts["odometry_received"] += 1
+            stamp_ns = int(stamp_ns)
+            problem = _pose_problem(R, t) or _covariance_problem(covariance_standard, need_definite=False)
+            if problem is None and self._latest is not None and stamp_ns <= self._latest.stamp_ns:
+                problem = (REASON_STAMP_NOT_INCREASING,
+                           f"odometry stamp {stamp_ns} is not after the previous one {self._latest.stamp_ns}")
+            if problem is not None:
+                self._odometry_rejected[problem[0]] += 1
+                return Outcome(False, *problem)
+            R = se3.project_to_so3(np.asarray(R, dtype=float))
+            t = np.array(t, dtype=float)
+            cov = None if covariance_standard is None else np.array(covariance_standard, dtype=float)
+            path_length = 0.0 if self._latest is None else (
+                self._latest.path_length_m + float(np.linalg.norm(t - self._latest.t)))
+            sample = _Sample(stamp_ns, R, t, cov, path_length)
+            self._latest = sample
+            self._buffer.append(sample)
+            while self._buffer and stamp_ns - self._buffer[0].stamp_ns > self.config.odometry_buffer_duration_ns:
+                self._buffer.popleft()
+            sealed_before = len(self._sealed)
+            if not self._sealed:
+                self._seal(_Keyframe(stamp_ns, R, t, cov, path_length))
+            elif self._keyframe_due(sample):
+                self._pending.append(_Keyframe(stamp_ns, R, t, cov, path_length))
+            while self._pending and stamp_ns - self._pending[0].stamp_ns >= self.config.seal_delay_ns:
+                self._seal(self._pending.pop(0))
+            return Outcome(True, keyframes_sealed=len(self._sealed) - sealed_before)
+
+    def add_loop_closure(self, stamp_i_ns: int, stamp_j_ns: int, R, t, covariance_standard=None) -> Outcome:
+        """Feed the pose at ``stamp_j_ns`` expressed in the robot frame at ``stamp_i_ns``.
+
+        Either both stamps are matched (possibly inserting keyframes) and the edge is
+        added, or nothing changes and the rejection is counted under its reason.
+        """
+        with self.lock:
+            self._counts["loop_closures_received"] += 1
+            outcome = self._loop_closure(int(stamp_i_ns), int(stamp_j_ns), R, t, covariance_standard)
+            if outcome.accepted:
+                self._counts["loop_closures_accepted"] += 1
+                self._loop_closures_since_snapshot += 1
+            else:
+                self._loop_rejected[outcome.reason] += 1
+            return outcome
+
+    def _loop_closure(self, stamp_i: int, stamp_j: int, R, t, covariance) -> Outcome:
+        problem = _pose_problem(R, t) or _covariance_problem(covariance, need_definite=True)
+        if problem is not None:
+            return Outcome(False, *problem)
+        if not self._sealed:
+            return Outcome(False, REASON_NO_ODOMETRY, "no odometry received yet")
+        match_i, why_i = self._match(stamp_i)
+        if match_i is None:
+            return Outcome(False, REASON_UNMATCHED_STAMP_I, f"t_i {_seconds(stamp_i)}: {why_i}")
+        # a keyframe about to be inserted for t_i is a candidate for t_j too
+        match_j, why_j = self._match(stamp_j, also=match_i)
+        if match_j is None:
+            return Outcome(False, REASON_UNMATCHED_STAMP_J, f"t_j {_seconds(stamp_j)}: {why_j}")
+        if match_i is match_j:
+            return Outcome(False, REASON_SAME_KEYFRAME,
+                           f"t_i {_seconds(stamp_i)} and t_j {_seconds(stamp_j)} match the same keyframe")
+        # commit: insert new keyframes into the pending list, seal up to the later one
+        sealed_before = len(self._sealed)
+        for keyframe in (match_i, match_j):
+            if keyframe.vertex_id is None and not any(k is keyframe for k in self._pending):
+                bisect.insort(self._pending, keyframe, key=lambda k: k.stamp_ns)
+                self._counts["keyframes_inserted"] += 1
+        latest_needed = max(match_i.stamp_ns, match_j.stamp_ns)
+        while self._pending and self._pending[0].stamp_ns <= latest_needed:
+            self._seal(self._pending.pop(0))
+        id_i, id_j = match_i.vertex_id, match_j.vertex_id
+        if covariance is None:
+            covariance = _standard_covariance(self.config.loop_closure_sigma_translation_m,
+                                              self.config.loop_closure_sigma_rotation_rad)
+            self._counts["default_covariances_used"] += 1
+        self._graph.add_edge(id_i, id_j, se3.project_to_so3(np.asarray(R, dtype=float)), np.array(t, dtype=float),
+                             _information(np.asarray(covariance, dtype=float)), kind=EDGE_KIND_LOOP_CLOSURE)
+        return Outcome(True, detail=f"edge {id_i} -> {id_j}", keyframes_sealed=len(self._sealed) - sealed_before)
+
+    # ============================================================ keyframes
+    def _latest_keyframe(self) -> _Keyframe:
+        return self._pending[-1] if self._pending else self._sealed[-1]
+
+    def _keyframe_due(self, sample: _Sample) -> bool:
+        cfg = self.config
+        ref = self._latest_keyframe()
+        if cfg.keyframe_distance_m > 0 and sample.path_length_m - ref.path_length_m >= cfg.keyframe_distance_m:
+            return True
+        if cfg.keyframe_angle_rad > 0:
+            angle = float(np.linalg.norm(se3.log_so3(ref.odom_R.T @ sample.R)))
+            if angle >= cfg.keyframe_angle_rad:
+                return True
+        return cfg.keyframe_interval_ns > 0 and sample.stamp_ns - ref.stamp_ns >= cfg.keyframe_interval_ns
+
+    def _seal(self, keyframe: _Keyframe) -> None:
+        """Append ``keyframe`` to the graph, placed by odometry from the previous sealed one."""
+        vertex_id = len(self._sealed)
+        if vertex_id == 0:
+            self._graph.add_vertex(0, keyframe.odom_R, keyframe.odom_t, fixed=True)
+        else:
+            prev = self._sealed[-1]
+            R, t = self._carry(vertex_id - 1, keyframe.odom_R, keyframe.odom_t)
+            self._graph.add_vertex(vertex_id, R, t)
+            ZR, Zt = se3.relative(prev.odom_R, prev.odom_t, keyframe.odom_R, keyframe.odom_t)
+            information = _information(self._odometry_covariance(prev, keyframe))
+            self._graph.add_edge(vertex_id - 1, vertex_id, ZR, Zt, information, kind=EDGE_KIND_ODOMETRY)
+        keyframe.vertex_id = vertex_id
+        self._sealed.append(keyframe)
+        self._stamps.append(keyframe.stamp_ns)
+        if vertex_id == self._odom_R_store.shape[0]:
+            self._odom_R_store = np.concatenate([self._odom_R_store, np.zeros_like(self._odom_R_store)])
+            self._odom_t_store = np.concatenate([self._odom_t_store, np.zeros_like(self._odom_t_store)])
+        self._odom_R_store[vertex_id] = keyframe.odom_R
+        self._odom_t_store[vertex_id] = keyframe.odom_t
+
+    @property
+    def _odom_R(self) -> np.ndarray:
+        return self._odom_R_store[: len(self._sealed)]
+
+    @property
+    def _odom_t(self) -> np.ndarray:
+        return self._odom_t_store[: len(self._sealed)]
+
+    def _carry(self, anchor: int, odom_R, odom_t):
+        """``X_anchor odom_anchor^-1 odom``: a pose placed by odometry relative to the estimate."""
+        Rc, tc = se3.compose(self._graph.rotations[anchor], self._graph.translations[anchor],
+                             *se3.inverse(self._odom_R[anchor], self._odom_t[anchor]))
+        return se3.compose(Rc, tc, odom_R, odom_t)
+
+    def _odometry_covariance(self, a: _Keyframe, b: _Keyframe) -> np.ndarray:
+        cfg = self.config
+        if cfg.odometry_covariance_source == "message":
+            if a.covariance is not None and b.covariance is not None:
+                B = np.zeros((6, 6))
+                B[:3, :3] = B[3:, 3:] = a.odom_R.T
+                floor = _standard_covariance(np.full(3, cfg.odometry_message_floor_sigma_translation_m),
+                                             np.full(3, cfg.odometry_message_floor_sigma_rotation_rad))
+                return loewner_max(B @ (b.covariance - a.covariance) @ B.T, floor)
+            self._counts["default_covariances_used"] += 1
+        base = _standard_covariance(cfg.odometry_sigma_translation_m, cfg.odometry_sigma_rotation_rad)
+        if cfg.odometry_noise_model == "distance":
+            return max(b.path_length_m - a.path_length_m, cfg.odometry_distance_floor_m) * base
+        return base
+
+    # ============================================================= matching
+    def _match(self, stamp: int, also: _Keyframe | None = None) -> tuple[_Keyframe | None, str]:
+        """The keyframe for ``stamp``: nearest within tolerance, else a new one from the buffer.
+
+        Candidates are the sealed and pending keyframes and ``also`` (one not inserted yet).
+        Nothing is modified: a new keyframe is returned, not inserted.
+        """
+        tol = self.config.stamp_tolerance_ns
+        k = bisect.bisect_left(self._stamps, stamp)
+        candidates = [self._sealed[c] for c in (k - 1, k) if 0 <= c < len(self._sealed)]
+        candidates += self._pending + ([] if also is None else [also])
+        best = min(candidates, key=lambda keyframe: abs(keyframe.stamp_ns - stamp))
+        best_gap = abs(best.stamp_ns - stamp)
+        if best_gap <= tol:
+            return best, ""
+        if stamp <= self._stamps[-1]:
+            oldest = self._buffer[0].stamp_ns
+            where = "older than the odometry buffer" if stamp < oldest - tol else "between sealed keyframes"
+            return None, (f"no keyframe within {tol} ns (nearest {best_gap} ns away) and the stamp is {where}; "
+                          "a keyframe can only be inserted after the last sealed keyframe")
+        samples = self._buffer
+        stamps = np.fromiter((s.stamp_ns for s in samples), dtype=np.int64, count=len(samples))
+        k = int(np.searchsorted(stamps, stamp))
+        gaps = [abs(int(stamps[c]) - stamp) for c in (k - 1, k) if 0 <= c < len(stamps)]
+        if min(gaps) > tol:
+            return None, (f"no keyframe and no buffered odometry within {tol} ns (odometry spans "
+                          f"{_seconds(int(stamps[0]))} .. {_seconds(int(stamps[-1]))})")
+        if k == 0 or k == len(stamps):
+            s = samples[0 if k == 0 else -1]
+            return _Keyframe(s.stamp_ns, s.R, s.t, s.covariance, s.path_length_m, inserted=True), ""
+        a, b = samples[k - 1], samples[k]
+        tau = (stamp - a.stamp_ns) / (b.stamp_ns - a.stamp_ns)
+        R, t = interpolate_pose(a.R, a.t, b.R, b.t, tau)
+        cov = None if a.covariance is None or b.covariance is None else (
+            (1.0 - tau) * a.covariance + tau * b.covariance)
+        path_length = (1.0 - tau) * a.path_length_m + tau * b.path_length_m
+        return _Keyframe(stamp, R, t, cov, path_length, inserted=True), ""
+
+    # ========================================================= optimisation
+    def request_optimization(self) -> None:
+        """Make an optimisation due even without new loop closures (the ``~/optimize`` service)."""
+        with self.lock:
+            self._optimization_requested = True
+
+    def optimization_due(self) -> bool:
+        """True when a run should start now: enough new loop closures (or a request) and none running."""
+        with self.lock:
+            if self._running is not None or self._graph.num_vertices < 2:
+                return False
+            return (self._optimization_requested
+                    or self._loop_closures_since_snapshot >= self.config.loop_closures_per_optimization)
+
+    @property
+    def optimization_running(self) -> bool:
+        with self.lock:
+            return self._running is not None
+
+    def start_optimization(self, force: bool = False) -> OptimizationJob | None:
+        """Snapshot for a run, or ``None`` when one is running or (unless ``force``) none is due."""
+        with self.lock:
+            if self._running is not None or self._graph.num_vertices < 2:
+                return None
+            if not (force or self.optimization_due()):
+                return None
+            self._sync_solver_graph()
+            self._job_sequence += 1
+            job = OptimizationJob(
+                sequence=self._job_sequence, graph=self._solver_graph,
+                rotations=self._graph.rotations.copy(), translations=self._graph.translations.copy(),
+                num_vertices=self._graph.num_vertices, num_edges=self._graph.num_edges,
+                loop_closures_coalesced=self._loop_closures_since_snapshot)
+            self._loop_closures_since_snapshot = 0
+            self._optimization_requested = False
+            self._running = job
+            return job
+
+    def _sync_solver_graph(self) -> None:
+        """Append to the solver's graph what the live graph gained since the last run."""
+        live, mirror = self._graph, self._solver_graph
+        for k in range(mirror.num_vertices, live.num_vertices):
+            mirror.add_vertex(k, live.rotations[k], live.translations[k], fixed=bool(live.fixed[k]))
+        for e in range(mirror.num_edges, live.num_edges):
+            edge = live.edge(e)
+            mirror.add_edge(edge.i, edge.j, edge.rotation, edge.translation, edge.information, kind=edge.kind)
+
+    def run_job(self, job: OptimizationJob) -> OptimizationResult:
+        """Optimise the job's snapshot (no lock: call from any thread). Never raises."""
+        start = time.perf_counter()
+        try:
+            return self._optimizer.optimize(job.graph, job.rotations, job.translations)
+        except Exception as exc:  # a worker thread must report, not die
+            return OptimizationResult(
+                status=STATUS_FATAL, message=f"optimiser raised {type(exc).__name__}: {exc}",
+                error=self.config.solver_error, algorithm=self.config.solver_algorithm, backend="",
+                initial_chi2=float("nan"), final_chi2=float("nan"), initial_error_chi2=float("nan"),
+                final_error_chi2=float("nan"), rotations=job.rotations, translations=job.translations)
+        finally:
+            job.run_seconds = time.perf_counter() - start
+
+    def finish_optimization(self, job: OptimizationJob, result: OptimizationResult) -> dict:
+        """Apply ``result`` to the live estimate (carrying over newer keyframes); returns the run record."""
+        with self.lock:
+            if job is not self._running:
+                raise PgoError(f"finish_optimization: job {job.sequence} is not the running job")
+            self._running = None
+            n = job.num_vertices
+            usable = (result.status != STATUS_FATAL
+                      and np.shape(result.rotations) == (n, 3, 3) and np.shape(result.translations) == (n, 3)
+                      and np.all(np.isfinite(result.rotations)) and np.all(np.isfinite(result.translations))
+                      and np.isfinite(result.final_chi2))
+            carried = self._graph.num_vertices - n
+            if usable:
+                R, t = self._graph.rotations.copy(), self._graph.translations.copy()
+                R[:n], t[:n] = result.rotations, result.translations
+                if carried:
+                    a = n - 1
+                    Rc, tc = se3.compose(R[a], t[a], *se3.inverse(self._odom_R[a], self._odom_t[a]))
+                    R[n:], t[n:] = se3.compose(Rc, tc, self._odom_R[n:], self._odom_t[n:])
+                self._graph.set_poses(R, t)
+                self._counts["optimizations"] += 1
+            else:
+                self._counts["optimizations_fatal"] += 1
+            record = {
+                "sequence": job.sequence, "status": result.status if usable else STATUS_FATAL,
+                "message": result.message, "applied": bool(usable), "iterations": result.num_iterations,
+                "initial_chi2": float(result.initial_chi2), "final_chi2": float(result.final_chi2),
+                "seconds": result.total_seconds, "wall_seconds": job.run_seconds,
+                "keyframes": n, "edges": job.num_edges,
+                "loop_closures_coalesced": job.loop_closures_coalesced, "keyframes_carried_over": carried,
+                "wall_time": time.time(),
+            }
+            self._history.append(record)
+            return record
+
+    def optimize_now(self, force: bool = True) -> dict | None:
+        """Start, run and finish one job on the calling thread (offline use and tests)."""
+        job = self.start_optimization(force=force)
+        if job is None:
+            return None
+        return self.finish_optimization(job, self.run_job(job))
+
+    # ================================================================ outputs
+    @property
+    def graph(self) -> PoseGraph:
+        """The live graph. From another thread, hold :attr:`lock` while reading it (or use :meth:`graph_copy`)."""
+        return self._graph
+
+    def graph_copy(self) -> PoseGraph:
+        with self.lock:
+            return self._graph.copy()
+
+    def corrected_keyframes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(stamps_ns (N,), R (N, 3, 3), t (N, 3))`` of the sealed keyframes, current estimate in ``map``."""
+        with self.lock:
+            return (np.asarray(self._stamps, dtype=np.int64), self._graph.rotations.copy(),
+                    self._graph.translations.copy())
+
+    def odometry_keyframes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(stamps_ns, R, t)`` of the sealed keyframes' raw odometry poses (``odom`` frame)."""
+        with self.lock:
+            return np.asarray(self._stamps, dtype=np.int64), self._odom_R.copy(), self._odom_t.copy()
+
+    def map_to_odom(self) -> tuple[np.ndarray, np.ndarray]:
+        """``map_T_odom`` with ``map_T_base = map_T_odom odom_T_base`` (from the last sealed keyframe)."""
+        with self.lock:
+            if not self._sealed:
+                return np.eye(3), np.zeros(3)
+            a = len(self._sealed) - 1
+            return se3.compose(self._graph.rotations[a], self._graph.translations[a],
+                               *se3.inverse(self._odom_R[a], self._odom_t[a]))
+
+    def current_pose(self) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """``(stamp_ns, R, t)``: the latest odometry composed onto the corrected last keyframe; None before any."""
+        with self.lock:
+            if self._latest is None:
+                return None
+            R, t = se3.compose(*self.map_to_odom(), self._latest.R, self._latest.t)
+            return self._latest.stamp_ns, R, t
+
+    def edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(from_index (M,), to_index (M,), kind (M,))`` of every edge (kinds from :mod:`pgo_chordal.graph`)."""
+        with self.lock:
+            g = self._graph
+            return g.edge_i.copy(), g.edge_j.copy(), g.edge_kinds.copy()
+
+    def edge_segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(start (M, 3), end (M, 3), kind (M,))``: edge end points at the current estimate (markers)."""
+        with self.lock:
+            g = self._graph
+            return g.translations[g.edge_i].copy(), g.translations[g.edge_j].copy(), g.edge_kinds.copy()
+
+    def statistics(self) -> dict:
+        """Counters and the last optimisation's figures, JSON-ready."""
+        with self.lock:
+            kinds = self._graph.edge_kinds
+            last = self._history[-1] if self._history else None
+            counts = self._counts
+            return {
+                "keyframes": self._graph.num_vertices,
+                "keyframes_pending": len(self._pending),
+                "keyframes_inserted": counts["keyframes_inserted"],
+                "edges": self._graph.num_edges,
+                "odometry_edges": int(np.count_nonzero(kinds == EDGE_KIND_ODOMETRY)),
+                "loop_closure_edges": int(np.count_nonzero(kinds == EDGE_KIND_LOOP_CLOSURE)),
+                "odometry_received": counts["odometry_received"],
+                "odometry_rejected": sum(self._odometry_rejected.values()),
+                "odometry_rejected_by_reason": dict(self._odometry_rejected),
+                "loop_closures_received": counts["loop_closures_received"],
+                "loop_closures_accepted": counts["loop_closures_accepted"],
+                "loop_closures_rejected": sum(self._loop_rejected.values()),
+                "loop_closures_rejected_by_reason": dict(self._loop_rejected),
+                "loop_closures_pending": self._loop_closures_since_snapshot,
+                "default_covariances_used": counts["default_covariances_used"],
+                "optimizations": counts["optimizations"],
+                "optimizations_fatal": counts["optimizations_fatal"],
+                "optimization_running": self._running is not None,
+                "optimization_seconds": [r["seconds"] for r in self._history if r["applied"]],
+                "last_optimization": None if last is None else dict(last),
+                "last_iterations": None if last is None else last["iterations"],
+                "last_initial_chi2": None if last is None else last["initial_chi2"],
+                "last_final_chi2": None if last is None else last["final_chi2"],
+                "last_seconds": None if last is None else last["seconds"],
+                "config": asdict(self.config),
+            }
+
+    def optimization_history(self) -> list[dict]:
+        with self.lock:
+            return [dict(r) for r in self._history]
+
+    # ================================================================== files
+    def to_g2o(self, path) -> Path:
+        """Write the graph at the current estimate as a g2o file."""
+        from .g2o_io import write_g2o
+
+        graph = self.graph_copy()
+        write_g2o(graph, path)
+        return Path(path)
+
+    def save_tum(self, path) -> Path:
+        """Write the corrected keyframes in TUM format, ``stamp_s x y z qx qy qz qw`` per line."""
+        stamps, R, t = self.corrected_keyframes()
+        q = se3.rotmat_to_quat(R) if len(stamps) else np.zeros((0, 4))
+        lines = [f"{_seconds(int(s))} " + " ".join(f"{v:.9g}" for v in (*p, *qq)) for s, p, qq in zip(stamps, t, q)]
+        path = Path(path)
+        path.write_text("".join(line + "\n" for line in lines))
+        return path
+
+
+def _seconds(stamp_ns: int) -> str:
+    sign = "-" if stamp_ns < 0 else ""
+    sec, nsec = divmod(abs(int(stamp_ns)), 1_000_000_000)
+    return f"{sign}{sec}.{nsec:09d}"
