@@ -139,20 +139,19 @@ class SuperLUSolver(SparseSPDSolver):
             raise NotPositiveDefiniteError("SuperLU: non-positive pivot, matrix not positive definite")
 
     def _prepare_permuted(self) -> None:
-        # P = A[perm][:, perm] has a fixed pattern, so its CSC values are a fixed gather of A's
-        inv = np.empty(self.n, dtype=np.int64)
-        inv[self._perm] = np.arange(self.n)
-        r, c = inv[self._full_rows], inv[self._full_cols]
+        # SuperLU factors A[:, perm_c], so the reordered matrix is P[perm_c[r], perm_c[c]] = A[r, c];
+        # its pattern is fixed, so its CSC values are a fixed gather of A's
+        r, c = self._perm[self._full_rows], self._perm[self._full_cols]
         order = np.lexsort((r, c))
         self._permuted_source = self._source[order]
         self._permuted_pattern = (r[order], np.searchsorted(c[order], np.arange(self.n + 1)))
+        self._inverse_perm = np.empty(self.n, dtype=np.int64)
+        self._inverse_perm[self._perm] = np.arange(self.n)
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
-        # P y = b[perm]  <=>  A x = b  with  x[perm] = y
-        y = self._lu.solve(np.asarray(rhs, dtype=float)[self._perm])
-        x = np.empty_like(y)
-        x[self._perm] = y
-        return x
+        # P y = b[perm^-1]  <=>  A x = b  with  x = y[perm]
+        y = self._lu.solve(np.asarray(rhs, dtype=float)[self._inverse_perm])
+        return y[self._perm]
 
 
 def make_solver(backend: str, n: int, rows: np.ndarray, indptr: np.ndarray) -> SparseSPDSolver:
