@@ -78,6 +78,7 @@ __all__ = [
     "STANDARD_FROM_ROTATION_VECTOR",
     "TINY_CONFIG",
     "adjoint",
+    "cumulative_odom_covariance",
     "graph_from_run",
     "route_waypoints",
     "sim_noise",
@@ -93,6 +94,21 @@ STANDARD_FROM_ROTATION_VECTOR = np.array([1.0, 1.0, 1.0, 0.5, 0.5, 0.5])
 """Diagonal of ``d(t, q_v) / d(t, dw)`` at zero: ``q_v ~ dw / 2``."""
 
 _PATH_STEP = 0.05  # metres between points of the densified / resampled path
+
+
+def cumulative_odom_covariance(frame_R: np.ndarray, covariances: np.ndarray) -> np.ndarray:
+    """``C_0 = 0``, ``C_k = sum_{m <= k} B_m C_m B_m^T`` with ``B_m = blockdiag(R_m, R_m)``: (K+1, 6, 6).
+
+    ``covariances (K,6,6)`` are increment covariances along the axes of the frames whose
+    rotations in the odom frame are ``frame_R (K,3,3)``; the result is along the odom
+    axes (the convention the back-end reads from ``nav_msgs/Odometry``). Works for the
+    rotation-vector and the standard parametrisation alike (both rotate as vectors).
+    """
+    B = np.zeros(frame_R.shape[:-2] + (6, 6))
+    B[..., :3, :3] = frame_R
+    B[..., 3:, 3:] = frame_R
+    rotated = B @ covariances @ np.swapaxes(B, -1, -2)
+    return np.concatenate([np.zeros((1, 6, 6)), np.cumsum(rotated, axis=0)])
 
 
 def to_standard_covariance(cov_rotation_vector: np.ndarray) -> np.ndarray:
@@ -228,11 +244,13 @@ class SimulatedRun:
 
     Poses are ``(R, t)`` of the body in the world (ground truth) or odometry frame, both
     the identity at the first sample. ``odom_step_covariance`` is the 6x6 standard-
-    parametrisation covariance of one odometry increment; ``odom_pose_covariance`` (K,6,6)
-    is the covariance published with the cumulative odometry pose: the sum of the
-    increments' covariances so far, so that the difference between two samples' is the
-    covariance of the relative motion between them (to first order, ignoring rotation of
-    the noise axes).
+    parametrisation covariance of one odometry increment (in the step's own frame).
+    ``odom_pose_covariance`` (K,6,6) is the covariance published with the cumulative odometry
+    pose: the sum of the increments' covariances so far, each rotated onto the *odom*
+    frame's axes (:func:`cumulative_odom_covariance`). Between samples ``i < j``,
+    ``B (C_j - C_i) B^T`` with ``B = blockdiag(R_i^T, R_i^T)`` is then the random-walk
+    covariance of the motion ``i -> j`` in the frame of ``i`` (first order, without the
+    lever-arm coupling of rotation into position that :func:`graph_from_run` includes).
     """
 
     config: SimConfig
@@ -253,8 +271,9 @@ class SimulatedRun:
 
     @property
     def odom_pose_covariance(self) -> np.ndarray:
-        steps = np.arange(self.num_samples, dtype=float)
-        return steps[:, None, None] * self.odom_step_covariance
+        steps = np.broadcast_to(self.odom_step_covariance, (self.num_samples - 1, 6, 6))
+        # each step along the axes of its start pose, the frame the back-end expresses an edge in
+        return cumulative_odom_covariance(self.odom_R[:-1], steps)
 
 
 @dataclass(frozen=True)

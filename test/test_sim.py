@@ -133,6 +133,21 @@ def test_odometry_noise_matches_configured_covariance(run):
     np.testing.assert_allclose(run.odom_step_covariance, to_standard_covariance(configured))
 
 
+def test_published_odometry_covariance_differences_are_step_covariances(run):
+    C = run.odom_pose_covariance
+    assert C.shape == (run.num_samples, 6, 6)
+    np.testing.assert_array_equal(C[0], 0.0)
+    k = np.arange(0, run.num_samples - 1, 97)
+    B = np.zeros((k.size, 6, 6))
+    B[:, :3, :3] = B[:, 3:, 3:] = np.swapaxes(run.odom_R[k], 1, 2)
+    steps = B @ (C[k + 1] - C[k]) @ np.swapaxes(B, 1, 2)
+    np.testing.assert_allclose(steps, np.broadcast_to(run.odom_step_covariance, steps.shape),
+                               atol=1e-9 * np.abs(run.odom_step_covariance).max())
+    # over many steps the rotated sum stays on the order of steps x step covariance (a random walk)
+    total = np.trace(C[-1])
+    assert total == pytest.approx((run.num_samples - 1) * np.trace(run.odom_step_covariance), rel=1e-9)
+
+
 def test_drift_grows_with_distance():
     checkpoints = [0.1, 0.4, 1.0]
     squared = []
@@ -227,8 +242,9 @@ def _graph_from_bag(path: Path, stamps_to_ids):
     for a, b in zip(odometry[:-1], odometry[1:]):
         cov_a = np.zeros((6, 6)) if a.covariance_standard is None else a.covariance_standard
         R, t = se3.relative(a.rotation, a.translation, b.rotation, b.translation)
+        B = np.kron(np.eye(2), a.rotation.T)  # odom axes -> the frame of a, where the edge lives
         edges.append((stamps_to_ids[a.stamp_ns], stamps_to_ids[b.stamp_ns], R, t,
-                      np.linalg.inv(b.covariance_standard - cov_a)))
+                      np.linalg.inv(B @ (b.covariance_standard - cov_a) @ B.T)))
     for c in loops:
         edges.append((stamps_to_ids[c.stamp_i_ns], stamps_to_ids[c.stamp_j_ns], c.rotation, c.translation,
                       np.linalg.inv(c.covariance_standard)))

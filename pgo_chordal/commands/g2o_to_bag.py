@@ -8,8 +8,9 @@ The bag is what a front-end would have published for the graph (topics and frame
 * the odometry edges (``to == from + 1``; the first one of each pair) give ``/odom``, one
   message per vertex: the first vertex at the file's estimate of it, every next one the
   previous composed with the edge, ``P_{k+1} = P_k Z_{k,k+1}``. The pose covariance is
-  the sum of the edges' covariances ``Omega^-1`` so far, so the difference between two
-  consecutive messages' covariances is the edge's;
+  the sum of the edges' covariances ``Omega^-1`` so far, each rotated from its ``from``
+  vertex's frame onto the odom axes (:func:`pgo_chordal.sim.cumulative_odom_covariance`),
+  so ``B (C_{k+1} - C_k) B^T`` with ``B = blockdiag(R_k^T, R_k^T)`` is the edge's;
 * every other edge is a ``/loop_closure`` from the earlier vertex ``i`` to the later
   ``j``: an edge stored the other way round is inverted, ``Z_ji = Z_ij^-1``, its
   covariance moved to the new frame, ``C_ji = Ad(Z_ij) C_ij Ad(Z_ij)^T`` (right
@@ -31,7 +32,7 @@ import numpy as np
 from .. import se3
 from ..errors import PgoError
 from ..graph import PoseGraph
-from ..sim import DEFAULT_START_STAMP_NS, STANDARD_FROM_ROTATION_VECTOR, adjoint
+from ..sim import DEFAULT_START_STAMP_NS, STANDARD_FROM_ROTATION_VECTOR, adjoint, cumulative_odom_covariance
 from .make_bag import BASE_FRAME, GROUND_TRUTH_TOPIC, LOOP_CLOSURE_TOPIC, ODOM_FRAME, ODOM_TOPIC, WORLD_FRAME
 
 
@@ -103,7 +104,7 @@ def g2o_to_bag(graph: PoseGraph, output: str | Path, *, rate_hz: float = 10.0, g
     pose_R[0], pose_t[0] = graph.rotations[order[0]], graph.translations[order[0]]
     for k in range(1, n):  # a cumulative product, sequential by nature; one message per vertex follows anyway
         pose_R[k], pose_t[k] = se3.compose(pose_R[k - 1], pose_t[k - 1], ZR[chain[k - 1]], Zt[chain[k - 1]])
-    pose_cov = np.concatenate([np.zeros((1, 6, 6)), np.cumsum(edge_cov[chain], axis=0)])
+    pose_cov = cumulative_odom_covariance(pose_R[:-1], edge_cov[chain])
 
     rank = np.empty_like(order)
     rank[order] = np.arange(n)

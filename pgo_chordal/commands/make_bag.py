@@ -12,8 +12,10 @@ Topics (DESIGN §4):
 
 * ``/odom`` ``nav_msgs/Odometry`` at the simulation rate (20 Hz): the cumulative
   odometry pose of ``base_link`` in ``odom``; its pose covariance is the sum of the
-  increments' covariances so far (:attr:`pgo_chordal.sim.SimulatedRun.odom_pose_covariance`),
-  so the difference between two messages' covariances is that of the motion between them;
+  increments' covariances so far along the odom axes
+  (:attr:`pgo_chordal.sim.SimulatedRun.odom_pose_covariance`), so the difference between
+  two messages' covariances, rotated into the earlier pose's frame, is that of the motion
+  between them (the back-end's ``odometry_covariance_source = "message"``);
 * ``/loop_closure`` ``geometry_msgs/PoseWithCovarianceStamped``: ``header.stamp = t_j``,
   ``header.frame_id = "base_link@<sec>.<nanosec>"`` of ``t_i``, pose ``X_i^-1 X_j``,
   logged ``loop_latency_s`` after ``t_j``;
