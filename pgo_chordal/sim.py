@@ -118,7 +118,7 @@ def to_standard_covariance(cov_rotation_vector: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- noise
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # array fields: compared and hashed by identity
 class SimNoise:
     """Noise of the odometry steps and of the loop closures, as 6x6 ``(dt, dw)`` covariances.
 
@@ -390,9 +390,18 @@ def _ground_truth(config: SimConfig):
     return stamps, sample_s, gt_R, gt_t
 
 
+def _noise_factor(cov: np.ndarray) -> np.ndarray:
+    """``F`` with ``F F^T = cov``: Cholesky, or for a singular (e.g. noise-free axis) covariance the eigen-factor."""
+    try:
+        return np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        w, V = np.linalg.eigh(0.5 * (cov + cov.T))
+        return V * np.sqrt(np.clip(w, 0.0, None))
+
+
 def _sample_right_noise(cov: np.ndarray, count: int, rng: np.random.Generator):
     """``count`` errors ``E = (exp(dw), dt)`` with ``(dt, dw) ~ N(0, cov)``."""
-    factor = np.linalg.cholesky(cov + 1e-300 * np.eye(6)) if np.any(cov) else np.zeros((6, 6))
+    factor = _noise_factor(np.asarray(cov, dtype=float))
     xi = rng.standard_normal((count, 6)) @ factor.T
     return se3.exp_so3(xi[:, 3:]), xi[:, :3]
 

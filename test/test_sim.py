@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +22,15 @@ from pgo_chordal.errors import PgoError
 from pgo_chordal.g2o_io import read_g2o
 from pgo_chordal.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, PoseGraph
 from pgo_chordal.noise import TABLE_I, noise_covariance_rotation_vector
-from pgo_chordal.sim import TINY_CONFIG, SimConfig, graph_from_run, sim_noise, simulate, to_standard_covariance
+from pgo_chordal.sim import (
+    TINY_CONFIG,
+    SimConfig,
+    SimNoise,
+    graph_from_run,
+    sim_noise,
+    simulate,
+    to_standard_covariance,
+)
 
 MAX_BAGS_BYTES = 5_000_000
 
@@ -168,6 +177,17 @@ def test_table_i_presets_scale_per_keyframe():
     np.testing.assert_allclose(config.noise.step_covariance, table * ratio)
     with pytest.raises(ValueError, match="unknown noise preset"):
         sim_noise("4C")
+
+
+def test_noise_free_axes_stay_noise_free():
+    """A singular covariance (here: no z, roll or pitch noise) is sampled exactly on its support."""
+    noise = SimNoise.from_sigmas("planar", (0.01, 0.01, 0.0), (0.0, 0.0, 0.002), (0.05, 0.05, 0.0), (0.0, 0.0, 0.01))
+    r = simulate(replace(TINY_CONFIG, noise=noise), seed=2)
+    true_steps = se3.relative(r.gt_R[:-1], r.gt_t[:-1], r.gt_R[1:], r.gt_t[1:])
+    odom_steps = se3.relative(r.odom_R[:-1], r.odom_t[:-1], r.odom_R[1:], r.odom_t[1:])
+    errors = _right_errors(*true_steps, *odom_steps)
+    np.testing.assert_allclose(errors[:, [2, 3, 4]], 0.0, atol=1e-9)
+    np.testing.assert_allclose(errors.std(axis=0)[[0, 1, 5]], [0.01, 0.01, 0.002], rtol=0.15)
 
 
 # ----------------------------------------------------------------------------- loop closures
