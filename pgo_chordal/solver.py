@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from . import chordal_error, standard_error
-from .errors import SolverError
+from .errors import PgoError, SolverError
 from .graph import PoseGraph
 from .information import project_information_12d
 from .linear_solver import NotPositiveDefiniteError, make_solver
@@ -239,13 +239,17 @@ class Optimizer:
     def _run(self, error: str, graph: PoseGraph, R: np.ndarray, t: np.ndarray, max_iterations: int,
              callback, offset: int = 0) -> OptimizationResult:
         opts = self.options
-        information = self.information_12d(graph) if error == "chordal" else graph.information
-        problem = _Problem(error, graph, information)
         pattern, linear_solver = self._pattern_for(graph)
         result = OptimizationResult(
             status=STATUS_MAX_ITERATIONS, message="", error=error, algorithm=opts.algorithm,
             backend=linear_solver.name, initial_chi2=np.nan, final_chi2=np.nan,
             initial_error_chi2=np.nan, final_error_chi2=np.nan, rotations=R, translations=t)
+        try:
+            information = self.information_12d(graph) if error == "chordal" else graph.information
+        except (np.linalg.LinAlgError, PgoError) as exc:
+            # a non-finite or degenerate edge cannot be projected: a numerical failure like any other
+            return self._fatal(result, f"information projection failed (non-finite or degenerate edge?): {exc}")
+        problem = _Problem(error, graph, information)
         with np.errstate(all="ignore"):
             error_chi2 = problem.error_chi2(R, t)
             result.initial_chi2 = result.final_chi2 = problem.standard_chi2(R, t)
