@@ -60,7 +60,7 @@ setup(
         (f"share/{PACKAGE}/config", sorted(p.relative_to(HERE).as_posix() for p in (HERE / "config").glob("*.yaml"))),
         *tree_data_files("bags", f"share/{PACKAGE}/bags"),
     ],
-    install_requires=["numpy", "scipy", "mcap", "mcap-ros2-support", "rerun-sdk", "pyyaml"],
+    install_requires=["numpy", "scipy", "mcap", "mcap-ros2-support", "rerun-sdk", "pyyaml", "rosbags"],
     zip_safe=True,
     entry_points={
         "console_scripts": [
