@@ -13,7 +13,7 @@ export PGO_DATASETS
 # private DDS domain on loopback, so parallel runs on one machine never hear each other
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: setup test lint demo bench clean
+.PHONY: setup test lint demo bench clean optima
 
 setup: $(STAMP)
 
@@ -36,3 +36,7 @@ demo: setup
 
 clean:
 	rm -rf $(VENV) build install log $(OUT) *.egg-info
+
+# docs/optima.md: chordal vs standard optimum on the public benchmarks
+optima: setup
+	$(PY) scripts/compare_optima.py --datasets $(PGO_DATASETS) --out docs/optima.md
