@@ -1,0 +1,105 @@
+# Parameters of the pgo_chordal node (pgo_node), every one of them, with its default value.
+# Use: ros2 run pgo_chordal pgo_node --ros-args --params-file config/pgo.yaml
+# Units: metres, radians, seconds. Write floats with a decimal point.
+# Tuned for the sample bags in bags/ (20 Hz odometry, loop closures on odometry-sample stamps).
+pgo_chordal:
+  ros__parameters:
+    # --- frames ---------------------------------------------------------------------------
+    # Frame of the corrected path, pose and markers (parent of the map -> odom TF).
+    map_frame: map
+    # Frame of the odometry poses (child of the map -> odom TF).
+    odom_frame: odom
+    # Robot body frame: the <base_frame> a loop-closure frame_id "<base_frame>@<sec>.<nanosec>" must name.
+    base_frame: base_link
+    # Reject loop closures whose frame_id names another base frame (counted as bad_frame_id).
+    check_loop_closure_base_frame: true
+
+    # --- keyframes: a new one when ANY threshold is reached since the latest keyframe -------
+    # Travelled odometry path length [m]; 0 disables.
+    keyframe_distance_m: 0.3
+    # Odometry rotation angle [rad] (about 15 degrees); 0 disables.
+    keyframe_angle_rad: 0.26
+    # Elapsed time [s] (keeps a stationary robot's graph alive); 0 disables.
+    keyframe_interval_s: 5.0
+    # A keyframe stays pending this long [s] before it joins the graph; loop-closure stamps in this
+    # window can still insert keyframes exactly. Keep it above the loop-closure front-end's latency.
+    seal_delay_s: 1.0
+
+    # --- loop-closure stamp matching -----------------------------------------------------------
+    # A loop-closure stamp matches a keyframe (or buffered odometry) at most this far away [s];
+    # the offset is not compensated. 0.05 s = one odometry period of the sample bags.
+    stamp_tolerance_s: 0.05
+    # Odometry kept for keyframe insertion, back from the newest sample [s] (>= seal_delay_s).
+    odometry_buffer_duration_s: 10.0
+    # Hard bound on the odometry buffer length (memory).
+    odometry_buffer_max_samples: 2000
+
+    # --- odometry edge covariance -----------------------------------------------------------
+    # 'config': the noise model below; 'message': from the Odometry messages' cumulative covariances
+    # (the difference of two keyframes' covariances, rotated into the earlier frame, floored below).
+    odometry_covariance_source: config
+    # 'fixed': sigmas per edge; 'distance': sigmas per sqrt(metre) of travelled path (random walk).
+    odometry_noise_model: distance
+    # Sigma of x, y, z in the base frame [m] (per edge, or per sqrt(m) with 'distance').
+    odometry_sigma_translation_m: [0.05, 0.05, 0.02]
+    # Sigma of roll, pitch, yaw [rad] (per edge, or per sqrt(m) with 'distance').
+    odometry_sigma_rotation_rad: [0.01, 0.01, 0.03]
+    # 'distance' model: an edge counts as at least this long [m] (turning on the spot).
+    odometry_distance_floor_m: 0.1
+    # 'message' source: lower bound (Loewner order) of an edge's translation sigma [m].
+    odometry_message_floor_sigma_translation_m: 0.001
+    # 'message' source: lower bound (Loewner order) of an edge's rotation sigma [rad].
+    odometry_message_floor_sigma_rotation_rad: 0.001
+
+    # --- loop closures ----------------------------------------------------------------------
+    # Default covariance of a loop closure sent with an all-zero covariance (used and counted):
+    # sigma of x, y, z [m] ...
+    loop_closure_sigma_translation_m: [0.1, 0.1, 0.1]
+    # ... and of roll, pitch, yaw [rad].
+    loop_closure_sigma_rotation_rad: [0.05, 0.05, 0.05]
+    # Accepted loop closures that make an optimisation due (more arriving during a run are coalesced).
+    loop_closures_per_optimization: 1
+    # Reject a message whose quaternion norm differs from 1 by more than this.
+    quaternion_tolerance: 0.001
+
+    # --- solver -----------------------------------------------------------------------------
+    # Error function: chordal | standard | chordal-then-standard.
+    error_function: chordal
+    # gn (Gauss-Newton) | lm (Levenberg-Marquardt).
+    solver: gn
+    # Maximum iterations of one optimisation (warm-started from the current estimate).
+    max_iterations: 20
+    # Singular-value floor of the 12-D information projection (paper V-E; 1e-6 for very anisotropic noise).
+    epsilon: 0.1
+
+    # --- outputs ----------------------------------------------------------------------------
+    # Also broadcast map -> odom on /tf (only when tf2_ros is importable; ~/map_to_odom always).
+    publish_tf: true
+    # Publish ~/graph_markers (MarkerArray: keyframes, odometry and loop-closure edges).
+    publish_markers: true
+    # Minimum wall time [s] between ~/path publications caused by new keyframes (0: after every
+    # new keyframe). A publication after an optimisation is never delayed.
+    path_publish_period_s: 0.0
+    # Period [s, steady clock] of /diagnostics (also sent after every optimisation).
+    diagnostics_period_s: 1.0
+    # Period [s, steady clock] of ~/input_count (messages taken so far; replay paces itself by it).
+    input_count_period_s: 0.02
+    # History depth of the reliable odom / loop_closure subscriptions (no drops below it).
+    qos_depth: 1000
+    # Per-reason rate limit [s] of the warnings about rejected messages.
+    warning_throttle_s: 5.0
+
+    # --- logging ----------------------------------------------------------------------------
+    # none | mcap | rerun | both
+    log_backend: none
+    # rosbag2 MCAP log (a .mcap file, or a bag directory): inputs as received, every output and
+    # per-optimisation statistics (/pgo_chordal/optimization).
+    mcap_path: pgo_chordal_log.mcap
+    # Rerun recording: a .rrd file path, or a live viewer URL such as rerun+http://127.0.0.1:9876/proxy.
+    rerun_target: pgo_chordal_log.rrd
+    # Minimum wall time [s] between Rerun keyframe updates outside optimisations (small .rrd files).
+    rerun_keyframes_period_s: 1.0
+    # Directory ~/save_graph writes graph.g2o and trajectory.tum (TUM: stamp x y z qx qy qz qw) into.
+    output_directory: pgo_chordal_output
+    # JSON summary written at shutdown (statistics, latencies, trajectory); "" = off.
+    summary_path: ""
