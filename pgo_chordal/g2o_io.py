@@ -22,6 +22,11 @@ Supported lines (fields separated by white space, one element a line):
 
 Conventions of the reader:
 
+* Numbers are read with C-like grammar (numpy's ``loadtxt`` parser): ids are ASCII
+  decimal integers ``[+-]?[0-9]+`` in the int64 range (negative ids are accepted; g2o's
+  are C ``int``); values are decimal or exponent floats. Python-only spellings
+  (``1_000``, non-ASCII digits) are errors. ``nan``/``inf`` and numbers that overflow
+  (``1e400``) are rejected as non-finite.
 * Quaternions are normalised on read (as g2o and gtsam do); a (near-)zero one is an error.
 * Vertices may be declared anywhere in the file (gtsam accepts this; g2o itself needs
   them before the edges that use them); every id an edge or ``FIX`` names must be
@@ -29,16 +34,33 @@ Conventions of the reader:
   Vertex order in the graph is the order of the ``VERTEX`` lines, edge order that of
   the ``EDGE`` lines.
 * Edge kinds: an edge ``i -> j`` is :data:`EDGE_KIND_ODOMETRY` when ``j == i + 1``
-  (vertex *ids*, not indices), otherwise :data:`EDGE_KIND_LOOP_CLOSURE`.
-* Blank lines and everything after a ``#`` are ignored. Lines with any other tag
-  (``VERTEX_SE2``, ``PARAMS_SE3OFFSET``, ...) are skipped, and reported once per file by
-  a single warning that counts them per tag: passed to ``on_warning(message)`` when given,
-  else issued with :func:`warnings.warn` as :class:`G2oSkippedLinesWarning`.
+  (vertex *ids*, not indices, without int64 wrap-around), otherwise
+  :data:`EDGE_KIND_LOOP_CLOSURE`.
+* Lines end at ``\\n`` only (so line numbers are those of editors and ``grep -n``).
+  Blank lines and everything after a ``#`` are ignored; an empty or comment-only file
+  is an empty graph. Lines with any other tag (``VERTEX_SE2``, ``PARAMS_SE3OFFSET``,
+  ...) are skipped, and reported once per file by a single warning that counts them per
+  tag (the most frequent ones, with the line of each tag's first occurrence): passed to
+  ``on_warning(message)`` when given, else issued with :func:`warnings.warn` as
+  :class:`G2oSkippedLinesWarning`. A file that has skipped lines but *no* line of a
+  supported tag is not a 3D pose graph (a 2D g2o file, random text): that is an error
+  at its first line.
+* Hostile input: a line holding a NUL byte or bytes that are not UTF-8 (read as U+FFFD)
+  outside a comment means the file is not text, and a line longer than
+  ``2**20`` characters is not a g2o line; both are errors at that line, and reading
+  stops there (so ``/dev/zero`` or a multi-gigabyte binary fails at once). Tokens and
+  tags quoted in messages are shortened and ``repr``-escaped.
 * Malformed input raises :class:`~pgo_chordal.errors.G2oFormatError` whose message is
   ``"<file>:<line>: <reason>"``. Numbers are parsed in bulk per tag, so errors are found
   in two passes: syntax (field counts, numbers that do not parse or are not finite)
   first, then meaning (quaternion norm, information not positive definite, duplicate
   ids, unknown ids, self loops); within a pass the earliest line is reported.
+* Cost: time and memory linear in the file size. Each line is split once at its tag;
+  the fields of each tag are converted by one ``loadtxt`` call. Locating a bad row
+  after a bulk conversion (or a batched Cholesky) failed halves the failing range
+  (``n/2 + n/4 + ... = n`` rows re-parsed), so the error path stays linear too.
+  Measured on the project machine (test/test_hostile_input.py): about 50 MB/s on
+  valid files; the retained data is the fields' text plus the parsed arrays.
 
 The writer emits ``VERTEX_SE3:QUAT``, one ``FIX`` line for the fixed vertices, and
 ``EDGE_SE3:QUAT`` lines, every number with ``repr`` (shortest exact round trip), so a
@@ -49,9 +71,9 @@ rotation -> quaternion -> rotation round off (~1e-16).
 from __future__ import annotations
 
 import os
+import re
 import warnings
-from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -82,8 +104,19 @@ _LAYOUT = {
     EDGE_EULER: (2, 6 + 21),
 }
 _UPPER = np.triu_indices(6)
+# entry (r, c) of a symmetric 6x6 -> its position among the 21 row-major upper-triangle values
+_SYMMETRIC_FROM_UPPER = np.empty((6, 6), dtype=np.intp)
+_SYMMETRIC_FROM_UPPER[_UPPER] = np.arange(21)
+_SYMMETRIC_FROM_UPPER[_UPPER[1], _UPPER[0]] = np.arange(21)
+_SYMMETRIC_FROM_UPPER = _SYMMETRIC_FROM_UPPER.reshape(36)
 _MIN_QUATERNION_NORM = 1e-12
 _MIN_COS_PITCH = 1e-6
+# A valid line is ~30 numbers; anything near this long is binary or garbage.
+MAX_LINE_CHARS = 1 << 20
+_REPORTED_TAGS = 10        # tags named in the skipped-lines warning
+_COUNTED_TAGS = 1000       # distinct skipped tags counted one by one (garbage has millions)
+_INT64_TOKEN = re.compile(r"[+-]?[0-9]{1,19}")  # the grammar of loadtxt's int64 parser
+_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
 
 WarningCallback = Callable[[str], None]
 
@@ -94,10 +127,36 @@ class G2oSkippedLinesWarning(UserWarning):
 
 @dataclass
 class _TagLines:
-    """The lines of one tag: 1-based line numbers and their fields (tag excluded)."""
+    """The lines of one tag: 1-based line numbers and the text after the tag (comment removed)."""
 
     line_numbers: list[int] = field(default_factory=list)
-    fields: list[list[str]] = field(default_factory=list)
+    bodies: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _SkippedTags:
+    """Lines with unsupported tags: per-tag counts and first lines, capped for garbage input."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+    first_line: dict[str, int] = field(default_factory=dict)
+    uncounted: int = 0  # lines whose tag arrived after _COUNTED_TAGS distinct ones
+    first: int = 0      # the first skipped line
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values()) + self.uncounted
+
+    def add(self, tag: str, line: int) -> None:
+        if not self.first:
+            self.first = line
+        count = self.counts.get(tag)
+        if count is not None:
+            self.counts[tag] = count + 1
+        elif len(self.counts) < _COUNTED_TAGS:
+            self.counts[tag] = 1
+            self.first_line[tag] = line
+        else:
+            self.uncounted += 1
 
 
 @dataclass(frozen=True)
@@ -133,32 +192,81 @@ class _Problems:
             raise G2oFormatError(self.source, line, reason)
 
 
+def _show(token: str, limit: int = 40) -> str:
+    """``repr`` of a token for a message, cut to ``limit`` characters (garbage can be huge)."""
+    if len(token) <= limit:
+        return repr(token)
+    return f"{token[:limit]!r}... ({len(token)} characters)"
+
+
+def _show_tag(tag: str) -> str:
+    """A skipped tag as written when it looks like one, else escaped and shortened."""
+    return tag if tag.isprintable() and len(tag) <= 40 else _show(tag)
+
+
+def _first_failing(ok: Callable[[int, int], bool], n: int) -> int:
+    """Index of the first row for which a batched check fails, given that ``ok(0, n)`` is false.
+
+    ``ok(lo, hi)`` checks rows ``lo .. hi-1`` at once and must be the conjunction of per-row
+    checks. Halving the failing range re-checks ``n/2 + n/4 + ... < n`` rows in total.
+    """
+    lo, hi = 0, n
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if ok(lo, mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
 # ------------------------------------------------------------------------- reading
 def read_g2o(path: str | os.PathLike, *, on_warning: WarningCallback | None = None) -> PoseGraph:
     """Read a g2o file into a :class:`PoseGraph` (see the module docstring for the rules).
 
-    Raises :class:`G2oFormatError` on malformed input and :class:`OSError` if the file
-    cannot be read. Bytes that are not UTF-8 become U+FFFD, so they surface as a
-    line-numbered format error rather than a decoding error.
+    Raises :class:`G2oFormatError` on malformed input and :class:`OSError` (whose message
+    names the path) if the file cannot be read (missing, a directory, no permission).
+    Bytes that are not UTF-8 become U+FFFD, so they surface as a line-numbered format
+    error rather than a decoding error. The file is read line by line, each line at most
+    :data:`MAX_LINE_CHARS` at a time, so no line is ever held whole beyond that length.
     """
-    with open(path, encoding="utf-8", errors="replace") as stream:
-        text = stream.read()
-    return _parse(text.splitlines(), str(path), on_warning, stacklevel=3)
+    with open(path, encoding="utf-8", errors="replace", newline="\n") as stream:
+        return _parse(_bounded_lines(stream), str(path), on_warning, stacklevel=3)
 
 
-def parse_g2o_lines(lines: Iterable[str], source_name: str = "<g2o>", *,
+def _bounded_lines(stream) -> Iterator[str]:
+    """The lines of a text stream; a line longer than MAX_LINE_CHARS comes in pieces of that length."""
+    while True:
+        line = stream.readline(MAX_LINE_CHARS + 1)
+        if not line:
+            return
+        yield line
+
+
+def parse_g2o_lines(lines: Iterable[str] | str, source_name: str = "<g2o>", *,
                     on_warning: WarningCallback | None = None) -> PoseGraph:
-    """Parse g2o lines (without or with their newlines); ``source_name`` prefixes errors."""
+    """Parse g2o lines (without or with their newlines); ``source_name`` prefixes errors.
+
+    A single ``str`` is taken as the whole text and split at ``\\n``.
+    """
+    if isinstance(lines, str):
+        lines = lines.split("\n")
     return _parse(lines, source_name, on_warning, stacklevel=3)
 
 
 def _parse(lines: Iterable[str], source: str, on_warning: WarningCallback | None,
            stacklevel: int) -> PoseGraph:
-    by_tag, skipped = _split_by_tag(lines)
-    if skipped:
+    syntax = _Problems(source)
+    by_tag, skipped = _split_by_tag(lines, syntax)
+    recognised = any(group.line_numbers for group in by_tag.values())
+    if skipped.total and not recognised:
+        tag = next(iter(skipped.counts), "")
+        syntax.add(skipped.first, (
+            f"no line of a supported tag ({', '.join((*_LAYOUT, FIX))}) in the input, which is not a "
+            f"3D g2o pose graph: {skipped.total} line(s) with other tags, the first {_show(tag)}"))
+    elif skipped.total:
         _report_skipped(source, skipped, on_warning, stacklevel + 1)
 
-    syntax = _Problems(source)
     rows = {tag: _parse_numeric(tag, by_tag[tag], syntax) for tag in _LAYOUT}
     fix_lines, fix_ids = _parse_fix(by_tag[FIX], syntax)
     syntax.raise_earliest()
@@ -173,113 +281,174 @@ def _parse(lines: Iterable[str], source: str, on_warning: WarningCallback | None
     fixed = np.zeros(ids.shape[0], dtype=bool)
     if fix_ids.size:
         fixed[order[np.searchsorted(sorted_ids, fix_ids)]] = True
-    kinds = np.where(ej_ids == ei_ids + 1, EDGE_KIND_ODOMETRY, EDGE_KIND_LOOP_CLOSURE)
+    # ej > ei first: the int64 difference of far-apart ids wraps around
+    consecutive = (ej_ids > ei_ids) & (ej_ids - ei_ids == 1)
+    kinds = np.where(consecutive, EDGE_KIND_ODOMETRY, EDGE_KIND_LOOP_CLOSURE)
     return PoseGraph.from_arrays(ids, R, t, fixed, ei_ids, ej_ids, ZR, Zt, info, kinds)
 
 
-def _split_by_tag(lines: Iterable[str]) -> tuple[dict[str, _TagLines], Counter]:
-    """Tokenise once; group the lines of the known tags, count the others."""
+def _not_text_reason(content: str) -> str | None:
+    """Why a line (comment removed) is binary rather than g2o text, if it is."""
+    nul, replaced = content.find("\x00"), content.find("\ufffd")
+    if nul < 0 and replaced < 0:
+        return None
+    if replaced < 0 or 0 <= nul < replaced:
+        return f"NUL byte at column {nul + 1}: this is not a g2o text file"
+    return f"bytes that are not valid UTF-8 at column {replaced + 1}: this is not a g2o text file"
+
+
+def _split_by_tag(lines: Iterable[str], problems: _Problems) -> tuple[dict[str, _TagLines], _SkippedTags]:
+    """Split every line once at its tag; group the lines of the known tags, count the others.
+
+    Stops at the first line that is binary or too long (recorded in ``problems``): every
+    line before it is grouped, so the earliest error is still found.
+    """
     by_tag = {tag: _TagLines() for tag in (*_LAYOUT, FIX)}
-    skipped: Counter = Counter()
+    skipped = _SkippedTags()
     for number, line in enumerate(lines, start=1):
+        if len(line) > MAX_LINE_CHARS:
+            problems.add(number, f"line longer than {MAX_LINE_CHARS} characters: not a g2o line "
+                                 f"(it starts {_show(line, 20)})")
+            break
         comment = line.find("#")
-        fields = (line if comment < 0 else line[:comment]).split()
-        if not fields:
+        content = line if comment < 0 else line[:comment]
+        if "\x00" in content or "\ufffd" in content:
+            problems.add(number, _not_text_reason(content))
+            break
+        parts = content.split(None, 1)
+        if not parts:
             continue
-        group = by_tag.get(fields[0])
+        group = by_tag.get(parts[0])
         if group is None:
-            skipped[fields[0]] += 1
+            skipped.add(parts[0], number)
             continue
+        body = parts[1].rstrip() if len(parts) > 1 else ""
+        if "\n" in body or "\r" in body:  # only from parse_g2o_lines given odd strings
+            body = " ".join(body.split())
         group.line_numbers.append(number)
-        group.fields.append(fields[1:])
+        group.bodies.append(body)
     return by_tag, skipped
 
 
-def _report_skipped(source: str, skipped: Counter, on_warning: WarningCallback | None,
+def _report_skipped(source: str, skipped: _SkippedTags, on_warning: WarningCallback | None,
                     stacklevel: int) -> None:
-    total = sum(skipped.values())
-    per_tag = ", ".join(f"{tag} x{count}" for tag, count in sorted(skipped.items()))
-    message = f"{source}: skipped {total} line(s) with unsupported tags: {per_tag}"
+    frequent = sorted(skipped.counts.items(), key=lambda item: (-item[1], skipped.first_line[item[0]]))
+    named = frequent[:_REPORTED_TAGS]
+    per_tag = ", ".join(f"{_show_tag(tag)} x{count} (first at line {skipped.first_line[tag]})"
+                        for tag, count in named)
+    others = skipped.total - sum(count for _, count in named)
+    if others:
+        per_tag += f", and {others} line(s) with other tags"
+    message = f"{source}: skipped {skipped.total} line(s) with unsupported tags: {per_tag}"
     if on_warning is not None:
         on_warning(message)
     else:
         warnings.warn(message, G2oSkippedLinesWarning, stacklevel=stacklevel)
 
 
+def _loadtxt(bodies: list[str], dtype: np.dtype) -> np.ndarray | None:
+    """All rows converted by numpy's C parser, or ``None`` if any row does not convert.
+
+    ``loadtxt`` skips blank rows, so a short result also means failure.
+    """
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "input contained no data" on blank-only slices
+            table = np.loadtxt(bodies, dtype=dtype, comments=None, ndmin=1)
+    except (ValueError, TypeError, OverflowError):
+        return None
+    return table if table.shape[0] == len(bodies) else None
+
+
+def _id_problem(token: str) -> str | None:
+    """Why a token is not an int64 vertex id (the grammar loadtxt accepts), if it is not."""
+    if _INT64_TOKEN.fullmatch(token) is None:
+        digits = token.lstrip("+-")
+        if digits.isascii() and digits.isdigit():
+            return f"vertex id {_show(token)} does not fit a 64-bit integer"
+        return f"vertex id {_show(token)} is not an integer"
+    if not _INT64_MIN <= int(token) <= _INT64_MAX:
+        return f"vertex id {_show(token)} does not fit a 64-bit integer"
+    return None
+
+
+def _row_problem(tag: str, body: str) -> str:
+    """Why one line of ``tag`` fails the bulk conversion: field count, then the first bad token."""
+    n_ids, n_values = _LAYOUT[tag]
+    expected = n_ids + n_values
+    fields = body.split()
+    if len(fields) != expected:
+        return f"{tag} needs {expected} fields after the tag, found {len(fields)}"
+    for column, token in enumerate(fields):
+        if column < n_ids:
+            problem = _id_problem(token)
+            if problem is not None:
+                return f"{tag}: {problem}"
+        elif _loadtxt([token], np.dtype(np.float64)) is None:
+            return f"{tag}: {_show(token)} is not a number"
+    return f"{tag}: the fields {_show(body)} cannot be read as numbers"  # pragma: no cover
+
+
 def _parse_numeric(tag: str, group: _TagLines, problems: _Problems) -> _Rows:
-    """Field counts, then ids and values converted per tag in one numpy call each."""
+    """Ids and values of all lines of a tag converted by one ``loadtxt`` call."""
     n_ids, n_values = _LAYOUT[tag]
     lines = np.asarray(group.line_numbers, dtype=np.int64)
     empty = _Rows(tag, lines[:0], np.zeros((0, n_ids), np.int64), np.zeros((0, n_values)))
-    if not group.fields:
+    bodies = group.bodies
+    if not bodies:
         return empty
-    counts = np.fromiter(map(len, group.fields), dtype=np.int64, count=len(group.fields))
-    expected = n_ids + n_values
-    bad_count = counts != expected
-    if bad_count.any():
-        problems.add_first(bad_count, lines, lambda k: (
-            f"{tag} needs {expected} fields after the tag, found {int(counts[k])}"))
+    row_type = np.dtype([("ids", np.int64, (n_ids,)), ("values", np.float64, (n_values,))])
+    table = _loadtxt(bodies, row_type)
+    if table is None:
+        k = _first_failing(lambda lo, hi: _loadtxt(bodies[lo:hi], row_type) is not None, len(bodies))
+        problems.add(lines[k], _row_problem(tag, bodies[k]))
         return empty
-    try:
-        ids = np.array([f[:n_ids] for f in group.fields], dtype=np.int64)
-    except (ValueError, OverflowError):
-        k, token = _first_bad_token(group.fields, slice(0, n_ids), int)
-        problems.add(lines[k], f"{tag}: vertex id {token!r} is not an integer")
-        return empty
-    try:
-        values = np.array([f[n_ids:] for f in group.fields], dtype=float)
-    except ValueError:
-        k, token = _first_bad_token(group.fields, slice(n_ids, None), float)
-        problems.add(lines[k], f"{tag}: {token!r} is not a number")
-        return empty
+    ids = np.ascontiguousarray(table["ids"]).reshape(-1, n_ids)
+    values = np.ascontiguousarray(table["values"]).reshape(-1, n_values)
     not_finite = ~np.isfinite(values).all(axis=1)
     if not_finite.any():
         def reason(k: int) -> str:
             column = n_ids + int(np.flatnonzero(~np.isfinite(values[k]))[0])
-            return f"{tag}: non-finite value {group.fields[k][column]!r}"
+            return f"{tag}: non-finite value {_show(bodies[k].split()[column])}"
 
         problems.add_first(not_finite, lines, reason)
         return empty
     return _Rows(tag, lines, ids, values)
 
 
-def _first_bad_token(fields: list[list[str]], columns: slice, convert) -> tuple[int, str]:
-    """Slow path, only after a bulk conversion failed: locate the offending token."""
-    for k, row in enumerate(fields):
-        for token in row[columns]:
-            try:
-                convert(token)
-            except (ValueError, OverflowError):
-                return k, token
-    raise AssertionError("bulk conversion failed but every token converts")  # pragma: no cover
-
-
 def _parse_fix(group: _TagLines, problems: _Problems) -> tuple[np.ndarray, np.ndarray]:
     """``FIX`` lines, flattened to one (line, id) pair per fixed id."""
     lines: list[int] = []
     ids: list[int] = []
-    for number, fields in zip(group.line_numbers, group.fields):
+    for number, body in zip(group.line_numbers, group.bodies):
+        fields = body.split()
         if not fields:
             problems.add(number, "FIX needs at least one vertex id")
             continue
         for token in fields:
-            try:
-                ids.append(int(token))
-            except ValueError:
-                problems.add(number, f"FIX: vertex id {token!r} is not an integer")
+            problem = _id_problem(token)
+            if problem is not None:
+                problems.add(number, f"FIX: {problem}")
                 break
+            ids.append(int(token))
             lines.append(number)
     return np.asarray(lines, dtype=np.int64), np.asarray(ids, dtype=np.int64)
 
 
 def _unit_quaternions(rows: _Rows, columns: slice, problems: _Problems, what: str) -> np.ndarray:
     q = rows.values[:, columns]
-    norm = np.linalg.norm(q, axis=1)
+    # scaled by the largest component first: |q| of components near 1e308 overflows, near 1e-170 underflows
+    scale = np.abs(q).max(axis=1, initial=0.0)
+    scaled = q / np.where(scale > 0, scale, 1.0)[:, None]
+    scaled_norm = np.linalg.norm(scaled, axis=1)
+    with np.errstate(over="ignore"):
+        norm = scaled_norm * scale
     small = norm < _MIN_QUATERNION_NORM
     problems.add_first(small, rows.lines, lambda k: (
         f"{rows.tag}: {what} quaternion has zero norm ({norm[k]:.3g})"))
     # rows with an error get the identity, only so that the rest of the pass stays finite
-    return np.where(small[:, None], np.array([0.0, 0.0, 0.0, 1.0]), q / np.where(small, 1.0, norm)[:, None])
+    return np.where(small[:, None], np.array([0.0, 0.0, 0.0, 1.0]),
+                    scaled / np.where(small, 1.0, scaled_norm)[:, None])
 
 
 def _vertices(quat: _Rows, euler: _Rows, problems: _Problems):
@@ -294,11 +463,8 @@ def _vertices(quat: _Rows, euler: _Rows, problems: _Problems):
 
 
 def _symmetric_from_upper(upper: np.ndarray) -> np.ndarray:
-    """``(K, 21)`` row-major upper triangles to ``(K, 6, 6)`` symmetric matrices."""
-    M = np.zeros((upper.shape[0], 6, 6))
-    M[:, _UPPER[0], _UPPER[1]] = upper
-    M[:, _UPPER[1], _UPPER[0]] = upper
-    return M
+    """``(K, 21)`` row-major upper triangles to ``(K, 6, 6)`` symmetric matrices (one gather)."""
+    return upper[:, _SYMMETRIC_FROM_UPPER].reshape(-1, 6, 6)
 
 
 def euler_wrt_quaternion_jacobian(q: np.ndarray) -> np.ndarray:
@@ -364,24 +530,31 @@ def _edges(quat: _Rows, euler: _Rows, problems: _Problems):
 
 def _check_positive_definite(info: np.ndarray, rows: _Rows, problems: _Problems,
                              converted: bool = False) -> bool:
-    """Batched Cholesky; the per-matrix search for the culprit runs only when it fails."""
-    if info.shape[0] == 0:
-        return True
-    try:
-        np.linalg.cholesky(info)
-        return True
-    except np.linalg.LinAlgError:
-        pass
-    bad = np.zeros(info.shape[0], dtype=bool)
-    for k in range(info.shape[0]):
+    """Finite and a successful Cholesky factorisation, batched; the culprit is found by halving.
+
+    (LAPACK's Cholesky "succeeds" on NaN input, hence the explicit finiteness test: a
+    conversion of huge Euler information can overflow.)
+    """
+    def ok(lo: int, hi: int) -> bool:
+        block = info[lo:hi]
+        if not np.isfinite(block).all():
+            return False
         try:
-            np.linalg.cholesky(info[k])
+            np.linalg.cholesky(block)
         except np.linalg.LinAlgError:
-            bad[k] = True
+            return False
+        return True
+
+    if info.shape[0] == 0 or ok(0, info.shape[0]):
+        return True
+    k = _first_failing(ok, info.shape[0])
     note = " after conversion to the quaternion parametrisation" if converted else ""
-    problems.add_first(bad, rows.lines, lambda k: (
-        f"{rows.tag}: information matrix is not symmetric positive definite{note} "
-        f"(smallest eigenvalue {np.linalg.eigvalsh(info[k])[0]:.6g})"))
+    if not np.isfinite(info[k]).all():
+        problems.add(rows.lines[k], f"{rows.tag}: information matrix overflows{note}")
+    else:
+        problems.add(rows.lines[k], (
+            f"{rows.tag}: information matrix is not symmetric positive definite{note} "
+            f"(smallest eigenvalue {np.linalg.eigvalsh(info[k])[0]:.6g})"))
     return False
 
 
