@@ -8,7 +8,7 @@ exactly an edge ``i -> j`` of :class:`pgo_chordal.graph.PoseGraph`.
 
 Frame-id grammar, strictly (anything else is ``Reason.BAD_FRAME_ID``):
 
-* ``<base_frame>``: non-empty, no ``@``, no whitespace;
+* ``<base_frame>``: non-empty, printable (no control characters), no ``@``, no whitespace;
 * ``<sec>``: 1 to 10 ASCII digits with a value that fits ``builtin_interfaces/Time.sec``
   (int32, so at most 2147483647);
 * ``<nanosec>``: exactly 9 ASCII digits -- an integer count of nanoseconds, the way a
@@ -29,7 +29,7 @@ from std_msgs.msg import Header
 
 from .poses import read_pose_with_covariance, rt_to_pose_with_covariance
 from .stamps import NS_PER_S, ns_to_stamp, stamp_to_ns
-from .validation import VALID, Reason, ValidationResult, validate_stamp
+from .validation import VALID, Reason, ValidationResult, quote, validate_stamp
 
 __all__ = [
     "LoopClosure",
@@ -67,9 +67,15 @@ def format_loop_closure_frame_id(base_frame: str, stamp_ns: int) -> str:
     """
     sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
     frame_id = f"{base_frame}@{sec}.{nanosec:09d}"
-    if not 0 <= sec <= INT32_MAX or _FRAME_ID.fullmatch(frame_id) is None:
-        raise ValueError(f"cannot name base frame {base_frame!r} at {stamp_ns} ns as a loop-closure frame id")
+    if not 0 <= sec <= INT32_MAX or _match_frame_id(frame_id) is None:
+        raise ValueError(f"cannot name base frame {quote(str(base_frame))} at {stamp_ns} ns as a "
+                         "loop-closure frame id")
     return frame_id
+
+
+def _match_frame_id(frame_id: str) -> re.Match | None:
+    match = _FRAME_ID.fullmatch(frame_id)
+    return match if match is not None and match["base"].isprintable() else None
 
 
 def parse_loop_closure_frame_id(frame_id: str) -> tuple[tuple[str, int] | None, ValidationResult]:
@@ -77,15 +83,18 @@ def parse_loop_closure_frame_id(frame_id: str) -> tuple[tuple[str, int] | None, 
 
     Never raises, whatever the string.
     """
-    match = _FRAME_ID.fullmatch(frame_id) if isinstance(frame_id, str) else None
+    if not isinstance(frame_id, str):
+        return None, ValidationResult(Reason.BAD_FRAME_ID,
+                                      f"header.frame_id is a {type(frame_id).__name__}, not a string")
+    match = _match_frame_id(frame_id)
     if match is None:
         return None, ValidationResult(
             Reason.BAD_FRAME_ID,
-            f"header.frame_id {frame_id!r} is not '<base_frame>@<sec>.<nanosec>' (nanosec: 9 digits)")
+            f"header.frame_id {quote(frame_id)} is not '<base_frame>@<sec>.<nanosec>' (nanosec: 9 digits)")
     sec = int(match["sec"])
     if sec > INT32_MAX:
         return None, ValidationResult(Reason.BAD_FRAME_ID,
-                                      f"header.frame_id {frame_id!r}: sec {sec} does not fit int32")
+                                      f"header.frame_id {quote(frame_id)}: sec {sec} does not fit int32")
     return (match["base"], sec * NS_PER_S + int(match["nanosec"])), VALID
 
 
@@ -112,8 +121,8 @@ def parse_loop_closure(
     if expected_base_frame is not None and base_frame != expected_base_frame:
         return None, ValidationResult(
             Reason.BAD_FRAME_ID,
-            f"header.frame_id {msg.header.frame_id!r} names base frame {base_frame!r}, "
-            f"expected {expected_base_frame!r}")
+            f"header.frame_id {quote(msg.header.frame_id)} names base frame {quote(base_frame)}, "
+            f"expected {quote(expected_base_frame)}")
     stamp_j_ns = stamp_to_ns(msg.header.stamp)
     if not stamp_i_ns < stamp_j_ns:
         return None, ValidationResult(
