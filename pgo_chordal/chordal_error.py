@@ -29,7 +29,20 @@ import numpy as np
 
 from .se3 import ev2t, flatten, project_to_so3, relative, skew
 
-__all__ = ["DIM", "NAME", "chi2", "chi2_per_edge", "linearize", "linearize_single", "residuals", "retract"]
+__all__ = [
+    "DIM",
+    "NAME",
+    "chi2",
+    "chi2_per_edge",
+    "jacobian_j",
+    "linearize",
+    "linearize_single",
+    "nearest_rotation",
+    "normal_blocks",
+    "relative_residuals",
+    "residuals",
+    "retract",
+]
 
 NAME = "chordal"
 DIM = 12
@@ -41,22 +54,70 @@ def residuals(Ri, ti, Rj, tj, ZR, Zt) -> np.ndarray:
     return flatten(RA, tA) - flatten(ZR, Zt)
 
 
+def relative_residuals(RA, tA, Z_flat) -> np.ndarray:
+    """:func:`residuals` from the relative poses ``X_i^-1 X_j`` and ``flatten(Z)`` computed beforehand."""
+    return flatten(RA, tA) - Z_flat
+
+
+def _skew_stack_map() -> np.ndarray:
+    """Constant ``(13, 72)`` map from ``(a_0, a_1, a_2, a_3, 1)`` to the flattened ``(12, 6)`` matrix
+    ``P = [[0, -[a_0]_x], [0, -[a_1]_x], [0, -[a_2]_x], [I, -[a_3]_x]]``."""
+    E = np.zeros((13, 12, 6))
+    for k in range(4):
+        for n in range(3):
+            E[3 * k + n, 3 * k:3 * k + 3, 3:] = -skew(np.eye(3)[n])
+    E[12, 9:, :3] = np.eye(3)
+    return E.reshape(13, 72)
+
+
+_SKEW_STACK_MAP = _skew_stack_map()
+
+
+def jacobian_j(Ri, Rj, tj) -> np.ndarray:
+    """``J_j`` (M, 12, 6) w.r.t. the left increment of ``X_j`` at ``dx = 0`` (columns ``(dt, rpy)``).
+
+    Rows 0..8 use the columns ``c`` of ``R_j``, rows 9..11 use ``t_j``: each block is
+    ``-R_i^T [c]_x``; rows 9..11 of the ``dt`` columns are ``R_i^T``. With
+    ``R^T [c]_x = [R^T c]_x R^T`` this is ``J_j = P blockdiag(R_i^T, R_i^T)``, where ``P``
+    (see :func:`_skew_stack_map`) is linear in ``a = (R_i^T R_j, R_i^T t_j)`` (columns
+    of the relative rotation, then the translation): one small GEMM and one batched
+    6x6 product instead of per-entry arithmetic on 3-element inner loops.
+    """
+    Ri, Rj, tj = np.asarray(Ri, dtype=float), np.asarray(Rj, dtype=float), np.asarray(tj, dtype=float)
+    batch = Rj.shape[:-2]
+    m = int(np.prod(batch, dtype=np.int64))
+    Rit = np.swapaxes(Ri.reshape(m, 3, 3), -1, -2)
+    a = np.empty((m, 13))
+    a[:, :9] = np.swapaxes(Rit @ Rj.reshape(m, 3, 3), -1, -2).reshape(m, 9)
+    a[:, 9:12] = (Rit @ tj.reshape(m, 3, 1))[..., 0]
+    a[:, 12] = 1.0
+    P = (a @ _SKEW_STACK_MAP).reshape(m, 12, 6)
+    D = np.zeros((m, 6, 6))
+    D[:, :3, :3] = Rit
+    D[:, 3:, 3:] = Rit
+    return (P @ D).reshape(batch + (12, 6))
+
+
 def linearize_single(Ri, ti, Rj, tj, ZR, Zt) -> tuple[np.ndarray, np.ndarray]:
     """Residuals and ``J_j`` (M, 12, 6) w.r.t. the left increment of ``X_j`` at ``dx = 0``.
 
     ``J_i = -J_j``. Jacobian columns are ``(dt, roll, pitch, yaw)``.
     """
-    e = residuals(Ri, ti, Rj, tj, ZR, Zt)
-    Rit = np.swapaxes(Ri, -1, -2)
-    batch = e.shape[:-1]
-    # Rows 0..8 use the columns of R_j, rows 9..11 use t_j: one batched product
-    # -R_i^T [c]_x for c in (r_j1, r_j2, r_j3, t_j).
-    columns = np.concatenate([np.swapaxes(Rj, -1, -2), tj[..., None, :]], axis=-2)  # (..., 4, 3)
-    rotation_block = -(Rit[..., None, :, :] @ skew(columns))  # (..., 4, 3, 3)
-    J = np.zeros(batch + (12, 6))
-    J[..., :, 3:] = rotation_block.reshape(batch + (12, 3))
-    J[..., 9:, :3] = Rit
-    return e, J
+    return residuals(Ri, ti, Rj, tj, ZR, Zt), jacobian_j(Ri, Rj, tj)
+
+
+def normal_blocks(Ri, Rj, tj, e, information) -> tuple[np.ndarray, np.ndarray]:
+    """Per-edge ``A = J_j^T Omega J_j`` (M, 6, 6) and ``g = J_j^T Omega e`` (M, 6).
+
+    With ``J_i = -J_j`` these are all an edge adds to the normal equations:
+    ``H_ii = H_jj = A``, ``H_ij = -A``, ``b_j = g``, ``b_i = -g``. ``A`` is symmetric up
+    to rounding; the assembly reads each entry of ``H``'s lower triangle from one place.
+    """
+    J = jacobian_j(Ri, Rj, tj)
+    OJ = information @ J
+    A = np.swapaxes(J, -1, -2) @ OJ
+    g = (e[..., None, :] @ OJ)[..., 0, :]
+    return A, g
 
 
 def linearize(Ri, ti, Rj, tj, ZR, Zt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -68,7 +129,37 @@ def linearize(Ri, ti, Rj, tj, ZR, Zt) -> tuple[np.ndarray, np.ndarray, np.ndarra
 def retract(R, t, dx) -> tuple[np.ndarray, np.ndarray]:
     """``X <- ev2t(dx) X`` with the rotation projected back onto SO(3); ``dx`` is ``(N, 6)``."""
     dR, dt = ev2t(dx)
-    return project_to_so3(dR @ R), np.einsum("...ij,...j->...i", dR, t) + dt
+    return nearest_rotation(dR @ R), (dR @ t[..., None])[..., 0] + dt
+
+
+def nearest_rotation(M: np.ndarray, iterations: int = 2) -> np.ndarray:
+    """The rotation closest to each near-orthonormal ``M`` (Frobenius), as :func:`pgo_chordal.se3.project_to_so3`.
+
+    Newton's iteration for the polar factor, ``X <- (X + X^-T) / 2``, converges
+    quadratically to the same ``U V^T`` as the SVD; after a retraction ``M`` is a
+    product of rotations, orthonormal up to rounding, so two steps reach machine
+    precision at a fraction of a batched SVD's cost. Matrices that are still not
+    orthonormal to 1e-12 afterwards (far from SO(3), or ``det <= 0``) go through the SVD.
+    """
+    X = np.asarray(M, dtype=float)
+    for _ in range(iterations):
+        a, b, c = X[..., :, 0], X[..., :, 1], X[..., :, 2]
+        inverse_t = np.stack([_cross(b, c), _cross(c, a), _cross(a, b)], axis=-1)  # det(X) X^-T
+        det = np.sum(a * inverse_t[..., :, 0], axis=-1)
+        X = 0.5 * (X + inverse_t / det[..., None, None])
+    gram_error = np.abs(np.swapaxes(X, -1, -2) @ X - np.eye(3)).max(axis=(-2, -1))
+    bad = ~(gram_error < 1e-12) | ~(np.linalg.det(X) > 0)
+    if np.any(bad):
+        X = X.copy()
+        X[bad] = project_to_so3(np.asarray(M, dtype=float)[bad])
+    return X
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    # np.cross has a large fixed overhead on (..., 3) batches
+    u0, u1, u2 = u[..., 0], u[..., 1], u[..., 2]
+    v0, v1, v2 = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0], axis=-1)
 
 
 def chi2_per_edge(Ri, ti, Rj, tj, ZR, Zt, information) -> np.ndarray:

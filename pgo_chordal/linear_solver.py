@@ -67,18 +67,20 @@ class CholmodSolver(SparseSPDSolver):
         super().__init__(n, rows, indptr)
         from cvxopt import cholmod, matrix, spmatrix
 
-        self._cholmod, self._matrix, self._spmatrix = cholmod, matrix, spmatrix
-        self._rows_i = matrix(np.asarray(self.rows, dtype=np.int64).tolist(), tc="i")
-        self._cols_i = matrix(np.asarray(self.cols, dtype=np.int64).tolist(), tc="i")
+        self._cholmod, self._matrix = cholmod, matrix
+        # The pattern is given in CSC order without duplicates, so cvxopt keeps the entries
+        # in exactly that order: later matrices only overwrite the value array (``V``),
+        # which skips cvxopt's triplet sort on every iteration.
+        self._A = spmatrix(matrix(np.ones(self.rows.size)), matrix(self.rows.astype(np.int32), tc="i"),
+                           matrix(self.cols.astype(np.int32), tc="i"), (self.n, self.n))
+        if len(self._A.V) != self.rows.size:
+            raise ValueError("CSC pattern has duplicate entries")
         self._symbolic = None
         self._factor = None
 
-    def _matrix_of(self, values: np.ndarray):
-        return self._spmatrix(self._matrix(np.ascontiguousarray(values, dtype=float)),
-                              self._rows_i, self._cols_i, (self.n, self.n))
-
     def factorize(self, values: np.ndarray) -> None:
-        A = self._matrix_of(values)
+        A = self._A
+        A.V = self._matrix(np.ascontiguousarray(values, dtype=float))
         cholmod = self._cholmod
         if self._symbolic is None:
             cholmod.options["supernodal"] = 2

@@ -5,17 +5,24 @@ diagonal block; every edge between two free vertices owns one off-diagonal block
 the lower triangle. :class:`NormalEquationsPattern` fixes, once per topology:
 
 * the lower-triangular CSC pattern of ``H`` handed to the sparse Cholesky;
-* for each edge, the flat positions its four 6x6 contributions are added to
-  (``np.bincount`` over a block store, so no Python loop per edge), with the
-  transposition of an off-diagonal block folded into the positions;
-* the gather from the block store to the CSC value array.
+* for each edge, where its four 6x6 contributions land, with the transposition of
+  an off-diagonal block folded into the positions;
+* from those, fixed sparse *scatter operators*: CSR matrices of 0/+-1 that map the
+  flattened per-edge blocks straight onto the CSC value array of ``H`` (and onto the
+  gradient), summing the contributions of all edges that share an entry. One
+  sparse mat-vec per block kind replaces a scatter-add and a gather, and only the
+  lower triangle of a diagonal block is ever read.
 
-Per iteration only values are computed: :meth:`assemble` takes the per-edge blocks.
+Per iteration only values are computed: :meth:`assemble` takes the per-edge blocks;
+:meth:`assemble_symmetric_pair` the single block of an error with ``J_i = -J_j``
+(the chordal error), whose operator folds ``H_ii = H_jj = A``, ``H_ij = -A`` into
+one mat-vec over ``A``.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 
 __all__ = ["NormalEquationsPattern"]
 
@@ -89,6 +96,35 @@ class NormalEquationsPattern:
         self.indptr = np.searchsorted(self.cols, np.arange(self.dim + 1))
         self.diagonal_positions = np.flatnonzero(self.rows == self.cols)
 
+        # block-store entry -> CSC position (-1: upper triangle of a diagonal block, never stored)
+        csc_of_store = np.full(self.block_store_size, -1, dtype=np.int64)
+        csc_of_store[self.gather] = np.arange(self.gather.size)
+        num_edges = edge_i.size
+        edge_ids = np.arange(num_edges)
+        block_ii = self._scatter_operator(csc_of_store, self.scatter_ii, edge_ids[self.i_free], num_edges)
+        block_jj = self._scatter_operator(csc_of_store, self.scatter_jj, edge_ids[self.j_free], num_edges)
+        block_ij = self._scatter_operator(csc_of_store, self.scatter_ij, edge_ids[both], num_edges)
+        self._block_operators = (block_ii, block_jj, block_ij)
+        self._pair_operator = (block_ii + block_jj - block_ij).tocsr()
+        grad_i = self._gradient_operator(self.gradient_i, edge_ids[self.i_free], num_edges)
+        grad_j = self._gradient_operator(self.gradient_j, edge_ids[self.j_free], num_edges)
+        self._gradient_operators = (grad_i, grad_j)
+        self._pair_gradient_operator = (grad_j - grad_i).tocsr()
+
+    def _scatter_operator(self, csc_of_store: np.ndarray, store_positions: np.ndarray, edges: np.ndarray,
+                          num_edges: int) -> sp.csr_matrix:
+        """``(nnz_lower, 36 M)`` 0/1 matrix: flattened blocks of all edges -> CSC values of ``H``."""
+        target = csc_of_store[store_positions]
+        source = (edges[:, None] * 36 + _ENTRIES).ravel()
+        keep = target >= 0
+        return sp.csr_matrix((np.ones(int(keep.sum())), (target[keep], source[keep])),
+                             shape=(self.nnz_lower, 36 * num_edges))
+
+    def _gradient_operator(self, gradient_positions: np.ndarray, edges: np.ndarray, num_edges: int) -> sp.csr_matrix:
+        """``(dim, 6 M)`` 0/1 matrix: per-edge 6-vectors of all edges -> the gradient over free unknowns."""
+        source = (edges[:, None] * 6 + np.arange(6)).ravel()
+        return sp.csr_matrix((np.ones(source.size), (gradient_positions, source)), shape=(self.dim, 6 * num_edges))
+
     @property
     def nnz_lower(self) -> int:
         return int(self.rows.size)
@@ -98,26 +134,32 @@ class NormalEquationsPattern:
         """CSC lower values of ``H`` and the dense gradient ``b`` from per-edge blocks.
 
         ``H_ii``, ``H_jj``, ``H_ij``: ``(M, 6, 6)``; ``g_i``, ``g_j``: ``(M, 6)``, over *all*
-        edges in graph order (the pattern drops the parts that touch gauge vertices).
+        edges in graph order (the operators drop the parts that touch gauge vertices).
         """
-        weights = np.concatenate([H_ii[self.i_free].ravel(), H_jj[self.j_free].ravel(),
-                                  H_ij[self.both_free].ravel()])
-        positions = np.concatenate([self.scatter_ii, self.scatter_jj, self.scatter_ij])
-        store = np.bincount(positions, weights=weights, minlength=self.block_store_size)
-        gradient = np.bincount(np.concatenate([self.gradient_i, self.gradient_j]),
-                               weights=np.concatenate([g_i[self.i_free].ravel(), g_j[self.j_free].ravel()]),
-                               minlength=self.dim)
-        return store[self.gather], gradient
+        op_ii, op_jj, op_ij = self._block_operators
+        values = op_ii @ _flat(H_ii)
+        values += op_jj @ _flat(H_jj)
+        values += op_ij @ _flat(H_ij)
+        grad_i, grad_j = self._gradient_operators
+        gradient = grad_i @ _flat(g_i)
+        gradient += grad_j @ _flat(g_j)
+        return values, gradient
 
     def assemble_symmetric_pair(self, A: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Assembly when ``J_i = -J_j`` (chordal error): one block ``A = J^T Omega J`` per edge.
+        """Assembly when ``J_i = -J_j`` (chordal error): one symmetric block ``A = J^T Omega J`` per edge.
 
-        ``H_ii = H_jj = A``, ``H_ij = -A``, ``g_j = J^T Omega e = g``, ``g_i = -g``.
+        ``H_ii = H_jj = A``, ``H_ij = -A``, ``g_j = J^T Omega e = g``, ``g_i = -g``: one
+        mat-vec over ``A`` and one over ``g`` (``A`` must be symmetric: the off-diagonal
+        block may be read transposed).
         """
-        return self.assemble(A, A, -A, -g, g)
+        return self._pair_operator @ _flat(A), self._pair_gradient_operator @ _flat(g)
 
     def expand_step(self, dx_free: np.ndarray) -> np.ndarray:
         """Per-vertex ``(N, 6)`` increments from the solution over free vertices (gauge: zero)."""
         dx = np.zeros((self.num_vertices, 6))
         dx[self.free_vertices] = dx_free.reshape(-1, 6)
         return dx
+
+
+def _flat(blocks: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(blocks, dtype=float).reshape(-1)

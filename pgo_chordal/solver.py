@@ -15,12 +15,20 @@ Conventions:
   definite, ends the run with status ``fatal``; the result then holds the last
   finite estimate. Nothing numerical raises.
 
+Memory: the first :class:`Optimizer` asks glibc (``mallopt``) to keep freed blocks
+up to 32 MiB in the heap instead of returning them to the kernel
+(:func:`keep_freed_memory`). Every iteration allocates the same few MB-sized numpy
+temporaries; unmapped and re-faulted each time they cost as much as the arithmetic.
+
 Stopping: ``max_iterations``, relative change of the optimised chi2 below
 ``relative_chi2_tolerance``, or step norm below ``step_tolerance`` (status ``converged``).
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -33,14 +41,41 @@ from .graph import PoseGraph
 from .information import project_information_12d
 from .linear_solver import NotPositiveDefiniteError, make_solver
 from .normal_equations import NormalEquationsPattern
+from .se3 import flatten, relative
 
-__all__ = ["ERRORS", "IterationRecord", "OptimizationResult", "Optimizer", "SolverOptions", "optimize"]
+__all__ = ["ERRORS", "IterationRecord", "OptimizationResult", "Optimizer", "SolverOptions", "keep_freed_memory",
+           "optimize"]
 
 ERRORS = ("chordal", "standard", "chordal-then-standard")
 ALGORITHMS = ("gn", "lm")
 STATUS_CONVERGED = "converged"
 STATUS_MAX_ITERATIONS = "max_iterations"
 STATUS_FATAL = "fatal"
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_ALLOCATOR_TUNED: bool | None = None
+
+
+def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 256 << 20) -> bool:
+    """Make glibc serve blocks below ``mmap_threshold`` from the heap and keep up to ``trim_threshold`` freed.
+
+    By default glibc maps large blocks fresh and unmaps them on free (its adaptive
+    threshold only grows slowly), so every MB-sized numpy temporary of an iteration
+    page-faults again. Process-wide and idempotent; returns whether it took effect
+    (False off glibc).
+    """
+    global _ALLOCATOR_TUNED
+    if _ALLOCATOR_TUNED is None:
+        _ALLOCATOR_TUNED = False
+        if sys.platform.startswith("linux"):
+            try:
+                libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+                _ALLOCATOR_TUNED = bool(libc.mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold))
+                                        and libc.mallopt(_M_TRIM_THRESHOLD, int(trim_threshold)))
+            except (OSError, AttributeError):
+                pass
+    return _ALLOCATOR_TUNED
 
 
 @dataclass
@@ -128,13 +163,30 @@ class OptimizationResult:
         }
 
 
-def _edge_poses(R: np.ndarray, t: np.ndarray, graph: PoseGraph):
-    i, j = graph.edge_i, graph.edge_j
-    return R[i], t[i], R[j], t[j], graph.measurement_rotations, graph.measurement_translations
-
-
 def _chi2(e: np.ndarray, information: np.ndarray) -> float:
-    return float(np.einsum("mi,mij,mj->", e, information, e))
+    # e^T (Omega e) through batched mat-vecs: several times faster than a 3-operand einsum
+    return float(np.vdot(information @ e[..., None], e))
+
+
+@dataclass
+class _State:
+    """Everything the solver needs of one estimate ``(R, t)``, computed once.
+
+    The residuals found while scoring a step are the ones the next iteration
+    linearises at, and the relative poses ``X_i^-1 X_j`` serve both the optimised
+    error and the standard chi2.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    Ri: np.ndarray
+    Rj: np.ndarray
+    tj: np.ndarray
+    RA: np.ndarray
+    tA: np.ndarray
+    e: np.ndarray
+    error_chi2: float
+    standard: tuple | None = None  # standard (e, R_E, q_E) once computed
 
 
 class _Problem:
@@ -145,31 +197,55 @@ class _Problem:
         self.graph = graph
         self.information = information
         self.module = chordal_error if error == "chordal" else standard_error
+        self._ZRt = np.ascontiguousarray(np.swapaxes(graph.measurement_rotations, -1, -2))
+        self._Zt = graph.measurement_translations
+        self._Z_flat = flatten(graph.measurement_rotations, graph.measurement_translations)
+
+    def evaluate(self, R, t) -> _State:
+        """Residuals and chi2 of the optimised error at ``(R, t)``."""
+        i, j = self.graph.edge_i, self.graph.edge_j
+        Ri, ti, Rj, tj = R[i], t[i], R[j], t[j]
+        RA, tA = relative(Ri, ti, Rj, tj)
+        standard = None
+        if self.error == "chordal":
+            e = chordal_error.relative_residuals(RA, tA, self._Z_flat)
+        else:
+            standard = standard_error.relative_residuals(RA, tA, self._ZRt, self._Zt)
+            e = standard[0]
+        return _State(R, t, Ri, Rj, tj, RA, tA, e, _chi2(e, self.information), standard)
+
+    def state_standard_chi2(self, state: _State) -> float:
+        if self.error == "standard":
+            return state.error_chi2
+        if state.standard is None:
+            state.standard = standard_error.relative_residuals(state.RA, state.tA, self._ZRt, self._Zt)
+        return _chi2(state.standard[0], self.graph.information)
 
     def error_chi2(self, R, t) -> float:
-        return _chi2(self.module.residuals(*_edge_poses(R, t, self.graph)), self.information)
+        return self.evaluate(R, t).error_chi2
 
     def standard_chi2(self, R, t) -> float:
-        if self.error == "standard":
-            return self.error_chi2(R, t)
-        return _chi2(standard_error.residuals(*_edge_poses(R, t, self.graph)), self.graph.information)
+        return self.state_standard_chi2(self.evaluate(R, t))
 
     def linear_system(self, R, t, pattern: NormalEquationsPattern):
-        args = _edge_poses(R, t, self.graph)
+        """``((H lower CSC values, gradient), e)`` at ``(R, t)``."""
+        state = self.evaluate(R, t)
+        return self.linear_system_at(state, pattern), state.e
+
+    def linear_system_at(self, state: _State, pattern: NormalEquationsPattern):
+        """``(H lower CSC values, gradient)`` linearised at an evaluated state."""
         Omega = self.information
         if self.error == "chordal":
-            e, J = chordal_error.linearize_single(*args)
-            OJ = Omega @ J
-            A = np.swapaxes(J, 1, 2) @ OJ
-            g = np.einsum("mki,mk->mi", OJ, e)
-            return pattern.assemble_symmetric_pair(A, g), e
-        e, Ji, Jj = standard_error.linearize(*args)
+            A, g = chordal_error.normal_blocks(state.Ri, state.Rj, state.tj, state.e, Omega)
+            return pattern.assemble_symmetric_pair(A, g)
+        e, RE, q = state.standard
+        Ji, Jj = standard_error.jacobians(state.tA, RE, q, self._ZRt)
         OJi, OJj = Omega @ Ji, Omega @ Jj
         Jit, Jjt = np.swapaxes(Ji, 1, 2), np.swapaxes(Jj, 1, 2)
         H_ii, H_jj, H_ij = Jit @ OJi, Jjt @ OJj, Jit @ OJj
-        g_i = np.einsum("mki,mk->mi", OJi, e)
-        g_j = np.einsum("mki,mk->mi", OJj, e)
-        return pattern.assemble(H_ii, H_jj, H_ij, g_i, g_j), e
+        g_i = (e[:, None, :] @ OJi)[:, 0]
+        g_j = (e[:, None, :] @ OJj)[:, 0]
+        return pattern.assemble(H_ii, H_jj, H_ij, g_i, g_j)
 
     def retract(self, R, t, dx):
         return self.module.retract(R, t, dx)
@@ -187,6 +263,7 @@ class Optimizer:
     def __init__(self, options: SolverOptions | None = None) -> None:
         self.options = options or SolverOptions()
         self.options.validate()
+        keep_freed_memory()
         self._pattern_key = None
         self._pattern: NormalEquationsPattern | None = None
         self._linear_solver = None
@@ -251,8 +328,9 @@ class Optimizer:
             return self._fatal(result, f"information projection failed (non-finite or degenerate edge?): {exc}")
         problem = _Problem(error, graph, information)
         with np.errstate(all="ignore"):
-            error_chi2 = problem.error_chi2(R, t)
-            result.initial_chi2 = result.final_chi2 = problem.standard_chi2(R, t)
+            state = problem.evaluate(R, t)
+            error_chi2 = state.error_chi2
+            result.initial_chi2 = result.final_chi2 = problem.state_standard_chi2(state)
         result.initial_error_chi2 = result.final_error_chi2 = error_chi2
         if not (np.isfinite(error_chi2) and np.isfinite(result.initial_chi2)):
             return self._fatal(result, "initial chi2 is not finite")
@@ -264,7 +342,7 @@ class Optimizer:
         for iteration in range(max_iterations):
             t0 = time.perf_counter()
             with np.errstate(all="ignore"):
-                (H_values, gradient), _ = problem.linear_system(R, t, pattern)
+                H_values, gradient = problem.linear_system_at(state, pattern)
             t1 = time.perf_counter()
             if not (np.all(np.isfinite(H_values)) and np.all(np.isfinite(gradient))):
                 return self._fatal(result, f"iteration {offset + iteration}: non-finite linear system")
@@ -279,8 +357,8 @@ class Optimizer:
                 except NotPositiveDefiniteError as exc:
                     return self._fatal(result, f"iteration {offset + iteration}: {exc}")
                 with np.errstate(all="ignore"):
-                    R_new, t_new = problem.retract(R, t, pattern.expand_step(dx))
-                    new_error_chi2 = problem.error_chi2(R_new, t_new)
+                    new_state = problem.evaluate(*problem.retract(R, t, pattern.expand_step(dx)))
+                    new_error_chi2 = new_state.error_chi2
                 if not (np.all(np.isfinite(dx)) and np.isfinite(new_error_chi2)):
                     return self._fatal(result, f"iteration {offset + iteration}: non-finite step")
             else:
@@ -302,8 +380,8 @@ class Optimizer:
                         lm_nu *= 2.0
                         continue
                     with np.errstate(all="ignore"):
-                        R_new, t_new = problem.retract(R, t, pattern.expand_step(dx))
-                        new_error_chi2 = problem.error_chi2(R_new, t_new)
+                        new_state = problem.evaluate(*problem.retract(R, t, pattern.expand_step(dx)))
+                        new_error_chi2 = new_state.error_chi2
                     # g2o's gain ratio: actual / predicted decrease of the optimised chi2
                     predicted = float(dx @ (lm_lambda * dx - gradient))
                     rho = (error_chi2 - new_error_chi2) / predicted if predicted > 0 else -1.0
@@ -319,9 +397,10 @@ class Optimizer:
                     result.status, result.message = STATUS_CONVERGED, "LM: no improving step found"
                     return result
             step_norm = float(np.linalg.norm(dx))
-            R, t = R_new, t_new
+            state = new_state
+            R, t = state.R, state.t
             with np.errstate(all="ignore"):
-                std_chi2 = problem.standard_chi2(R, t) if error != "standard" else new_error_chi2
+                std_chi2 = problem.state_standard_chi2(state)
             seconds = time.perf_counter() - t0
             record = IterationRecord(
                 iteration=offset + iteration, error=error, chi2=float(std_chi2), error_chi2=float(new_error_chi2),

@@ -30,7 +30,8 @@ import numpy as np
 
 from .se3 import relative, rotmat_to_quat, skew, v2t_quat
 
-__all__ = ["DIM", "NAME", "chi2", "chi2_per_edge", "linearize", "residuals", "retract"]
+__all__ = ["DIM", "NAME", "chi2", "chi2_per_edge", "jacobians", "linearize", "relative_residuals", "residuals",
+           "retract"]
 
 NAME = "standard"
 DIM = 6
@@ -39,10 +40,13 @@ DIM = 6
 def _measurement_error(Ri, ti, Rj, tj, ZR, Zt):
     """``A = X_i^-1 X_j`` and ``E = Z^-1 A`` as ``(R_A, t_A, R_E, t_E)``."""
     RA, tA = relative(Ri, ti, Rj, tj)
-    ZRt = np.swapaxes(ZR, -1, -2)
-    RE = ZRt @ RA
-    tE = np.einsum("...ij,...j->...i", ZRt, tA - Zt)
+    RE, tE = _error_of_relative(RA, tA, np.swapaxes(ZR, -1, -2), Zt)
     return RA, tA, RE, tE
+
+
+def _error_of_relative(RA, tA, ZRt, Zt):
+    """``E = Z^-1 A`` from ``A = X_i^-1 X_j`` and the transposed measurement rotations."""
+    return ZRt @ RA, (ZRt @ (tA - Zt)[..., None])[..., 0]
 
 
 def residuals(Ri, ti, Rj, tj, ZR, Zt) -> np.ndarray:
@@ -51,22 +55,24 @@ def residuals(Ri, ti, Rj, tj, ZR, Zt) -> np.ndarray:
     return np.concatenate([tE, rotmat_to_quat(RE)[..., :3]], axis=-1)
 
 
-def linearize(Ri, ti, Rj, tj, ZR, Zt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Residuals and their Jacobians w.r.t. right increments of ``X_i`` and ``X_j`` at ``dx = 0``.
+def relative_residuals(RA, tA, ZRt, Zt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`residuals` from the relative poses ``A = X_i^-1 X_j`` and ``Z_R^T`` computed beforehand.
 
-    Returns ``(e (M, 6), J_i (M, 6, 6), J_j (M, 6, 6))``; Jacobian columns are
-    ``(dt, dq_x, dq_y, dq_z)``.
+    Returns ``(e (M, 6), R_E (M, 3, 3), q_E (M, 4))``: the rotation and quaternion of the
+    error are what :func:`jacobians` needs besides ``t_A``.
     """
-    _, tA, RE, tE = _measurement_error(Ri, ti, Rj, tj, ZR, Zt)
+    RE, tE = _error_of_relative(RA, tA, ZRt, Zt)
     q = rotmat_to_quat(RE)
+    return np.concatenate([tE, q[..., :3]], axis=-1), RE, q
+
+
+def jacobians(tA, RE, q, ZRt) -> tuple[np.ndarray, np.ndarray]:
+    """``(J_i, J_j)`` (M, 6, 6) at ``dx = 0`` from ``t_A``, ``R_E``, ``q_E`` and ``Z_R^T`` (module docstring)."""
     v = q[..., :3]
     w = q[..., 3, None, None]
-    e = np.concatenate([tE, v], axis=-1)
-
     eye = np.eye(3)
     skew_v = skew(v)
-    ZRt = np.swapaxes(ZR, -1, -2)
-    batch = e.shape[:-1]
+    batch = v.shape[:-1]
 
     Jj = np.zeros(batch + (6, 6))
     Jj[..., :3, :3] = RE
@@ -76,6 +82,19 @@ def linearize(Ri, ti, Rj, tj, ZR, Zt) -> tuple[np.ndarray, np.ndarray, np.ndarra
     Ji[..., :3, :3] = -ZRt
     Ji[..., :3, 3:] = 2.0 * (ZRt @ skew(tA))
     Ji[..., 3:, 3:] = (skew_v - w * eye) @ ZRt
+    return Ji, Jj
+
+
+def linearize(Ri, ti, Rj, tj, ZR, Zt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residuals and their Jacobians w.r.t. right increments of ``X_i`` and ``X_j`` at ``dx = 0``.
+
+    Returns ``(e (M, 6), J_i (M, 6, 6), J_j (M, 6, 6))``; Jacobian columns are
+    ``(dt, dq_x, dq_y, dq_z)``.
+    """
+    RA, tA = relative(Ri, ti, Rj, tj)
+    ZRt = np.swapaxes(ZR, -1, -2)
+    e, RE, q = relative_residuals(RA, tA, ZRt, Zt)
+    Ji, Jj = jacobians(tA, RE, q, ZRt)
     return e, Ji, Jj
 
 
@@ -86,7 +105,7 @@ def retract(R, t, dx) -> tuple[np.ndarray, np.ndarray]:
     g2o (which re-orthonormalises only every 1000 updates) no projection is done.
     """
     dR, dt = v2t_quat(dx)
-    return R @ dR, t + np.einsum("...ij,...j->...i", R, dt)
+    return R @ dR, t + (R @ dt[..., None])[..., 0]
 
 
 def chi2_per_edge(Ri, ti, Rj, tj, ZR, Zt, information) -> np.ndarray:
