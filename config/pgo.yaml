@@ -77,9 +77,10 @@ pgo_chordal:
     publish_tf: true
     # Publish ~/graph_markers (MarkerArray: keyframes, odometry and loop-closure edges).
     publish_markers: true
-    # Minimum wall time [s] between ~/path publications caused by new keyframes (0: after every
-    # new keyframe). A publication after an optimisation is never delayed.
-    path_publish_period_s: 0.0
+    # Minimum wall time [s] between ~/path (and ~/graph_markers) publications caused by new keyframes
+    # (0: after every new keyframe; a 2000-pose Path costs ~60 ms of Python to build and send).
+    # A publication after an optimisation is never delayed.
+    path_publish_period_s: 0.5
     # Period [s, steady clock] of /diagnostics (also sent after every optimisation).
     diagnostics_period_s: 1.0
     # Period [s, steady clock] of ~/input_count (messages taken so far; replay paces itself by it).

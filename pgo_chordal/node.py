@@ -59,13 +59,14 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import UInt64
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from msg_adapters import outputs
+from msg_adapters.bag import type_name_of
 from msg_adapters.loop_closure import parse_loop_closure
 from msg_adapters.odometry import odometry_to_pose
 from msg_adapters.stamps import stamp_to_ns
@@ -375,10 +376,18 @@ class PgoNode(Node):
 
     # ================================================================ outputs
     def _publish(self, publisher, msg, stamp_ns: int) -> float:
-        """Publish, then log; returns the monotonic time right after the publication."""
-        publisher.publish(msg)
+        """Publish, then log; returns the monotonic time right after the publication.
+
+        The message is serialised once, for the publisher and the MCAP log alike (a 2000-pose
+        Path takes ~25 ms of rclpy's conversion each time).
+        """
+        if not self._logs.mcap_enabled:
+            publisher.publish(msg)
+            return time.monotonic()
+        data = serialize_message(msg)
+        publisher.publish(data)
         published = time.monotonic()
-        self._logs.write(publisher.topic_name, msg, self._log_stamp(stamp_ns))
+        self._logs.write_serialized(publisher.topic_name, type_name_of(msg), data, self._log_stamp(stamp_ns))
         return published
 
     def _publish_current_pose(self, snapshot=None) -> None:

@@ -88,9 +88,9 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     # -- outputs
     _P("publish_tf", True, "Also broadcast map -> odom on /tf (when tf2_ros is importable)."),
     _P("publish_markers", True, "Publish ~/graph_markers (MarkerArray: keyframes, odometry and loop-closure edges)."),
-    _P("path_publish_period_s", 0.0,
-       "Minimum wall time [s] between ~/path publications caused by new keyframes (0: after every new "
-       "keyframe); a publication after an optimisation is never delayed."),
+    _P("path_publish_period_s", 0.5,
+       "Minimum wall time [s] between ~/path (and ~/graph_markers) publications caused by new keyframes "
+       "(0: after every new keyframe); a publication after an optimisation is never delayed."),
     _P("diagnostics_period_s", 1.0, "Period [s, steady clock] of /diagnostics (also sent after each optimisation)."),
     _P("input_count_period_s", 0.02,
        "Period [s, steady clock] of ~/input_count (messages taken so far; replay paces itself by it)."),
