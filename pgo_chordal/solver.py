@@ -251,6 +251,35 @@ class _Problem:
         return self.module.retract(R, t, dx)
 
 
+class _ModuleProblem(_Problem):
+    """A caller-supplied error function (``Optimizer(error_module=...)``) through the generic path.
+
+    ``module`` has the error-function interface (``NAME``, ``residuals``, ``linearize``,
+    ``retract``); the assembly is the standard error's (separate ``J_i``, ``J_j``), any ``DIM``.
+    """
+
+    def __init__(self, module, graph: PoseGraph, information: np.ndarray) -> None:
+        super().__init__(module.NAME, graph, information)
+        self.module = module
+
+    def evaluate(self, R, t) -> _State:
+        i, j = self.graph.edge_i, self.graph.edge_j
+        Ri, ti, Rj, tj = R[i], t[i], R[j], t[j]
+        RA, tA = relative(Ri, ti, Rj, tj)
+        e = self.module.residuals(Ri, ti, Rj, tj, self.graph.measurement_rotations, self._Zt)
+        return _State(R, t, Ri, Rj, tj, RA, tA, e, _chi2(e, self.information))
+
+    def linear_system_at(self, state: _State, pattern: NormalEquationsPattern):
+        ti = state.t[self.graph.edge_i]
+        e, Ji, Jj = self.module.linearize(state.Ri, ti, state.Rj, state.tj, self.graph.measurement_rotations,
+                                          self._Zt)
+        Omega = self.information
+        OJi, OJj = Omega @ Ji, Omega @ Jj
+        Jit, Jjt = np.swapaxes(Ji, 1, 2), np.swapaxes(Jj, 1, 2)
+        return pattern.assemble(Jit @ OJi, Jjt @ OJj, Jit @ OJj, (e[:, None, :] @ OJi)[:, 0],
+                                (e[:, None, :] @ OJj)[:, 0])
+
+
 class Optimizer:
     """Runs optimisations and caches what depends only on the graph.
 
@@ -260,9 +289,14 @@ class Optimizer:
     growing graph only projects its new edges).
     """
 
-    def __init__(self, options: SolverOptions | None = None) -> None:
+    def __init__(self, options: SolverOptions | None = None, error_module=None) -> None:
         self.options = options or SolverOptions()
         self.options.validate()
+        # experiments (Section V-D variants): an error-function object used instead of options.error,
+        # with an information(graph, epsilon) method; it is always scored with the standard chi2 too
+        if error_module is not None and error_module.NAME in ERRORS:
+            raise SolverError(f"error_module must not reuse a built-in error name: {error_module.NAME!r}")
+        self.error_module = error_module
         keep_freed_memory()
         self._pattern_key = None
         self._pattern: NormalEquationsPattern | None = None
@@ -322,11 +356,15 @@ class Optimizer:
             backend=linear_solver.name, initial_chi2=np.nan, final_chi2=np.nan,
             initial_error_chi2=np.nan, final_error_chi2=np.nan, rotations=R, translations=t)
         try:
-            information = self.information_12d(graph) if error == "chordal" else graph.information
+            if self.error_module is not None:
+                information = self.error_module.information(graph, opts.epsilon)
+            else:
+                information = self.information_12d(graph) if error == "chordal" else graph.information
         except (np.linalg.LinAlgError, PgoError) as exc:
             # a non-finite or degenerate edge cannot be projected: a numerical failure like any other
             return self._fatal(result, f"information projection failed (non-finite or degenerate edge?): {exc}")
-        problem = _Problem(error, graph, information)
+        problem = (_Problem(error, graph, information) if self.error_module is None
+                   else _ModuleProblem(self.error_module, graph, information))
         with np.errstate(all="ignore"):
             state = problem.evaluate(R, t)
             error_chi2 = state.error_chi2
