@@ -402,18 +402,32 @@ def _parse_numeric(tag: str, group: _TagLines, problems: _Problems) -> _Rows:
     if table is None:
         k = _first_failing(lambda lo, hi: _loadtxt(bodies[lo:hi], row_type) is not None, len(bodies))
         problems.add(lines[k], _row_problem(tag, bodies[k]))
+        # a non-finite value before row k would be the earlier error: the rows before k convert
+        table = _loadtxt(bodies[:k], row_type) if k else None
+        if table is not None:
+            _report_non_finite(tag, bodies, lines, np.ascontiguousarray(table["values"]).reshape(-1, n_values),
+                               n_ids, problems)
         return empty
     ids = np.ascontiguousarray(table["ids"]).reshape(-1, n_ids)
     values = np.ascontiguousarray(table["values"]).reshape(-1, n_values)
-    not_finite = ~np.isfinite(values).all(axis=1)
-    if not_finite.any():
-        def reason(k: int) -> str:
-            column = n_ids + int(np.flatnonzero(~np.isfinite(values[k]))[0])
-            return f"{tag}: non-finite value {_show(bodies[k].split()[column])}"
-
-        problems.add_first(not_finite, lines, reason)
+    if _report_non_finite(tag, bodies, lines, values, n_ids, problems):
         return empty
     return _Rows(tag, lines, ids, values)
+
+
+def _report_non_finite(tag: str, bodies: list[str], lines: np.ndarray, values: np.ndarray, n_ids: int,
+                       problems: _Problems) -> bool:
+    """Record the first row of ``values`` (rows ``0 .. len(values)-1``) with a nan / inf; any found?"""
+    not_finite = ~np.isfinite(values).all(axis=1)
+    if not not_finite.any():
+        return False
+
+    def reason(k: int) -> str:
+        column = n_ids + int(np.flatnonzero(~np.isfinite(values[k]))[0])
+        return f"{tag}: non-finite value {_show(bodies[k].split()[column])}"
+
+    problems.add_first(not_finite, lines[:values.shape[0]], reason)
+    return True
 
 
 def _parse_fix(group: _TagLines, problems: _Problems) -> tuple[np.ndarray, np.ndarray]:
@@ -508,16 +522,22 @@ def _edges(quat: _Rows, euler: _Rows, problems: _Problems):
     info_quat = _symmetric_from_upper(quat.values[:, 7:])
     info_euler = _symmetric_from_upper(euler.values[:, 6:])
     _check_positive_definite(info_quat, quat, problems)
-    if _check_positive_definite(info_euler, euler, problems):
-        # d pitch / d q grows like 1 / cos(pitch): the conversion is meaningless at the pole
-        cos_pitch = np.hypot(ZR_euler[:, 2, 1], ZR_euler[:, 2, 2])
-        singular = cos_pitch < _MIN_COS_PITCH
-        problems.add_first(singular, euler.lines, lambda k: (
+    n_euler = info_euler.shape[0]
+    first_bad = _check_positive_definite(info_euler, euler, problems)
+    # d pitch / d q grows like 1 / cos(pitch): the conversion is meaningless at the pole
+    cos_pitch = np.hypot(ZR_euler[:, 2, 1], ZR_euler[:, 2, 2])
+    singular = np.flatnonzero(cos_pitch < _MIN_COS_PITCH)
+    if singular.size:
+        k = int(singular[0])
+        first_bad = min(first_bad, k)
+        problems.add(euler.lines[k], (
             f"{EDGE_EULER}: Euler-angle information cannot be converted at pitch "
             f"{np.degrees(euler.values[k, 4]):.6g} deg (gimbal lock, |cos(pitch)| < {_MIN_COS_PITCH:g})"))
-        if not singular.any():
-            info_euler = euler_information_to_quaternion(info_euler, ZR_euler)
-            _check_positive_definite(info_euler, euler, problems, converted=True)
+    # rows before the first bad one are all convertible: the earliest problem is still found
+    converted = euler_information_to_quaternion(info_euler[:first_bad], ZR_euler[:first_bad])
+    first_bad = min(first_bad, _check_positive_definite(converted, euler, problems, converted=True))
+    if first_bad == n_euler:
+        info_euler = converted
     lines = np.concatenate([quat.lines, euler.lines])
     order = np.argsort(lines, kind="stable")
     return (lines[order],
@@ -529,11 +549,13 @@ def _edges(quat: _Rows, euler: _Rows, problems: _Problems):
 
 
 def _check_positive_definite(info: np.ndarray, rows: _Rows, problems: _Problems,
-                             converted: bool = False) -> bool:
+                             converted: bool = False) -> int:
     """Finite and a successful Cholesky factorisation, batched; the culprit is found by halving.
 
-    (LAPACK's Cholesky "succeeds" on NaN input, hence the explicit finiteness test: a
-    conversion of huge Euler information can overflow.)
+    ``info`` holds the first ``len(info)`` rows of ``rows``. Returns the index of the first
+    bad row (recorded in ``problems``), or ``len(rows.lines)`` when all are good. (LAPACK's
+    Cholesky "succeeds" on NaN input, hence the explicit finiteness test: a conversion of
+    huge Euler information can overflow.)
     """
     def ok(lo: int, hi: int) -> bool:
         block = info[lo:hi]
@@ -546,7 +568,7 @@ def _check_positive_definite(info: np.ndarray, rows: _Rows, problems: _Problems,
         return True
 
     if info.shape[0] == 0 or ok(0, info.shape[0]):
-        return True
+        return rows.lines.shape[0]
     k = _first_failing(ok, info.shape[0])
     note = " after conversion to the quaternion parametrisation" if converted else ""
     if not np.isfinite(info[k]).all():
@@ -555,7 +577,7 @@ def _check_positive_definite(info: np.ndarray, rows: _Rows, problems: _Problems,
         problems.add(rows.lines[k], (
             f"{rows.tag}: information matrix is not symmetric positive definite{note} "
             f"(smallest eigenvalue {np.linalg.eigvalsh(info[k])[0]:.6g})"))
-    return False
+    return k
 
 
 def _check_vertex_ids(lines: np.ndarray, ids: np.ndarray, problems: _Problems):
