@@ -156,3 +156,10 @@ def test_ros_environment_keeps_a_set_domain_and_draws_a_private_one_otherwise():
     drawn = {ros_environment({}, random.Random(seed))["ROS_DOMAIN_ID"] for seed in range(20)}
     assert len(drawn) > 1 and all(DOMAIN_RANGE[0] <= int(d) < DOMAIN_RANGE[1] for d in drawn)
     assert ros_environment({})["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+
+
+def test_the_interface_document_lists_every_parameter_with_its_default():
+    text = (REPO / "docs" / "ros_interface.md").read_text()
+    for spec in PARAMETERS:
+        default = str(spec.default).lower() if isinstance(spec.default, bool) else (spec.default or '""')
+        assert f"| `{spec.name}` | `{default}` |" in text, spec.name
