@@ -831,9 +831,10 @@ def read_bag(path: str | Path, topics: Iterable[str] | None = None, *, recover: 
     """The messages of a bag (a ``.mcap`` file or a rosbag2 bag directory), in log-time order per file.
 
     ``topics`` keeps only those topics. The bag's files are checked when this is called
-    (missing, empty, not MCAP, truncated, unfinished, inconsistent summary:
-    :class:`BagError` naming the file); damage inside a chunk is raised when iteration
-    reaches it, naming the chunk's byte offset and how many messages came before.
+    (missing, empty, not MCAP, truncated, unfinished, inconsistent summary -- with
+    ``recover``: missing, empty, not MCAP -- :class:`BagError` naming the file); damage
+    inside a chunk is raised when iteration reaches it, naming the chunk's byte offset
+    and how many messages came before.
     ``recover=True`` reads a file a killed writer left unfinished: the messages of its
     complete records, in file order, then one report of where it stopped.
 
@@ -848,9 +849,8 @@ def read_bag(path: str | Path, topics: Iterable[str] | None = None, *, recover: 
     selected = None if topics is None else frozenset([topics] if isinstance(topics, str) else topics)
     expected = _normalized_expected(expected_types)
     report = _reporter(on_skip)
-    if not recover:
-        for file in files:
-            _open_complete(file)[0].close()
+    for file in files:  # fail now, not at the first next(), for what can be known without reading
+        (_open_stream(file) if recover else _open_complete(file))[0].close()
 
     def generate() -> Iterator[BagMessage]:
         for file in files:

@@ -363,7 +363,7 @@ def _loadtxt(bodies: list[str], dtype: np.dtype) -> np.ndarray | None:
 def _id_problem(token: str) -> str | None:
     """Why a token is not an int64 vertex id (the grammar loadtxt accepts), if it is not."""
     if _INT64_TOKEN.fullmatch(token) is None:
-        digits = token.lstrip("+-")
+        digits = token[1:] if token[:1] in "+-" else token
         if digits.isascii() and digits.isdigit():
             return f"vertex id {_show(token)} does not fit a 64-bit integer"
         return f"vertex id {_show(token)} is not an integer"
