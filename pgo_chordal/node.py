@@ -69,6 +69,7 @@ from msg_adapters import outputs
 from msg_adapters.bag import type_name_of
 from msg_adapters.loop_closure import parse_loop_closure
 from msg_adapters.odometry import odometry_to_pose
+from msg_adapters.path_cdr import path_cdr
 from msg_adapters.stamps import stamp_to_ns
 from msg_adapters.validation import Reason
 
@@ -420,7 +421,11 @@ class PgoNode(Node):
             return time.monotonic()
         s = self.settings
         stamp = int(stamps[-1])
-        path_published = self._publish(self._path_pub, outputs.path_message(stamps, R, t, s.map_frame), stamp)
+        # CDR straight from the arrays (~1 ms for 2000 poses instead of ~60 ms through message objects)
+        path_data = path_cdr(stamps, R, t, s.map_frame)
+        self._path_pub.publish(path_data)
+        path_published = time.monotonic()
+        self._logs.write_serialized(self._path_pub.topic_name, "nav_msgs/msg/Path", path_data, self._log_stamp(stamp))
         self._publish_current_pose(snapshot)
         if self._markers_pub is not None:
             self._publish(self._markers_pub, outputs.graph_markers(R, t, edge_i, edge_j, kinds, s.map_frame, stamp),

@@ -86,8 +86,11 @@ def sample_run(ros_env, tmp_path_factory):
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
+        received = [0]
+
         def keep_latest(msg: PathMessage) -> None:
             paths[:] = [msg]
+            received[0] += 1
 
         client.node.create_subscription(PathMessage, "/pgo_chordal/path", keep_latest, latched)
         client.wait_for_node(node, 60)
@@ -98,7 +101,10 @@ def sample_run(ros_env, tmp_path_factory):
         deadline = time.monotonic() + 10
         while not (paths and len(paths[-1].poses) == keyframes) and time.monotonic() < deadline:
             client.spin_once(0.05)
-        optimize = client.optimize()
+        before_optimize = received[0]
+        optimize = client.optimize()  # answers once the corrected path is published
+        while received[0] == before_optimize and time.monotonic() < deadline + 10:
+            client.spin_once(0.05)
         save = client.save_graph()
         services_diagnostics = client.wait_idle(node, 60)
     finally:
@@ -164,12 +170,16 @@ def test_published_path_halves_the_odometry_error(sample_run):
 
 def test_mcap_log_opens_with_rosbags_and_every_message_decodes(sample_run):
     path = sample_run["tmp"] / "run.mcap"
-    decoded = {}
+    decoded, log_times = {}, []
     with AnyReader([path]) as reader:
         types = {c.topic: c.msgtype for c in reader.connections}
-        for connection, _stamp, raw in reader.messages():
+        for connection, stamp, raw in reader.messages():
             reader.deserialize(raw, connection.msgtype)
             decoded[connection.topic] = decoded.get(connection.topic, 0) + 1
+            log_times.append(stamp)
+    # use_sim_time: the node's clock is the bag's /clock, so every log time lies in the bag's time span
+    bag_stamps = [m.stamp_ns for m in sample_run["messages"]]
+    assert min(bag_stamps) <= min(log_times) and max(log_times) <= max(bag_stamps) + NS
     summary = sample_run["summary"]
     if summary["tf_broadcast"]:  # only where tf2_ros is importable (a ROS install, not the pip venv)
         assert types.pop("/tf") == "tf2_msgs/msg/TFMessage"
@@ -202,10 +212,10 @@ def test_optimize_and_save_graph_services(sample_run):
     assert graph.num_vertices == keyframes and graph.num_edges == sample_run["summary"]["edges"]
     tum = np.loadtxt(sample_run["tmp"] / "saved" / "trajectory.tum")
     assert tum.shape == (keyframes, 8)
-    # the TUM file is the published path: same stamps and positions
+    # the TUM file is the path published by the forced run: same stamps and positions
     stamps, _R, t = path_arrays(sample_run["paths"][-1])
     np.testing.assert_allclose(tum[:, 0], stamps * 1e-9, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(tum[:, 1:4], t, atol=1e-6)
+    np.testing.assert_allclose(tum[:, 1:4], t, rtol=0, atol=1e-7)
     # after the forced run: one more optimisation, still idle and consistent
     assert counts(sample_run["after_services"], "optimizations") == counts(sample_run["diagnostics"],
                                                                           "optimizations") + 1
