@@ -297,6 +297,12 @@ def test_quick_grid_runs_end_to_end_writes_table_and_figures_and_resumes(tmp_pat
     stamps = {p: p.stat().st_mtime_ns for p in runs}
     assert cli_main(argv) == 0
     assert {p: p.stat().st_mtime_ns for p in runs} == stamps
+    # --report-only with a larger plan: no run is made, the report says how many are missing
+    more = [a if a != "1" else "2" for a in argv] + ["--report-only"]
+    assert cli_main(more) == 0
+    assert sorted((out / "runs").glob("*.json")) == runs
+    notes = json.loads((report / "experiment-summary.json").read_text())["notes"]
+    assert notes["planned_runs_missing"] == 2 * 8 + 8  # realisation 1 of the table (2 noises) and of fig2
 
 
 def _numbers(record: dict) -> dict:

@@ -67,6 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, help="local pool size (default 2; 0 = in this process)")
     parser.add_argument("--quick", action="store_true", help="a small grid on tiny generated graphs (minutes)")
     parser.add_argument("--plan-only", action="store_true", help="print the number of runs and exit")
+    parser.add_argument("--report-only", action="store_true",
+                        help="run nothing: write the report from the runs already cached under --out")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -128,11 +130,11 @@ def run(args: argparse.Namespace) -> int:
     context = RunContext(data_dir=args.datasets_dir, cache_dir=f"{args.out}/ground-truth")
     started = time.monotonic()
     results = run_sweep(specs, args.out, context, scheduler=args.scheduler, workers=config.workers,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, execute=not args.report_only)
     wall = time.monotonic() - started
     summary = summarise(blocks, results)
     command = command_line(config, args)
-    notes = {"runs": summary.runs, "iterations": summary.iterations,
+    notes = {"runs": summary.runs, "planned_runs_missing": summary.missing, "iterations": summary.iterations,
              "compute_seconds": round(summary.compute_seconds, 1), "wall_seconds_this_invocation": round(wall, 1),
              "blocks": summary.per_block, "scheduler": args.scheduler or f"local pool, {config.workers} workers",
              "config": {k: v for k, v in vars(config).items()}}

@@ -84,17 +84,17 @@ class ExperimentConfig:
 
 
 QUICK_CONFIG = ExperimentConfig(
-    datasets=("tiny-sphere", "tiny-grid"), noises=("3A", "3B"), trials=2, iterations=15,
+    datasets=("tiny-sphere", "tiny-torus", "tiny-grid", "tiny-s-man"), noises=("3A", "3B"), trials=3, iterations=30,
     fig2=("tiny-s-man", "3A"), fig4=("tiny-sphere", ("3A", "3B"), (1e-6, 1e-3, 0.1, 1.0)),
     variants=("tiny-grid", "3B", 1))
 """``--quick``: tiny generated graphs, every block, a few minutes at most on two cores."""
 
 
-def _protocol(config: ExperimentConfig, dataset: str, noise: str, trials: int,
+def _protocol(config: ExperimentConfig, dataset: str, noise: str, realisations: Iterable[int],
               errors: Iterable[str]) -> Iterator[RunSpec]:
     base = RunSpec(dataset, noise, 0, "ground-truth", "chordal", iterations=config.iterations,
                    algorithm=config.algorithm, relative_tolerance=config.relative_tolerance)
-    for realisation in range(trials):
+    for realisation in realisations:
         for init in ("ground-truth", *config.initialisations):
             for error in errors:
                 yield replace(base, realisation=realisation, init=init, error=error)
@@ -104,11 +104,13 @@ def plan(config: ExperimentConfig) -> dict[str, list[RunSpec]]:
     """The runs of every block, by block name (``table``, ``fig2``, ``fig4``, ``variants``)."""
     config.validate()
     blocks: dict[str, list[RunSpec]] = {"table": [], "fig2": [], "fig4": [], "variants": []}
-    for dataset in config.datasets:
-        for noise in config.noises:
-            blocks["table"] += _protocol(config, dataset, noise, config.trials, config.errors)
+    # realisation-major: a sweep stopped part-way has whole realisations of every dataset
+    for realisation in range(config.trials):
+        for dataset in config.datasets:
+            for noise in config.noises:
+                blocks["table"] += _protocol(config, dataset, noise, [realisation], config.errors)
     if config.fig2:
-        blocks["fig2"] += _protocol(config, *config.fig2, config.trials, config.errors)
+        blocks["fig2"] += _protocol(config, *config.fig2, range(config.trials), config.errors)
     if config.fig4:
         dataset, noises, epsilons = config.fig4
         for noise in noises:
@@ -118,7 +120,7 @@ def plan(config: ExperimentConfig) -> dict[str, list[RunSpec]]:
             blocks["fig4"] += [replace(base, error="chordal", epsilon=float(eps)) for eps in epsilons]
     if config.variants:
         dataset, noise, trials = config.variants
-        blocks["variants"] += _protocol(config, dataset, noise, trials, VARIANTS)
+        blocks["variants"] += _protocol(config, dataset, noise, range(trials), VARIANTS)
     return blocks
 
 
@@ -208,8 +210,12 @@ def _submitted(specs: list[RunSpec], context: RunContext, scheduler: str | None,
 
 
 def run_sweep(specs: list[RunSpec], out_dir: str | os.PathLike, context: RunContext | None = None,
-              scheduler: str | None = None, workers: int = 2, progress: bool = True) -> dict[str, dict]:
-    """Execute every spec not yet cached under ``out_dir``; return all results by key."""
+              scheduler: str | None = None, workers: int = 2, progress: bool = True,
+              execute: bool = True) -> dict[str, dict]:
+    """Execute every spec not yet cached under ``out_dir``; return all results by key.
+
+    ``execute=False`` only reads the cache (the result then lacks the runs never made).
+    """
     out = Path(out_dir)
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
@@ -225,6 +231,8 @@ def run_sweep(specs: list[RunSpec], out_dir: str | os.PathLike, context: RunCont
                 results[spec.key] = record
                 continue
         pending.append(spec)
+    if not execute:
+        return results
     for name in dict.fromkeys(spec.dataset for spec in pending):
         datasets.load(name, context.data_dir, context.cache_dir)  # ground truth computed once, here
     bar = _Progress(len(specs), len(results), progress)
@@ -239,8 +247,8 @@ def run_sweep(specs: list[RunSpec], out_dir: str | os.PathLike, context: RunCont
 
 
 def result_blocks(blocks: dict[str, list[RunSpec]], results: dict[str, dict]) -> dict[str, list[dict]]:
-    """The results of each block, in plan order (every planned run must be in ``results``)."""
-    return {name: [results[spec.key] for spec in specs] for name, specs in blocks.items()}
+    """The results of each block, in plan order; planned runs missing from ``results`` are left out."""
+    return {name: [results[spec.key] for spec in specs if spec.key in results] for name, specs in blocks.items()}
 
 
 @dataclass
@@ -251,13 +259,15 @@ class SweepSummary:
     iterations: int = 0
     compute_seconds: float = 0.0
     per_block: dict = field(default_factory=dict)
+    missing: int = 0
 
 
 def summarise(blocks: dict[str, list[RunSpec]], results: dict[str, dict]) -> SweepSummary:
     summary = SweepSummary()
-    for record in (results[spec.key] for spec in unique_runs(blocks)):
+    for record in (results[spec.key] for spec in unique_runs(blocks) if spec.key in results):
         summary.runs += 1
         summary.iterations += len(record["seconds"])
         summary.compute_seconds += sum(record["seconds"]) + record["init_seconds"]
     summary.per_block = {name: len(specs) for name, specs in blocks.items()}
+    summary.missing = sum(spec.key not in results for spec in unique_runs(blocks))
     return summary
