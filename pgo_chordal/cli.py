@@ -18,7 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "make-bag": ("pgo_chordal.commands.make_bag", "regenerate the sample bags in bags/ with the simulator"),
     "g2o-to-bag": ("pgo_chordal.commands.g2o_to_bag", "turn a .g2o graph into a rosbag2 MCAP bag"),
     "replay": ("pgo_chordal.commands.replay", "replay a bag through pgo_node and print a summary"),
-    "bench": ("pgo_chordal.commands.bench", "time our solvers next to g2o and GTSAM (ms/iteration, memory, time to solution)"),
+    "bench": ("pgo_chordal.commands.bench", "time our solvers next to g2o and GTSAM"),
     "experiment": ("pgo_chordal.commands.experiment", "reproduce the paper's experiments (Table II, Figs. 2-4)"),
 }
 
