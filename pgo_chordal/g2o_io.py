@@ -59,8 +59,9 @@ Conventions of the reader:
   the fields of each tag are converted by one ``loadtxt`` call. Locating a bad row
   after a bulk conversion (or a batched Cholesky) failed halves the failing range
   (``n/2 + n/4 + ... = n`` rows re-parsed), so the error path stays linear too.
-  Measured on the project machine (test/test_hostile_input.py): about 50 MB/s on
-  valid files; the retained data is the fields' text plus the parsed arrays.
+  Measured on the project machine (test/test_hostile_input.py): 25-36 MB/s on valid
+  files, peak memory ~3.6x the file size (the fields' text, released before the
+  meaning pass, and the parsed arrays); garbage of unknown tags ~1 us per line.
 
 The writer emits ``VERTEX_SE3:QUAT``, one ``FIX`` line for the fixed vertices, and
 ``EDGE_SE3:QUAT`` lines, every number with ``repr`` (shortest exact round trip), so a
@@ -269,6 +270,7 @@ def _parse(lines: Iterable[str], source: str, on_warning: WarningCallback | None
 
     rows = {tag: _parse_numeric(tag, by_tag[tag], syntax) for tag in _LAYOUT}
     fix_lines, fix_ids = _parse_fix(by_tag[FIX], syntax)
+    del by_tag  # the text of the fields (about the file's size) is not needed any more
     syntax.raise_earliest()
 
     semantic = _Problems(source)
@@ -468,12 +470,20 @@ def _unit_quaternions(rows: _Rows, columns: slice, problems: _Problems, what: st
 def _vertices(quat: _Rows, euler: _Rows, problems: _Problems):
     """Both vertex tags merged back into file order: ``(lines, ids, R, t)``."""
     q = _unit_quaternions(quat, slice(3, 7), problems, "vertex")
-    R = np.concatenate([quat_to_rotmat(q), euler_to_rotmat(euler.values[:, 3:6])])
-    t = np.concatenate([quat.values[:, :3], euler.values[:, :3]])
-    lines = np.concatenate([quat.lines, euler.lines])
-    ids = np.concatenate([quat.ids[:, 0], euler.ids[:, 0]])
-    order = np.argsort(lines, kind="stable")
-    return lines[order], ids[order], R[order], t[order]
+    merge = _file_order_merger(quat.lines, euler.lines)
+    return (merge(quat.lines, euler.lines), merge(quat.ids[:, 0], euler.ids[:, 0]),
+            merge(quat_to_rotmat(q), euler_to_rotmat(euler.values[:, 3:6])),
+            merge(quat.values[:, :3], euler.values[:, :3]))
+
+
+def _file_order_merger(lines_a: np.ndarray, lines_b: np.ndarray) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """Merges rows of two tags into file order; no copy when one tag has no rows (the usual file)."""
+    if lines_b.size == 0:
+        return lambda a, b: a
+    if lines_a.size == 0:
+        return lambda a, b: b
+    order = np.argsort(np.concatenate([lines_a, lines_b]), kind="stable")
+    return lambda a, b: np.concatenate([a, b])[order]
 
 
 def _symmetric_from_upper(upper: np.ndarray) -> np.ndarray:
@@ -538,14 +548,13 @@ def _edges(quat: _Rows, euler: _Rows, problems: _Problems):
     first_bad = min(first_bad, _check_positive_definite(converted, euler, problems, converted=True))
     if first_bad == n_euler:
         info_euler = converted
-    lines = np.concatenate([quat.lines, euler.lines])
-    order = np.argsort(lines, kind="stable")
-    return (lines[order],
-            np.concatenate([quat.ids[:, 0], euler.ids[:, 0]])[order],
-            np.concatenate([quat.ids[:, 1], euler.ids[:, 1]])[order],
-            np.concatenate([quat_to_rotmat(q), ZR_euler])[order],
-            np.concatenate([quat.values[:, :3], euler.values[:, :3]])[order],
-            np.concatenate([info_quat, info_euler])[order])
+    merge = _file_order_merger(quat.lines, euler.lines)
+    return (merge(quat.lines, euler.lines),
+            merge(quat.ids[:, 0], euler.ids[:, 0]),
+            merge(quat.ids[:, 1], euler.ids[:, 1]),
+            merge(quat_to_rotmat(q), ZR_euler),
+            merge(quat.values[:, :3], euler.values[:, :3]),
+            merge(info_quat, info_euler))
 
 
 def _check_positive_definite(info: np.ndarray, rows: _Rows, problems: _Problems,

@@ -15,9 +15,9 @@ Organised by property:
 Timing bounds are derived from rates measured on the project machine (2 shared cores),
 with wide margins so that load from other processes does not make them flaky:
 
-* valid g2o: 50 MB (16 renumbered copies of torus3D, 224,768 lines) parses in ~1.4 s
-  (~36 MB/s, ~6 us/line), resident memory grows by ~3.4x the file size; a quarter of it
-  takes ~1/4 of the time and memory (linear);
+* valid g2o: 50 MB (16 renumbered copies of torus3D, 224,768 lines) parses in 1.4-2.0 s
+  (25-36 MB/s, 6-9 us/line), peak resident memory grows by ~3.6x the file size; a
+  quarter of it takes ~1/4 of the time and memory (linear);
 * garbage g2o: 10^6 lines of random tokens in ~1.1 s (~1 us/line: a line is only split
   at its tag), 10^6 random-byte lines stop at the first non-text line (milliseconds);
 * bounds asserted: valid < 0.3 s/MB and 15 s absolute; garbage per line <= 2x the valid
