@@ -47,6 +47,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from pathlib import Path
 
 import rclpy
@@ -78,7 +79,7 @@ from .backend import PoseGraphBackend
 from .errors import PgoError
 from .metrics import standard_chi2
 from .node_logging import NodeLogs
-from .node_params import PARAMETERS, NodeSettings, settings_from_values
+from .node_params import PARAMETERS, PARENT_PID_VARIABLE, NodeSettings, settings_from_values
 from .node_state import InputCounters, LatencyTracker, WarningLimiter, diagnostic_values, node_statistics
 
 try:  # not in the pip venv (no tf2 wheels): ~/map_to_odom is always published, /tf only with tf2_ros
@@ -141,6 +142,7 @@ class PgoNode(Node):
         self._path_due_at = 0.0
         self._busy = False
         self._stopping = False
+        self._newest_stamp_ns = 0
         self._logs = NodeLogs(s, self.get_logger().warning)
 
         inputs = _qos(s.qos_depth)
@@ -162,7 +164,7 @@ class PgoNode(Node):
         self.create_service(Trigger, "~/optimize", self._on_optimize)
         self.create_service(Trigger, "~/save_graph", self._on_save_graph)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(s.diagnostics_period_s, self._publish_diagnostics, clock=steady)
+        self.create_timer(s.diagnostics_period_s, self._publish_diagnostics_guarded, clock=steady)
         self.create_timer(s.input_count_period_s, self._publish_input_count, clock=steady)
 
         self._worker = threading.Thread(target=self._worker_loop, name="pgo_chordal optimiser", daemon=True)
@@ -188,8 +190,15 @@ class PgoNode(Node):
 
     # ================================================================ inputs
     def _log_stamp(self, fallback_ns: int) -> int:
+        """MCAP log time: the ROS clock (``/clock`` under ``use_sim_time``), else ``fallback_ns``, else the
+        newest message stamp seen; 0 only before anything arrived."""
         now = self.get_clock().now().nanoseconds
-        return now if now > 0 else fallback_ns
+        if now > 0:
+            return now
+        if fallback_ns > 0:
+            self._newest_stamp_ns = max(self._newest_stamp_ns, fallback_ns)
+            return fallback_ns
+        return self._newest_stamp_ns
 
     def _reject(self, name: str, reason: str, detail: str, counted: bool = False) -> None:
         """Count (unless the back-end did) and warn, rate-limited per reason."""
@@ -200,12 +209,20 @@ class PgoNode(Node):
             more = f" ({suppressed} more suppressed)" if suppressed else ""
             self.get_logger().warning(f"rejected {name} message [{reason}]: {detail}{more}")
 
-    def _on_odometry(self, data: bytes) -> None:
-        self._counters.count_received("odometry")
+    def _guarded(self, name: str, take, *args) -> None:
+        """Run an input handler; an unexpected exception is counted and logged, never raised into the executor."""
         try:
-            self._take_odometry(data)
+            take(*args)
+        except Exception as exc:
+            self._counters.count_rejected(name, "internal_error")
+            self.get_logger().error(f"{name} message not processed: {type(exc).__name__}: {exc}\n"
+                                    + traceback.format_exc())
         finally:
             self._counters.count_taken()
+
+    def _on_odometry(self, data: bytes) -> None:
+        self._counters.count_received("odometry")
+        self._guarded("odometry", self._take_odometry, data)
 
     def _take_odometry(self, data: bytes) -> None:
         try:
@@ -234,10 +251,7 @@ class PgoNode(Node):
     def _on_loop_closure(self, data: bytes) -> None:
         arrival = time.monotonic()
         self._counters.count_received("loop_closure")
-        try:
-            self._take_loop_closure(data, arrival)
-        finally:
-            self._counters.count_taken()
+        self._guarded("loop_closure", self._take_loop_closure, data, arrival)
 
     def _take_loop_closure(self, data: bytes, arrival: float) -> None:
         topic = self._loop_sub.topic_name
@@ -300,7 +314,7 @@ class PgoNode(Node):
                 tum = self.backend.save_tum(directory / "trajectory.tum")
                 graph = self.backend.graph
                 counts = f"{graph.num_vertices} vertices, {graph.num_edges} edges"
-        except (OSError, PgoError) as exc:
+        except Exception as exc:  # OSError, PgoError, anything: an answer, not a dead executor
             response.success, response.message = False, f"cannot save the graph in {directory}: {exc}"
             return response
         response.success, response.message = True, f"wrote {g2o} ({counts}) and {tum}"
@@ -388,7 +402,9 @@ class PgoNode(Node):
         data = serialize_message(msg)
         publisher.publish(data)
         published = time.monotonic()
-        self._logs.write_serialized(publisher.topic_name, type_name_of(msg), data, self._log_stamp(stamp_ns))
+        log_stamp = self._log_stamp(stamp_ns)
+        if log_stamp > 0:  # not the diagnostics of a node that has seen nothing yet (no time to log them at)
+            self._logs.write_serialized(publisher.topic_name, type_name_of(msg), data, log_stamp)
         return published
 
     def _publish_current_pose(self, snapshot=None) -> None:
@@ -459,6 +475,12 @@ class PgoNode(Node):
         msg = outputs.diagnostics_message(stamp, f"{NODE_NAME}: pose graph", level, message,
                                           diagnostic_values(stats), hardware_id=self.get_fully_qualified_name())
         self._publish(self._diagnostics_pub, msg, stamp)
+
+    def _publish_diagnostics_guarded(self) -> None:
+        try:
+            self._publish_diagnostics()
+        except Exception as exc:  # a timer callback must not take the executor down
+            self.get_logger().error(f"diagnostics not published: {type(exc).__name__}: {exc}")
 
     def _publish_optimization(self, record: dict, latencies: list[float]) -> None:
         values = {k: v for k, v in record.items()}
@@ -537,11 +559,15 @@ def main(args: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, request_shutdown)
     signal.signal(signal.SIGTERM, request_shutdown)
+    parent = os.environ.get(PARENT_PID_VARIABLE, "")
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
         while not node.shutdown_requested.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
+            if parent and os.getppid() != int(parent):  # the replay that started us is gone
+                node.get_logger().warning(f"parent process {parent} exited")
+                node.shutdown_requested.set()
     finally:
         node.get_logger().info("shutting down")
         node.close()

@@ -20,9 +20,11 @@ from typing import Any
 from .backend import BackendConfig
 from .errors import PgoError
 
-__all__ = ["LOG_BACKENDS", "PARAMETERS", "NodeSettings", "ParameterSpec", "settings_from_values"]
+__all__ = ["LOG_BACKENDS", "PARENT_PID_VARIABLE", "PARAMETERS", "NodeSettings", "ParameterSpec", "settings_from_values"]
 
 LOG_BACKENDS = ("none", "mcap", "rerun", "both")
+PARENT_PID_VARIABLE = "PGO_CHORDAL_PARENT_PID"
+"""Environment variable: when set, the node shuts down (cleanly) once its parent is no longer this pid."""
 NS_PER_S = 1_000_000_000
 
 

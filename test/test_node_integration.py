@@ -422,3 +422,48 @@ def test_all_zero_covariance_uses_the_default_and_counts_it(live_node):
     expected = np.diag(1.0 / np.array([0.1, 0.1, 0.1, 0.025, 0.025, 0.025]) ** 2)
     np.testing.assert_allclose(graph.information[-1], expected, rtol=1e-9)
     assert not np.allclose(graph.information[-2], expected)  # the first loop closure kept its own covariance
+
+
+def test_sigterm_stops_the_node_cleanly_with_summary_and_logs(ros_env, tmp_path):
+    import rclpy
+
+    # a domain of its own: the module's live node is still running on DOMAIN_ID
+    domain = str(100 + (os.getpid() + 50) % 100)  # Fast DDS refuses (aborts on) domains above 232
+    node, log = start_node({**ros_env, "ROS_DOMAIN_ID": domain}, tmp_path, log_backend="mcap",
+                           mcap_path=tmp_path / "term.mcap")
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=int(domain))
+    client = ReplayClient(TOPICS, context=context)
+    try:
+        client.wait_for_node(node, 60)
+        client.play([bag_message("/odom", odom_msg(k)) for k in range(50)], None, node)
+        client.wait_taken(node, 30)
+    finally:
+        client.close()
+        rclpy.try_shutdown(context=context)
+    node.process.terminate()  # SIGTERM
+    assert node.process.wait(60) == 0, log.read_text()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["odometry_received"] == 50 and summary["keyframes"] >= 2
+    assert len(summary["trajectory"]["stamps_ns"]) == summary["keyframes"]
+    with AnyReader([tmp_path / "term.mcap"]) as reader:  # finished: summary section and footer written
+        assert sum(1 for c, _, _ in reader.messages() if c.topic == "/odom") == 50
+    assert "shutting down" in log.read_text()
+
+
+def test_a_node_whose_replay_died_shuts_itself_down(ros_env, tmp_path):
+    """``NodeProcess`` children watch their parent: a crashed replay (or test) leaves no node running."""
+    script = ("import os, sys, time\n"
+              "from pgo_chordal.commands.replay import NodeProcess\n"
+              f"node = NodeProcess(None, {{}}, dict(os.environ), output=open({str(tmp_path / 'orphan.log')!r}, 'w'))\n"
+              "print(node.process.pid, flush=True)\n"
+              "time.sleep(2.0)\n"
+              "os._exit(0)\n")
+    done = subprocess.run([sys.executable, "-c", script], env={**ros_env, "PYTHONPATH": str(REPO)},
+                          capture_output=True, text=True, timeout=60)
+    pid = int(done.stdout.split()[0])
+    deadline = time.monotonic() + 20
+    while Path(f"/proc/{pid}").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not Path(f"/proc/{pid}").exists() or Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+    assert "exited" in (tmp_path / "orphan.log").read_text()

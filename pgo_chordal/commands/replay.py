@@ -61,6 +61,7 @@ import numpy as np
 
 from .. import se3
 from ..errors import PgoError
+from ..node_params import PARENT_PID_VARIABLE
 
 __all__ = [
     "DOMAIN_RANGE",
@@ -197,6 +198,7 @@ class NodeProcess:
         env.setdefault("PYTHONUNBUFFERED", "1")
         self.command = command
         out = 2 if output is None else output  # the node's log lines go to our stderr by default
+        env[PARENT_PID_VARIABLE] = str(os.getpid())  # the node stops itself if we die (no orphan left behind)
         self.process = subprocess.Popen(command, env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=out)
 
     @property
