@@ -4,6 +4,10 @@
 # Tuned for the sample bags in bags/ (20 Hz odometry, loop closures on odometry-sample stamps).
 pgo_chordal:
   ros__parameters:
+    # rclpy's own: take the ROS clock from /clock (bag replay). The node stamps everything with message
+    # stamps, so this only changes the MCAP log times. `pgo-chordal replay` sets it to true.
+    use_sim_time: false
+
     # --- frames ---------------------------------------------------------------------------
     # Frame of the corrected path, pose and markers (parent of the map -> odom TF).
     map_frame: map

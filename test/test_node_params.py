@@ -27,6 +27,7 @@ def yaml_parameters() -> dict:
 
 def test_yaml_lists_every_parameter_with_its_default():
     values = yaml_parameters()
+    assert values.pop("use_sim_time") is False  # declared by rclpy itself, listed for completeness
     assert sorted(values) == sorted(p.name for p in PARAMETERS)
     for spec in PARAMETERS:
         assert values[spec.name] == spec.default, spec.name
@@ -48,7 +49,8 @@ def test_every_parameter_has_a_description():
 
 
 def test_settings_convert_seconds_and_keep_the_backend_fields():
-    settings = settings_from_values({**yaml_parameters(), "stamp_tolerance_s": 0.02, "keyframe_interval_s": 3,
+    ours = {k: v for k, v in yaml_parameters().items() if k != "use_sim_time"}
+    settings = settings_from_values({**ours, "stamp_tolerance_s": 0.02, "keyframe_interval_s": 3,
                                      "error_function": "standard", "solver": "lm", "max_iterations": 7})
     backend = settings.backend
     assert backend.stamp_tolerance_ns == 20_000_000 and backend.keyframe_interval_ns == 3_000_000_000

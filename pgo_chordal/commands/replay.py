@@ -473,6 +473,8 @@ def _ate(summary: dict, bag: BagContents) -> dict:
 
 def replay(args: argparse.Namespace) -> dict:
     """Run a replay (module docstring) and return the summary (the ``--json`` object)."""
+    if not args.fast and not args.rate > 0:
+        raise ReplayError(f"--rate must be positive, got {args.rate}")
     bag = load_bag(args.bag, args.odom_topic, args.loop_closure_topic, args.ground_truth_topic)
     if not bag.messages:
         raise ReplayError(f"{args.bag}: nothing to play")
