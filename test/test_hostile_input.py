@@ -714,35 +714,47 @@ SPECIAL_FLOATS = [0.0, -0.0, 5e-324, -5e-324, 2.2250738585072014e-308, 1e-300, 1
                   1.7976931348623157e308, -1.7976931348623157e308, math.nan, math.inf, -math.inf, 1.0, -1.0,
                   MAX_POSITION, MAX_POSITION * (1 + 1e-15), MAX_COVARIANCE]
 WILD = st.one_of(st.floats(allow_nan=True, allow_infinity=True, allow_subnormal=True), st.sampled_from(SPECIAL_FLOATS))
+SANE = st.floats(-1e6, 1e6, allow_subnormal=True)
+
+
+def mostly(valid, hostile, odds: int = 5):
+    """``valid`` about ``odds`` times as often as ``hostile``: messages with several fields
+    must often be wholly valid, or the round trip of accepted messages is never exercised."""
+    return st.sampled_from([True] * odds + [False]).flatmap(lambda ok: valid if ok else hostile)
+
+
+POSITIONS = mostly(st.tuples(SANE, SANE, SANE), st.tuples(WILD, WILD, WILD))
 
 
 @st.composite
-def quaternions(draw):
-    if draw(st.booleans()):
-        return draw(st.tuples(WILD, WILD, WILD, WILD))
+def unit_quaternions(draw):
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     q = rng.normal(size=4)
-    q = q / np.linalg.norm(q) * (1 + draw(st.sampled_from([0.0, 1e-9, 5e-4, -5e-4, 2e-3, -0.5])))
-    return tuple(q.tolist())
+    stretch = draw(mostly(st.sampled_from([0.0, 1e-12, 1e-9, 5e-4, -5e-4]), st.sampled_from([2e-3, -0.5, 1e3])))
+    return tuple((q / np.linalg.norm(q) * (1 + stretch)).tolist())
+
+
+QUATERNIONS = mostly(unit_quaternions(), st.tuples(WILD, WILD, WILD, WILD))
 
 
 @st.composite
-def covariances(draw):
-    kind = draw(st.sampled_from(["wild", "zero", "psd", "diagonal", "nearly"]))
-    if kind == "wild":
-        return draw(st.lists(WILD, min_size=36, max_size=36))
-    if kind == "zero":
-        return [0.0] * 36
-    if kind == "diagonal":
-        return np.diag(draw(st.lists(WILD, min_size=6, max_size=6))).reshape(36).tolist()
+def psd_covariances(draw):
+    """``A A^T`` times a scale (some beyond the accepted range), rank 6 mostly; or slightly asymmetric."""
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
-    A = rng.normal(size=(6, draw(st.integers(1, 6))))
-    scale = draw(st.sampled_from([5e-324, 1e-300, 1e-120, 1e-6, 1.0, 1e6, 1e50, 1e99, 1e101, 1e154]))
+    A = rng.normal(size=(6, draw(mostly(st.just(6), st.integers(1, 5)))))
+    scale = draw(mostly(st.sampled_from([1e-6, 1e-2, 1.0, 1e3, 1e6]),
+                        st.sampled_from([5e-324, 1e-300, 1e-120, 1e50, 1e99, 1e101, 1e154])))
     with np.errstate(over="ignore", under="ignore"):
         C = (A @ A.T) * scale
-    if kind == "nearly":  # symmetric up to round-off, or slightly not
+    if draw(st.integers(0, 5)) == 0:  # symmetric up to round-off, or visibly not
         C = C + np.triu(rng.normal(size=(6, 6)) * draw(st.sampled_from([1e-18, 1e-6])), 1) * np.abs(C).max()
     return C.reshape(36).tolist()
+
+
+COVARIANCES = mostly(psd_covariances(), st.one_of(
+    st.lists(WILD, min_size=36, max_size=36),
+    st.just([0.0] * 36),
+    st.lists(WILD, min_size=6, max_size=6).map(lambda d: np.diag(d).reshape(36).tolist())), odds=3)
 
 
 def frame_ids(base=None):
@@ -762,7 +774,7 @@ def fill_pose(pose, position, quaternion, covariance) -> None:
 
 
 STAMP_SEC = st.integers(-(2**31), 2**31 - 1)
-STAMP_NANOSEC = st.one_of(st.integers(0, 10**9 - 1), st.integers(0, 2**32 - 1))
+STAMP_NANOSEC = mostly(st.integers(0, 10**9 - 1), st.integers(10**9, 2**32 - 1))
 
 
 def assert_well_formed(result: ValidationResult) -> None:
@@ -771,7 +783,7 @@ def assert_well_formed(result: ValidationResult) -> None:
 
 
 @FUZZ
-@given(st.tuples(WILD, WILD, WILD), quaternions(), covariances(), STAMP_SEC, STAMP_NANOSEC,
+@given(POSITIONS, QUATERNIONS, COVARIANCES, STAMP_SEC, STAMP_NANOSEC,
        st.text(max_size=30), st.text(max_size=30), st.booleans())
 def test_odometry_validation_never_raises_and_accepted_messages_round_trip(
         position, quaternion, covariance, sec, nanosec, frame_id, child_frame_id, require_definite):
@@ -800,11 +812,24 @@ def test_odometry_validation_never_raises_and_accepted_messages_round_trip(
         np.testing.assert_array_equal(again.covariance_standard, sample.covariance_standard)
 
 
+@st.composite
+def loop_frame_ids(draw, sec: int, nanosec: int) -> str:
+    """Mostly ``base_link@<an earlier stamp>`` (the accepted form), else anything."""
+    if sec >= 0 and nanosec < 10**9 and draw(mostly(st.just(True), st.just(False))):
+        stamp_j = sec * 10**9 + nanosec
+        earlier = st.integers(max(0, stamp_j - 10**12), stamp_j - 1) if stamp_j else st.just(0)
+        stamp_i = draw(mostly(earlier, st.integers(stamp_j, stamp_j + 10)))  # the latter: STAMP_ORDER
+        base = draw(mostly(st.just("base_link"), st.sampled_from(["robot_1/base", "b\u00e9se", "other"])))
+        return f"{base}@{stamp_i // 10**9}.{stamp_i % 10**9:09d}"
+    return draw(frame_ids())
+
+
 @FUZZ
-@given(st.tuples(WILD, WILD, WILD), quaternions(), covariances(), STAMP_SEC, STAMP_NANOSEC, frame_ids(),
-       st.sampled_from([None, "base_link", ""]), st.booleans())
+@given(POSITIONS, QUATERNIONS, COVARIANCES, STAMP_SEC, STAMP_NANOSEC, st.data(),
+       st.sampled_from([None, "base_link"]), st.booleans())
 def test_loop_closure_validation_never_raises_and_accepted_messages_round_trip(
-        position, quaternion, covariance, sec, nanosec, frame_id, expected_base, require_definite):
+        position, quaternion, covariance, sec, nanosec, data, expected_base, require_definite):
+    frame_id = data.draw(loop_frame_ids(sec, nanosec))
     msg = PoseWithCovarianceStamped()
     msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
     msg.header.frame_id = frame_id
