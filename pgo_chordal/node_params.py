@@ -150,6 +150,13 @@ def _seconds_to_ns(value: float) -> int:
 
 def settings_from_values(values: Mapping[str, Any]) -> NodeSettings:
     """:class:`NodeSettings` of parameter values (missing ones take their defaults); raise :class:`PgoError`."""
+    try:
+        return _settings(values)
+    except (TypeError, ValueError) as exc:  # e.g. "-p epsilon:=abc" on a dynamically typed float
+        raise PgoError(f"invalid parameter value: {exc}") from None
+
+
+def _settings(values: Mapping[str, Any]) -> NodeSettings:
     unknown = sorted(set(values) - set(_BY_NAME))
     if unknown:
         raise PgoError(f"unknown parameters: {', '.join(unknown)}")

@@ -69,7 +69,8 @@ def test_yaml_defaults_differ_from_the_backend_defaults_only_where_tuned():
 
 @pytest.mark.parametrize("bad", [{"log_backend": "files"}, {"solver": "newton"}, {"no_such_parameter": 1},
                                  {"keyframe_distance_m": -1.0}, {"qos_depth": 0}, {"diagnostics_period_s": 0.0},
-                                 {"odometry_sigma_rotation_rad": [0.1, 0.1]}, {"epsilon": 0.0}])
+                                 {"odometry_sigma_rotation_rad": [0.1, 0.1]}, {"epsilon": 0.0},
+                                 {"epsilon": "abc"}, {"odometry_sigma_translation_m": 0.1}])
 def test_invalid_settings_are_refused(bad):
     with pytest.raises(PgoError):
         settings_from_values(bad)
