@@ -41,7 +41,7 @@ from .graph import PoseGraph
 from .information import project_information_12d
 from .linear_solver import NotPositiveDefiniteError, make_solver
 from .normal_equations import NormalEquationsPattern
-from .se3 import flatten, relative
+from .se3 import flatten
 
 __all__ = ["ERRORS", "IterationRecord", "OptimizationResult", "Optimizer", "SolverOptions", "keep_freed_memory",
            "optimize"]
@@ -205,7 +205,9 @@ class _Problem:
         """Residuals and chi2 of the optimised error at ``(R, t)``."""
         i, j = self.graph.edge_i, self.graph.edge_j
         Ri, ti, Rj, tj = R[i], t[i], R[j], t[j]
-        RA, tA = relative(Ri, ti, Rj, tj)
+        # X_i^-1 X_j as se3.relative, with batched mat-vecs instead of einsum
+        Rit = np.swapaxes(Ri, -1, -2)
+        RA, tA = Rit @ Rj, (Rit @ (tj - ti)[..., None])[..., 0]
         standard = None
         if self.error == "chordal":
             e = chordal_error.relative_residuals(RA, tA, self._Z_flat)
@@ -265,7 +267,9 @@ class _ModuleProblem(_Problem):
     def evaluate(self, R, t) -> _State:
         i, j = self.graph.edge_i, self.graph.edge_j
         Ri, ti, Rj, tj = R[i], t[i], R[j], t[j]
-        RA, tA = relative(Ri, ti, Rj, tj)
+        # X_i^-1 X_j as se3.relative, with batched mat-vecs instead of einsum
+        Rit = np.swapaxes(Ri, -1, -2)
+        RA, tA = Rit @ Rj, (Rit @ (tj - ti)[..., None])[..., 0]
         e = self.module.residuals(Ri, ti, Rj, tj, self.graph.measurement_rotations, self._Zt)
         return _State(R, t, Ri, Rj, tj, RA, tA, e, _chi2(e, self.information))
 

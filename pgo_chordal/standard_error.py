@@ -52,7 +52,7 @@ def _error_of_relative(RA, tA, ZRt, Zt):
 def residuals(Ri, ti, Rj, tj, ZR, Zt) -> np.ndarray:
     """``e = t2v_quat(Z^-1 X_i^-1 X_j)``, shape ``(M, 6)``."""
     _, _, RE, tE = _measurement_error(Ri, ti, Rj, tj, ZR, Zt)
-    return np.concatenate([tE, rotmat_to_quat(RE)[..., :3]], axis=-1)
+    return np.concatenate([tE, _error_quaternion(RE)[..., :3]], axis=-1)
 
 
 def relative_residuals(RA, tA, ZRt, Zt) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -62,8 +62,32 @@ def relative_residuals(RA, tA, ZRt, Zt) -> tuple[np.ndarray, np.ndarray, np.ndar
     error are what :func:`jacobians` needs besides ``t_A``.
     """
     RE, tE = _error_of_relative(RA, tA, ZRt, Zt)
-    q = rotmat_to_quat(RE)
+    q = _error_quaternion(RE)
     return np.concatenate([tE, q[..., :3]], axis=-1), RE, q
+
+
+def _error_quaternion(RE: np.ndarray) -> np.ndarray:
+    """:func:`pgo_chordal.se3.rotmat_to_quat` (``w >= 0``) with a fast path for the usual small error rotations.
+
+    Where ``trace(R) > 0`` (rotation below 120 degrees, ``w > 1/2``) the ``w`` branch
+    ``w = sqrt(1 + trace) / 2``, ``v = vee(R - R^T) / (4 w)`` is well conditioned and
+    needs no branch selection (Eigen's ``Quaternion(Matrix3)``, hence g2o, takes the same
+    branch there); the result is normalised. Other rotations go through the general routine.
+    """
+    m = RE.reshape(-1, 3, 3)
+    trace = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    q = np.empty((m.shape[0], 4))
+    q[:, 3] = 0.5 * np.sqrt(np.maximum(1.0 + trace, 0.0))
+    scale = 0.25 / np.where(trace > 0.0, q[:, 3], 1.0)
+    q[:, 0] = (m[:, 2, 1] - m[:, 1, 2]) * scale
+    q[:, 1] = (m[:, 0, 2] - m[:, 2, 0]) * scale
+    q[:, 2] = (m[:, 1, 0] - m[:, 0, 1]) * scale
+    # a matrix slightly off SO(3) (g2o keeps printed quaternions) gives a slightly non-unit q: normalise like g2o
+    q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+    slow = ~(trace > 0.0)
+    if np.any(slow):
+        q[slow] = rotmat_to_quat(m[slow])
+    return q.reshape(RE.shape[:-2] + (4,))
 
 
 def jacobians(tA, RE, q, ZRt) -> tuple[np.ndarray, np.ndarray]:

@@ -83,6 +83,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=int, default=10, help="GN iterations timed per repeat (default 10)")
     parser.add_argument("--large-iterations", type=int, default=3,
                         help="iterations per repeat on graphs of >= 50k vertices (default 3)")
+    parser.add_argument("--large-repeats", type=int, default=1,
+                        help="repeats on graphs of >= 50k vertices (default 1)")
+    parser.add_argument("--large-timeout", type=float, default=400.0,
+                        help="seconds allowed per worker on graphs of >= 50k vertices (default 400)")
     parser.add_argument("--tts-iterations", type=int, default=30,
                         help="iteration cap of the time-to-solution runs (default 30)")
     parser.add_argument("--tts-tolerance", type=float, default=1e-3,
@@ -307,7 +311,7 @@ def _worker_ours(spec: dict) -> dict:
             })
             final_chi2 = result.final_chi2
         split = {k: statistics.median(s[k] for s in splits) for k in splits[0]}
-        fill = _fill_ratio(graph)
+        fill = _fill_ratio(graph) if spec.get("fill", True) else {}
         return {"repeats": repeats, "split": split, "final_chi2": final_chi2, "rss_before_mib": rss_before,
                 "status": result.status, "fill": fill, "backend": result.backend,
                 "vertices": graph.num_vertices, "edges": graph.num_edges}
@@ -547,14 +551,27 @@ def _run_benchmark(args: argparse.Namespace) -> int:
             path = str(_dataset_file(dataset, cache))
             large = dataset in SYNTHETIC_SIZES and SYNTHETIC_SIZES[dataset] >= 50_000
             iterations = args.large_iterations if large else args.iterations
-            for solver in PERITER_SOLVERS:
-                if not available[solver.split("-")[0]]:
-                    continue
-                spec = {"solver": solver, "path": path, "mode": "periter", "repeats": args.repeats,
-                        "iterations": iterations}
-                print(f"# {dataset}: {solver} per-iteration ...", flush=True)
-                result, error = _spawn(spec, args.timeout)
-                measurements.append(Measurement(dataset, "periter", solver, "file", result, error))
+            repeats = args.large_repeats if large else args.repeats
+            timeout = args.large_timeout if large else args.timeout
+            # repeats round-robin over the solvers, each in a fresh process: a load spike on this
+            # shared machine then hits every solver alike instead of one solver's whole series
+            collected: dict[str, list] = {}
+            for repeat in range(repeats):
+                for solver in PERITER_SOLVERS:
+                    if not available[solver.split("-")[0]] or collected.get(solver) is None and repeat:
+                        continue
+                    spec = {"solver": solver, "path": path, "mode": "periter", "repeats": 1,
+                            "iterations": iterations, "fill": repeat == 0}
+                    print(f"# {dataset}: {solver} per-iteration, repeat {repeat + 1}/{repeats} ...", flush=True)
+                    result, error = _spawn(spec, timeout)
+                    if result is None:
+                        collected[solver] = None
+                        measurements.append(Measurement(dataset, "periter", solver, "file", None, error))
+                        continue
+                    collected.setdefault(solver, []).append(result)
+            for solver, results in collected.items():
+                if results:
+                    measurements.append(Measurement(dataset, "periter", solver, "file", _merge_repeats(results)))
             if dataset not in tts_datasets:
                 continue
             optimum = _standard_optimum_file(path, cache, dataset)
@@ -576,6 +593,17 @@ def _run_benchmark(args: argparse.Namespace) -> int:
     write_csv(out / "bench.csv", tables)
     print(f"# wrote {out / 'bench.md'}, {out / 'bench.csv'}, {out / 'bench.json'}")
     return 0
+
+
+def _merge_repeats(results: list[dict]) -> dict:
+    """One result from single-repeat workers: repeats and splits concatenated, memory as the worst repeat."""
+    merged = dict(results[0])
+    merged["repeats"] = [r for result in results for r in result["repeats"]]
+    merged["peak_rss_mib"] = max(r["peak_rss_mib"] for r in results)
+    merged["rss_before_mib"] = min(r["rss_before_mib"] for r in results)
+    if "split" in merged:
+        merged["split"] = {k: statistics.median(r["split"][k] for r in results) for k in merged["split"]}
+    return merged
 
 
 def _standard_optimum_file(path: str, cache: Path, dataset: str) -> str:
