@@ -547,6 +547,8 @@ def _short(text: str, limit: int = _DETAIL_LIMIT) -> str:
 
 def _describe(exc: BaseException) -> str:
     text = str(exc)
+    if isinstance(exc, _Corrupt):
+        return _short(text)
     return _short(f"{type(exc).__name__}: {text}" if text else type(exc).__name__)
 
 

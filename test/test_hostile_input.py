@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import struct
 import subprocess
 import sys
 import time
@@ -1239,3 +1240,32 @@ def test_stamps_out_of_order_duplicated_and_jumping_back(tmp_path):
     with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         theirs = sorted((stamp, bytes(raw)) for _, stamp, raw in reader.messages())
     assert theirs == sorted((m.stamp_ns, m.data) for m in read)
+
+
+def _chunk_indexes(path: Path):
+    with open(path, "rb") as f:
+        return make_reader(f).get_summary().chunk_indexes
+
+
+def test_absurd_chunk_sizes_and_indexes_are_refused(sample_bags, tmp_path):
+    path, _ = sample_bags[None]
+    data = path.read_bytes()
+    first = _chunk_indexes(path)[0]
+    # the chunk record's own uncompressed_size (after opcode, length, start and end times)
+    bomb = bytearray(data)
+    bomb[first.chunk_start_offset + 25:first.chunk_start_offset + 33] = struct.pack("<Q", 2**40)
+    (tmp_path / "bomb.mcap").write_bytes(bytes(bomb))
+    with pytest.raises(BagError, match=rf"corrupt chunk at byte offset {first.chunk_start_offset} \(chunk 1 of "
+                                       r"\d+, after 0 message\(s\)\): chunk claims 1099511627776 bytes"):
+        list(read_bag(tmp_path / "bomb.mcap"))
+    # a summary chunk index pointing past the data section
+    times = struct.pack("<QQQ", first.message_start_time, first.message_end_time, first.chunk_start_offset)
+    at = data.rindex(times) + len(times)
+    assert struct.unpack("<Q", data[at:at + 8])[0] == first.chunk_length
+    outside = bytearray(data)
+    outside[at:at + 8] = struct.pack("<Q", len(data))
+    (tmp_path / "outside.mcap").write_bytes(bytes(outside))
+    with pytest.raises(BagError, match="lies outside the data section or overlaps another chunk"):
+        read_bag(tmp_path / "outside.mcap")
+    with pytest.raises(BagError, match="outside.mcap: "):
+        inspect_bag(tmp_path / "outside.mcap")
