@@ -427,7 +427,95 @@ def write_report(result_blocks: dict[str, list[dict]], all_results: dict[str, di
         summary["variants"] = figure_vd(blocks["variants"], figures / FIGURES["fig_vd"])
         summary["figures"]["fig_vd"] = FIGURES["fig_vd"]
     (out / "experiment-summary.json").write_text(json.dumps(summary, indent=1, default=float), encoding="utf-8")
+    (out / "experiment-claims.md").write_text(claims_markdown(summary), encoding="utf-8")
     return summary
+
+
+def _ratio(a: float | None, b: float | None) -> str:
+    return "-" if a is None or b is None or b == 0 else f"{a / b:.3f}"
+
+
+def _timing_cell(value) -> str:
+    return "-" if value is None else f"{value[0]:.4f} ± {value[1]:.4f} ({value[2]})"
+
+
+def claims_markdown(summary: dict) -> str:
+    """The numbers behind each of the paper's claims, as Markdown tables (from :func:`write_report`'s summary)."""
+    out = []
+    outcomes = summary.get("outcomes", [])
+    if outcomes:
+        out.append("## Outcomes per initial guess and error function (all protocol runs)\n")
+        out.append("| noise | guess | error | converged | local minimum | fatal |")
+        out.append("|---|---|---|---|---|---|")
+        totals: dict[tuple, list[int]] = defaultdict(lambda: [0, 0, 0])
+        for row in outcomes:
+            cell = totals[(row["noise"], row["init"], row["error"])]
+            cell[0] += row["converged"]
+            cell[1] += row["local-minimum"]
+            cell[2] += row["fatal"]
+        for (noise, init, error), (c, lm, f) in sorted(totals.items()):
+            out.append(f"| {noise} | {INIT_LABELS[init]} | {error} | {c} | {lm} | {f} |")
+        out.append("")
+        out.append("Per dataset (converged / local minimum / fatal):\n")
+        out.append("| noise | dataset | guess | chordal | standard |")
+        out.append("|---|---|---|---|---|")
+        cells = {(r["noise"], r["dataset"], r["init"], r["error"]): r for r in outcomes}
+        for noise, dataset, init in dict.fromkeys((r["noise"], r["dataset"], r["init"]) for r in outcomes):
+            parts = []
+            for error in ("chordal", "standard"):
+                r = cells.get((noise, dataset, init, error))
+                parts.append("-" if r is None else f"{r['converged']} / {r['local-minimum']} / {r['fatal']}")
+            out.append(f"| {noise} | {dataset} | {INIT_LABELS[init]} | {parts[0]} | {parts[1]} |")
+        out.append("")
+    rows = summary.get("table", [])
+    if rows:
+        out.append("## The two optima (ground-truth start)\n")
+        out.append("| noise | dataset | χ² chordal opt. | χ² standard opt. | ratio | ATE pos chordal / standard [m] "
+                   "| ATE rot chordal / standard [rad] | paper ratio |")
+        out.append("|---|---|---|---|---|---|---|---|")
+        for row in {(r["noise"], r["dataset"]): r for r in rows}.values():
+            paper = PAPER_TABLE_II.get(row["dataset"]) if row["noise"] == "3B" else None
+            paper_ratio = _ratio(*paper["optimum"][:2]) if paper else "-"
+            out.append(f"| {row['noise']} | {row['dataset']} | {_sci(row['chordal_optimum_chi2'])} "
+                       f"| {_sci(row['standard_optimum_chi2'])} "
+                       f"| {_ratio(row['chordal_optimum_chi2'], row['standard_optimum_chi2'])} "
+                       f"| {row['chordal_optimum_ate_pos_m']:.3f} / {row['standard_optimum_ate_pos_m']:.3f} "
+                       f"| {row['chordal_optimum_ate_rot_rad']:.3f} / {row['standard_optimum_ate_rot_rad']:.3f} "
+                       f"| {paper_ratio} |")
+        out.append("")
+    timing = summary.get("time_per_iteration", {})
+    if timing:
+        out.append("## Time per iteration (ground-truth start), seconds\n")
+        out.append("| dataset | chordal mean ± std (n) | standard mean ± std (n) | ratio chordal / standard |")
+        out.append("|---|---|---|---|")
+        for dataset, by_error in timing.items():
+            c, s_ = by_error.get("chordal"), by_error.get("standard")
+            out.append(f"| {dataset} | {_timing_cell(c)} | {_timing_cell(s_)} | {_ratio(c and c[0], s_ and s_[0])} |")
+        out.append("")
+    fig4 = summary.get("fig4", {})
+    if fig4:
+        out.append("## Fig. 4: final chordal reprojected χ² per ε (ground-truth start, one realisation)\n")
+        out.append("| noise | " + " | ".join(k if k == "standard" else f"ε = {float(k):g}"
+                                            for k in next(iter(fig4.values()))) + " |")
+        out.append("|---|" + "---|" * len(next(iter(fig4.values()))))
+        for noise, finals in fig4.items():
+            out.append(f"| {noise} | " + " | ".join("fatal" if v is None else f"{v:.4g}" for v in finals.values())
+                       + " |")
+        out.append("")
+    variants = summary.get("variants", [])
+    if variants:
+        out.append("## Section V-D: parametrisations (final χ² mean ± std [non-fatal|converged] of the trials)\n")
+        out.append("| guess | " + " | ".join(VARIANTS) + " |")
+        out.append("|---|" + "---|" * len(VARIANTS))
+        cells = {(v["init"], v["error"]): v for v in variants}
+        for init in dict.fromkeys(v["init"] for v in variants):
+            parts = []
+            for error in VARIANTS:
+                v = cells.get((init, error))
+                parts.append("-" if v is None else _final_cell(v["mean"], v["std_pct"], v["non_fatal"], v["converged"]))
+            out.append(f"| {INIT_LABELS[init]} | " + " | ".join(parts) + " |")
+        out.append("")
+    return "\n".join(out)
 
 
 def _outcome_counts(records: list[dict]) -> list[dict]:
