@@ -17,7 +17,10 @@ merely malformed, numbers the graph cannot use are rejected as ``OUT_OF_RANGE``:
 * a position coordinate beyond :data:`MAX_POSITION` (1e12 m: float64 then resolves
   no better than ~1e-4 m, and relative motions lose the precision the graph is about);
 * a covariance entry beyond :data:`MAX_COVARIANCE` (1e100: its information would be
-  below 1e-100 and sums of squares of such entries approach float64 overflow);
+  below 1e-100 and sums of squares of such entries approach float64 overflow), or a
+  covariance (not all zero) whose largest entry is below :data:`MIN_COVARIANCE`
+  (1e-100: no measurement is that certain, and at subnormal sizes the re-parametrisation
+  to the standard covariance loses the digits its positive semi-definiteness rests on);
 * with ``require_definite`` (a covariance to invert), a smallest eigenvalue below
   :data:`MIN_DEFINITE_EIGENVALUE` (1e-100), whose information would exceed 1e100 --
   reported as ``COVARIANCE_SINGULAR``.
@@ -35,6 +38,7 @@ import numpy as np
 __all__ = [
     "MAX_COVARIANCE",
     "MAX_POSITION",
+    "MIN_COVARIANCE",
     "MIN_DEFINITE_EIGENVALUE",
     "ROS_COVARIANCE_AXES",
     "VALID",
@@ -51,6 +55,7 @@ __all__ = [
 ROS_COVARIANCE_AXES = ("x", "y", "z", "rot_x", "rot_y", "rot_z")
 MAX_POSITION = 1e12
 MAX_COVARIANCE = 1e100
+MIN_COVARIANCE = 1e-100
 MIN_DEFINITE_EIGENVALUE = 1e-100
 _QUOTE_LIMIT = 80
 
@@ -155,7 +160,8 @@ def validate_covariance(
 
     In order: every entry finite (``NON_FINITE`` naming ``field[k]``); all zero
     (``COVARIANCE_ALL_ZERO``, accepted: no covariance given); no entry beyond
-    :data:`MAX_COVARIANCE` (``OUT_OF_RANGE``); symmetric within
+    :data:`MAX_COVARIANCE` and some entry above :data:`MIN_COVARIANCE` (``OUT_OF_RANGE``);
+    symmetric within
     ``symmetry_tolerance * max|C|`` (``COVARIANCE_NOT_SYMMETRIC`` naming the entry pair);
     positive semi-definite, smallest eigenvalue ``>= -eigenvalue_tolerance * max|eig|``
     (``COVARIANCE_NOT_PSD``); with ``require_definite`` (the covariance will be inverted
@@ -179,6 +185,9 @@ def validate_covariance(
     if largest > MAX_COVARIANCE:
         k = int(np.argmax(magnitude))
         return ValidationResult(Reason.OUT_OF_RANGE, f"{field}[{k}] = {c[k]:.6g} is beyond {MAX_COVARIANCE:g}")
+    if largest < MIN_COVARIANCE:
+        return ValidationResult(Reason.OUT_OF_RANGE, f"{field} has no entry above {MIN_COVARIANCE:g} "
+                                                     f"(largest {largest:.6g}) but is not all zero")
     # every test on the matrix scaled to max |entry| = 1: nothing overflows or underflows
     m = c.reshape(6, 6) / largest
     asymmetry = np.abs(m - m.T)

@@ -325,8 +325,14 @@ def _split_by_tag(lines: Iterable[str], problems: _Problems) -> tuple[dict[str, 
             skipped.add(parts[0], number)
             continue
         body = parts[1].rstrip() if len(parts) > 1 else ""
-        if "\n" in body or "\r" in body:  # only from parse_g2o_lines given odd strings
+        if "\n" in body or "\r" in body or not body.isascii():
+            # one space between fields (Unicode white space separates them, as for str.split);
+            # what is still not ASCII never reaches loadtxt, whose integer parser calls C
+            # isdigit() on any code point (numpy 2.4: wrong values, or a segfault for U+10FFFF)
             body = " ".join(body.split())
+            if not body.isascii() and parts[0] in _LAYOUT:
+                problems.add(number, _row_problem(parts[0], body))
+                continue
         group.line_numbers.append(number)
         group.bodies.append(body)
     return by_tag, skipped
@@ -386,7 +392,7 @@ def _row_problem(tag: str, body: str) -> str:
             problem = _id_problem(token)
             if problem is not None:
                 return f"{tag}: {problem}"
-        elif _loadtxt([token], np.dtype(np.float64)) is None:
+        elif not token.isascii() or _loadtxt([token], np.dtype(np.float64)) is None:
             return f"{tag}: {_show(token)} is not a number"
     return f"{tag}: the fields {_show(body)} cannot be read as numbers"  # pragma: no cover
 

@@ -87,7 +87,16 @@ from pgo_chordal.g2o_io import (
 )
 from pgo_chordal.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, PoseGraph
 
-FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# PGO_FUZZ_SCALE=20 runs 20x the examples (a deep run; the default keeps the file fast)
+FUZZ_SCALE = float(os.environ.get("PGO_FUZZ_SCALE", "1"))
+
+
+def fuzz(examples: int):
+    return settings(max_examples=max(1, int(examples * FUZZ_SCALE)), deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow])
+
+
+FUZZ = fuzz(150)
 
 # ============================================================================ g2o
 INFO = "100 1 0 0 0 0 100 0 0 0 0 100 0 0 0 400 2 0 400 0 400"  # PD, 21 upper-triangular entries
@@ -331,6 +340,34 @@ def test_hostile_ids_are_located_errors(token, reason):
                                      f"{reason}"), error.reason
     error = error_of(BASE_TEXT.replace("FIX 0", f"FIX 1 {token}"))
     assert error.line == 6 and error.reason.startswith("FIX: vertex id") and error.reason.endswith(reason)
+
+
+_NON_ASCII_IDS = """
+import sys
+from pgo_chordal.errors import G2oFormatError
+from pgo_chordal.g2o_io import parse_g2o_lines
+for code_point in (0x10FFFF, 0x365C9, 0x1F600, 0xD800, 0x663):
+    for line in (f"VERTEX_SE3:QUAT {chr(code_point)} 0 0 0 0 0 0 1", f"VERTEX_SE3:QUAT 1 {chr(code_point)} 0 0 0 0 0 1",
+                 f"EDGE_SE3:QUAT 1 2{chr(code_point)} 0 0 0 0 0 0 1 " + " ".join(["1"] * 21)):
+        try:
+            parse_g2o_lines([line], "u.g2o")
+        except G2oFormatError as error:
+            assert error.line == 1 and "is not" in error.reason, error
+        else:
+            sys.exit(f"accepted {line!r}")
+print("ok")
+"""
+
+
+def test_non_ascii_in_numbers_never_reaches_numpy():
+    # numpy 2.4's loadtxt parses U+365C9 as the integer 222617 and segfaults on U+10FFFF (C isdigit on
+    # a code point), so this runs in a child process: a crash is a clean failure, not a dead session
+    result = subprocess.run([sys.executable, "-c", _NON_ASCII_IDS], capture_output=True, text=True, cwd=REPO,
+                            env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert (result.returncode, result.stdout.strip()) == (0, "ok"), (result.returncode, result.stderr[-2000:])
+    # Unicode white space separates fields, as for str.split
+    graph = parse("VERTEX_SE3:QUAT\u30007\u00a00 0 0 0 0 0 1")
+    assert graph.ids.tolist() == [7]
 
 
 @pytest.mark.parametrize("token", ["-5", "+7", "007", "9223372036854775807", "-9223372036854775808"])
@@ -704,7 +741,7 @@ def mutated_texts(draw):
     return "\n".join(lines)
 
 
-@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@fuzz(400)
 @given(mutated_texts())
 def test_mutated_files_parse_or_fail_at_the_reference_line(text):
     check_against_reference(text)
@@ -885,12 +922,13 @@ def test_validators_on_named_extremes():
     huge = np.diag([1e308] * 6).reshape(36)
     assert validate_covariance(huge).reason is Reason.OUT_OF_RANGE           # LinAlgError before
     assert validate_covariance(np.diag([1e99] * 6).reshape(36), require_definite=True).ok
-    tiny = np.diag([1e-300] * 6).reshape(36)
-    assert validate_covariance(tiny).ok                                       # semi-definite use
-    result = validate_covariance(tiny, require_definite=True)                 # its inverse would be 1e300
+    small = np.diag([2e-100] * 5 + [5e-101]).reshape(36)                     # well conditioned, tiny
+    assert validate_covariance(small).ok                                      # semi-definite use
+    result = validate_covariance(small, require_definite=True)                # its inverse would be 2e100
     assert result.reason is Reason.COVARIANCE_SINGULAR and "numerically singular" in result.detail
-    assert validate_covariance(np.diag([5e-324] * 6).reshape(36), require_definite=True).reason is (
-        Reason.COVARIANCE_SINGULAR)
+    for tiny in (1e-101, 1e-300, 5e-324):                                     # subnormal: conversion loses PSD-ness
+        result = validate_covariance(np.diag([tiny] * 6).reshape(36))
+        assert result.reason is Reason.OUT_OF_RANGE and "no entry above 1e-100" in result.detail
     pose = Odometry().pose.pose
     pose.orientation.w = 1.0
     pose.position.x = 2 * MAX_POSITION
