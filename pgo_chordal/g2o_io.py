@@ -25,8 +25,10 @@ Conventions of the reader:
 * Numbers are read with C-like grammar (numpy's ``loadtxt`` parser): ids are ASCII
   decimal integers ``[+-]?[0-9]+`` in the int64 range (negative ids are accepted; g2o's
   are C ``int``); values are decimal or exponent floats. Python-only spellings
-  (``1_000``, non-ASCII digits) are errors. ``nan``/``inf`` and numbers that overflow
-  (``1e400``) are rejected as non-finite.
+  (``1_000``, non-ASCII digits) are errors; fields are separated by any white space
+  (Unicode included, as ``str.split`` does), and a field with a non-ASCII character is
+  never handed to numpy (whose ``loadtxt`` misreads or crashes on some code points).
+  ``nan``/``inf`` and numbers that overflow (``1e400``) are rejected as non-finite.
 * Quaternions are normalised on read (as g2o and gtsam do); a (near-)zero one is an error.
 * Vertices may be declared anywhere in the file (gtsam accepts this; g2o itself needs
   them before the edges that use them); every id an edge or ``FIX`` names must be
