@@ -9,6 +9,14 @@ The graph grows one vertex / one edge at a time (amortised O(1): the storage
 doubles) and exposes contiguous numpy views for the solver. ``topology_version``
 changes whenever a vertex or an edge is added, so a solver can cache the sparsity
 pattern and reuse it for as long as the version is unchanged.
+
+Edge weights (``edge_weights``, default 1.0, :meth:`PoseGraph.set_edge_weight`) scale an
+edge's information: the solver and the chi2 reports (solver results,
+:mod:`pgo_chordal.metrics`) use ``w_k Omega_k``, so weight 0 disables an edge (e.g. a loop
+closure rejected by :mod:`pgo_chordal.consistency`) without deleting it -- the graph is
+append-only and edge indices stay valid. A weight is not topology: ``topology_version``
+is unchanged, ``edge_weights_version`` counts the changes. A vertex whose edges all have
+weight 0 leaves the normal equations singular (a ``fatal`` solver status).
 """
 
 from __future__ import annotations
@@ -63,7 +71,9 @@ class PoseGraph:
         self._Zt = np.zeros((0, 3))
         self._info = np.zeros((0, 6, 6))
         self._kind = np.zeros(0, dtype=np.int8)
+        self._weight = np.zeros(0)
         self.topology_version = 0
+        self.edge_weights_version = 0
 
     # ----------------------------------------------------------------- building
     @classmethod
@@ -124,6 +134,7 @@ class PoseGraph:
         g._R, g._t, g._fixed = R, t, fixed_arr
         g._ei, g._ej = ei.astype(np.int64), ej.astype(np.int64)
         g._ZR, g._Zt, g._info, g._kind = ZR, Zt, info, kind
+        g._weight = np.ones(m)
         g.topology_version = n + m  # what n add_vertex + m add_edge calls would give
         return g
 
@@ -155,8 +166,9 @@ class PoseGraph:
         if i == j:
             raise GraphError(f"edge {from_id}->{to_id} connects a vertex to itself")
         k = self._m
-        for name in ("_ei", "_ej", "_ZR", "_Zt", "_info", "_kind"):
+        for name in ("_ei", "_ej", "_ZR", "_Zt", "_info", "_kind", "_weight"):
             setattr(self, name, _grow(getattr(self, name), k + 1))
+        self._weight[k] = 1.0
         self._ei[k], self._ej[k] = i, j
         self._ZR[k] = rotation
         self._Zt[k] = translation
@@ -165,6 +177,17 @@ class PoseGraph:
         self._m += 1
         self.topology_version += 1
         return k
+
+    def set_edge_weight(self, k, weight: float) -> None:
+        """Scale the information of edge(s) ``k`` (index or index array) by ``weight >= 0`` (0: disabled)."""
+        k = np.asarray(k, dtype=np.int64)
+        weight = float(weight)
+        if not (np.isfinite(weight) and weight >= 0.0):
+            raise GraphError(f"edge weight must be a finite number >= 0, got {weight!r}")
+        if k.size and (k.min() < 0 or k.max() >= self._m):
+            raise GraphError(f"edge index out of range (graph has {self._m} edges): {k.tolist()}")
+        self._weight[k] = weight
+        self.edge_weights_version += 1
 
     def set_fixed(self, vertex_id: int, fixed: bool = True) -> None:
         self._fixed[self.index_of(vertex_id)] = fixed
@@ -230,6 +253,11 @@ class PoseGraph:
     @property
     def edge_kinds(self) -> np.ndarray:
         return self._kind[: self._m]
+
+    @property
+    def edge_weights(self) -> np.ndarray:
+        """``(M,)`` view of the edge weights (module docstring); change them with :meth:`set_edge_weight`."""
+        return self._weight[: self._m]
 
     def gauge_indices(self) -> np.ndarray:
         """Indices of the vertices held constant: the FIX-marked ones, else the first vertex."""

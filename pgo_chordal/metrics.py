@@ -4,6 +4,8 @@
   residual and the graph's 6x6 information: the number that compares results across error
   functions (the paper's "reprojected" chi2).
 * :func:`chordal_chi2` is the same sum with the 12-D chordal residual and 12x12 information.
+* Both scale each edge's information by the graph's edge weight (``PoseGraph.edge_weights``,
+  1.0 unless changed): an edge disabled with weight 0 contributes nothing.
 * :func:`absolute_trajectory_error` is the ATE of an estimate against ground truth, after
   (optionally) a rigid SE(3) alignment of the positions: Umeyama's closed form *without* scale,
   which is what ``evo_ape --align`` does.
@@ -38,7 +40,7 @@ def standard_chi2(graph: PoseGraph, R: np.ndarray | None = None, t: np.ndarray |
     """``sum e^T Omega e`` of the standard residuals at ``(R, t)`` (default: the graph's poses)."""
     e = standard_error.residuals(*_edge_endpoints(graph, R, t), graph.measurement_rotations,
                                  graph.measurement_translations)
-    return _weighted_sum_of_squares(e, graph.information)
+    return _weighted_sum_of_squares(e, graph.information * graph.edge_weights[:, None, None])
 
 
 def chordal_chi2(graph: PoseGraph, information_12d: np.ndarray, R: np.ndarray | None = None,
@@ -46,7 +48,7 @@ def chordal_chi2(graph: PoseGraph, information_12d: np.ndarray, R: np.ndarray | 
     """``sum e^T Omega_bar e`` of the 12-D chordal residuals; ``information_12d`` is ``(M, 12, 12)``."""
     e = chordal_error.residuals(*_edge_endpoints(graph, R, t), graph.measurement_rotations,
                                 graph.measurement_translations)
-    return _weighted_sum_of_squares(e, np.asarray(information_12d, dtype=float))
+    return _weighted_sum_of_squares(e, np.asarray(information_12d, dtype=float) * graph.edge_weights[:, None, None])
 
 
 def align_rigid(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

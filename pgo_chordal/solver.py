@@ -41,6 +41,8 @@ from .graph import PoseGraph
 from .information import project_information_12d
 from .linear_solver import NotPositiveDefiniteError, make_solver
 from .normal_equations import NormalEquationsPattern
+from .robust import validate_options as validate_robust_options
+from .robust import wrap_problem as robust_problem
 from .se3 import flatten
 
 __all__ = ["ERRORS", "IterationRecord", "OptimizationResult", "Optimizer", "SolverOptions", "keep_freed_memory",
@@ -92,6 +94,10 @@ class SolverOptions:
     finish_iterations: int = 5
     lm_initial_lambda_factor: float = 1e-5
     lm_max_trials: int = 10
+    # robust kernel and edge weights: pgo_chordal.robust (delta None: the kernel's documented default)
+    robust_kernel: str = "none"
+    robust_delta: float | None = None
+    robust_edges: str = "loop_closures"
 
     def validate(self) -> None:
         if self.error not in ERRORS:
@@ -102,6 +108,7 @@ class SolverOptions:
             raise SolverError("iteration counts must be >= 0")
         if not (self.epsilon > 0 and np.isfinite(self.epsilon)):
             raise SolverError(f"epsilon must be a positive finite number, got {self.epsilon!r}")
+        validate_robust_options(self.robust_kernel, self.robust_delta, self.robust_edges)
 
 
 @dataclass
@@ -369,6 +376,7 @@ class Optimizer:
             return self._fatal(result, f"information projection failed (non-finite or degenerate edge?): {exc}")
         problem = (_Problem(error, graph, information) if self.error_module is None
                    else _ModuleProblem(self.error_module, graph, information))
+        problem = robust_problem(problem, graph, opts.robust_kernel, opts.robust_delta, opts.robust_edges)
         with np.errstate(all="ignore"):
             state = problem.evaluate(R, t)
             error_chi2 = state.error_chi2
