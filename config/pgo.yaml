@@ -30,13 +30,21 @@ pgo_chordal:
     seal_delay_s: 1.0
 
     # --- loop-closure stamp matching -----------------------------------------------------------
-    # A loop-closure stamp matches a keyframe (or buffered odometry) at most this far away [s];
-    # the offset is not compensated. 0.05 s = one odometry period of the sample bags.
+    # A loop-closure stamp takes the nearest keyframe at most this far away [s]; else a stamp in the
+    # pending window (after the last sealed keyframe) inserts a keyframe there; the odometry at a stamp
+    # needs a sample this close. 0.05 s = one odometry period of the sample bags.
     stamp_tolerance_s: 0.05
-    # Odometry kept for keyframe insertion, back from the newest sample [s] (>= seal_delay_s).
+    # Older stamps (no insertion possible) match the nearest keyframe at most this far away [s]. The
+    # offset between a stamp and its keyframe is always compensated with the odometry between them
+    # (and the loop closure's covariance grows by the odometry's over the offset). >= stamp_tolerance_s.
+    loop_closure_match_window_s: 1.0
+    # Keyframe insertion uses odometry at most this old, back from the newest sample [s] (>= seal_delay_s).
     odometry_buffer_duration_s: 10.0
-    # Hard bound on the odometry buffer length (memory).
+    # Keyframe insertion uses at most this many of the newest odometry samples.
     odometry_buffer_max_samples: 2000
+    # Odometry samples kept for the offset compensation (112 bytes each, 400 with
+    # odometry_covariance_source 'message'); 360000 = 5 h at 20 Hz, 40 MB. Oldest dropped first.
+    odometry_history_max_samples: 360000
 
     # --- odometry edge covariance -----------------------------------------------------------
     # 'config': the noise model below; 'message': from the Odometry messages' cumulative covariances

@@ -23,8 +23,8 @@ Conventions
   first odometry message) is the gauge, fixed at its odometry pose, so ``map`` and
   ``odom`` coincide until the first correction.
 
-Keyframes and insertion (the "sealed / pending" design)
-------------------------------------------------------
+Keyframes (the "sealed / pending" design)
+-----------------------------------------
 
 The graph is append-only, so an odometry edge cannot be split once it exists. A
 keyframe therefore goes through two stages:
@@ -36,21 +36,48 @@ keyframe therefore goes through two stages:
    as a loop closure needs it), it is appended to the graph as a vertex, with the
    odometry edge from the previous sealed keyframe.
 
-A loop-closure stamp is matched to the nearest keyframe (sealed or pending) within
-``stamp_tolerance_ns``. If none is that close, a keyframe is *inserted* at the stamp,
-provided the stamp is later than the last sealed keyframe and the odometry buffer
-holds a sample within the tolerance of it: the pose is interpolated between the two
-buffered neighbours (``R = R_a exp(tau log(R_a^T R_b))``, ``t`` linear: the pose
-interpolation on SO(3) x R^3, exact for motion that is linear in translation with a
-constant angular velocity, and within the odometry's own accuracy at its usual
-rates), or the nearest sample when the stamp is just outside the buffer's span.
-The inserted keyframe joins the pending list, and the keyframes up to it are sealed
-in stamp order, so every odometry edge in the graph joins two keyframes that are
-consecutive in time and nothing is ever split. Stamps older than the last sealed
-keyframe can only match an existing keyframe: ``seal_delay_ns`` is the window in
-which insertion is exact, set it above the loop-closure front-end's latency
-(``seal_delay_ns = 0`` seals at once). The stamp offset between a loop-closure stamp
-and its matched keyframe (at most the tolerance) is not compensated.
+Loop-closure stamps: matching, insertion, offset compensation
+-------------------------------------------------------------
+
+Every odometry sample is kept in an :class:`~pgo_chordal.odometry_history.OdometryHistory`
+(growable numpy arrays, 112 bytes per sample, bounded by ``odometry_history_max_samples``:
+the default 360 000 samples are 5 hours at 20 Hz, 40 MB). A loop-closure stamp ``t`` is
+placed, in this order:
+
+1. **nearest keyframe within** ``stamp_tolerance_ns`` (sealed or pending): matched to it;
+2. else, when ``t`` is later than the last sealed keyframe, **a keyframe is inserted** at
+   ``t`` from the odometry (the history's samples of the last ``odometry_buffer_duration_ns``,
+   at most ``odometry_buffer_max_samples`` of them, one of them within the tolerance of
+   ``t``): the pose is interpolated between the two neighbouring samples
+   (``R = R_a exp(tau log(R_a^T R_b))``, ``t`` linear: exact for motion linear in
+   translation with a constant angular velocity, within the odometry's own accuracy at
+   its usual rates), or the nearest sample when ``t`` is just outside the samples' span.
+   The inserted keyframe joins the pending list, and the keyframes up to it are sealed in
+   stamp order, so every odometry edge joins two keyframes consecutive in time and
+   nothing is ever split. ``seal_delay_ns`` is the window in which insertion is exact:
+   set it above the loop-closure front-end's latency (``seal_delay_ns = 0`` seals at once);
+3. else **nearest keyframe within** ``loop_closure_match_window_ns`` (older stamps, between
+   sealed keyframes): matched to it;
+4. else rejected (``unmatched_stamp_i`` / ``unmatched_stamp_j``), and so is a stamp in
+   cases 1 and 3 with no odometry sample within the tolerance of it.
+
+**Offset compensation.** A stamp ``t`` matched to a keyframe ``k`` at another stamp
+``t_k`` (cases 1 and 3) is moved onto the keyframe with the odometry between them,
+``D = odom_k^-1 odom(t)`` (``odom(t)`` from the history, interpolated as above): the edge
+``k_i -> k_j`` measures ``Z' = D_i Z D_j^-1``, i.e. ``(odom_ki^-1 odom(t_i)) Z
+(odom(t_j)^-1 odom_kj)``, the relative pose of the two *keyframes* when the odometry over
+the short offsets is right (with ground-truth odometry ``Z'`` is the true relative pose of
+the keyframes). Its covariance grows by the odometry's over each offset, as the configured
+model gives it for an odometry edge between ``t_k`` and ``t`` (``"distance"``:
+``max(d, floor) * diag(s_t^2, (s_r / 2)^2)`` with ``d`` the path length travelled between
+them; ``"fixed"``: one edge's covariance, the model having no notion of length; source
+``"message"``: the rotated difference of the two cumulative covariances), transported to
+the right end of the product with the adjoint (first order, :func:`compensate_loop_closure`).
+It is not negligible: with the default sigmas (0.05 m per sqrt(m)) an offset over 0.5 m of
+path adds a 0.035 m sigma to a loop closure of 0.1 m. A stamp equal to its keyframe's is
+used as is (no composition, bit-identical). A stamp within the tolerance of a keyframe but
+outside the odometry history (dropped from its old end) is used uncompensated and counted
+(``loop_closure_stamps_uncompensated``).
 
 Odometry edge information
 -------------------------
@@ -99,8 +126,8 @@ from __future__ import annotations
 import bisect
 import threading
 import time
-from collections import Counter, deque
-from dataclasses import asdict, dataclass, field
+from collections import Counter
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -108,14 +135,19 @@ import numpy as np
 from . import se3
 from .errors import PgoError
 from .graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, PoseGraph
+from .odometry_history import OdometryHistory, OdometryPose, interpolate_pose
 from .solver import STATUS_FATAL, OptimizationResult, Optimizer, SolverOptions
 
 __all__ = [
+    "CHECKPOINT_FORMAT",
     "BackendConfig",
     "OptimizationJob",
     "Outcome",
     "PoseGraphBackend",
+    "adjoint",
+    "compensate_loop_closure",
     "interpolate_pose",
+    "invert_with_covariance",
     "loewner_max",
 ]
 
@@ -133,6 +165,8 @@ REASON_UNMATCHED_STAMP_J = "unmatched_stamp_j"
 REASON_SAME_KEYFRAME = "same_keyframe"
 
 _ROTATION_TOLERANCE = 1e-6
+CHECKPOINT_FORMAT = "pgo_chordal.backend"
+CHECKPOINT_VERSION = 1
 
 
 @dataclass
@@ -152,13 +186,18 @@ class BackendConfig:
     seal_delay_ns: int = 1_000_000_000
     """How long a keyframe stays pending (insertable-before) before it joins the graph."""
 
-    # -- odometry buffer and loop-closure stamp matching
+    # -- odometry history and loop-closure stamp matching
     stamp_tolerance_ns: int = 50_000_000
-    """A loop-closure stamp matches a keyframe, or buffered odometry, at most this far away."""
+    """A loop-closure stamp takes the nearest keyframe this close, else (pending window) a keyframe is inserted;
+    the odometry at a stamp needs a sample this close."""
+    loop_closure_match_window_ns: int = 1_000_000_000
+    """Older stamps (no insertion possible) match the nearest keyframe this close, the offset compensated."""
     odometry_buffer_duration_ns: int = 10_000_000_000
-    """Odometry kept for keyframe insertion, measured back from the newest sample (keep it >= seal_delay_ns)."""
+    """Keyframe insertion uses odometry at most this old, back from the newest sample (keep it >= seal_delay_ns)."""
     odometry_buffer_max_samples: int = 2000
-    """Hard bound on the buffer length (memory), whatever the rate."""
+    """Keyframe insertion uses at most this many of the newest odometry samples."""
+    odometry_history_max_samples: int = 360_000
+    """Odometry samples kept for offset compensation (112 bytes each; the default is 5 h at 20 Hz, 40 MB)."""
 
     # -- odometry edge covariance
     odometry_covariance_source: str = "config"
@@ -206,8 +245,14 @@ class BackendConfig:
         for name in ("seal_delay_ns", "stamp_tolerance_ns", "odometry_buffer_duration_ns"):
             if getattr(self, name) < 0:
                 raise PgoError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not self.loop_closure_match_window_ns >= self.stamp_tolerance_ns:
+            raise PgoError(f"loop_closure_match_window_ns ({self.loop_closure_match_window_ns}) must be >= "
+                           f"stamp_tolerance_ns ({self.stamp_tolerance_ns})")
         if self.odometry_buffer_max_samples < 2:
             raise PgoError("odometry_buffer_max_samples must be >= 2")
+        if self.odometry_history_max_samples < self.odometry_buffer_max_samples:
+            raise PgoError(f"odometry_history_max_samples ({self.odometry_history_max_samples}) must be >= "
+                           f"odometry_buffer_max_samples ({self.odometry_buffer_max_samples})")
         if self.odometry_covariance_source not in COVARIANCE_SOURCES:
             raise PgoError(f"odometry_covariance_source must be one of {COVARIANCE_SOURCES}, "
                            f"got {self.odometry_covariance_source!r}")
@@ -267,6 +312,15 @@ class _Keyframe:
 
 
 @dataclass(frozen=True)
+class _Match:
+    """Where a loop-closure stamp goes: a keyframe, and the odometry at the stamp when it is not the keyframe's."""
+
+    keyframe: _Keyframe
+    at: OdometryPose | None = None
+    """``None``: the stamp is the keyframe's own (or no odometry is known there: uncompensated)."""
+
+
+@dataclass(frozen=True)
 class _Sample:
     stamp_ns: int
     R: np.ndarray
@@ -276,13 +330,56 @@ class _Sample:
 
 
 # ---------------------------------------------------------------------------- pure helpers
-def interpolate_pose(Ra: np.ndarray, ta: np.ndarray, Rb: np.ndarray, tb: np.ndarray, tau: float):
-    """Pose at fraction ``tau`` in [0, 1] from ``a`` to ``b`` on SO(3) x R^3.
+# standard parametrisation (x, y, z, q_x, q_y, q_z) -> right-perturbation twist (rho, phi): phi = 2 q_v
+_STANDARD_TO_TWIST = np.diag([1.0, 1.0, 1.0, 2.0, 2.0, 2.0])
+_TWIST_TO_STANDARD = np.diag([1.0, 1.0, 1.0, 0.5, 0.5, 0.5])
 
-    ``R = R_a exp(tau log(R_a^T R_b))`` (slerp), ``t = (1 - tau) t_a + tau t_b``.
+
+def adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``Ad_T`` (..., 6, 6) for twists ``(rho, phi)``: ``T Exp(xi) = Exp(Ad_T xi) T``, ``[[R, [t]x R], [0, R]]``."""
+    R = np.asarray(R, dtype=float)
+    out = np.zeros(R.shape[:-2] + (6, 6))
+    out[..., :3, :3] = R
+    out[..., 3:, 3:] = R
+    out[..., :3, 3:] = se3.skew(t) @ R
+    return out
+
+
+def compensate_loop_closure(ZR: np.ndarray, Zt: np.ndarray, covariance: np.ndarray, before=None, after=None):
+    """``Z' = A Z B`` and its covariance, first order; ``before = (A_R, A_t, A_cov)`` / ``after`` or ``None``.
+
+    Covariances are in the standard parametrisation of a *right* perturbation,
+    ``X_true = X v2t_quat(delta)``, which to first order is the twist ``(rho, phi) =
+    (delta_t, 2 delta_q)`` of ``X Exp(xi)``. With independent perturbations
+    ``A Exp(a) Z Exp(z) B Exp(b) = A Z B Exp(Ad_{(ZB)^-1} a + Ad_{B^-1} z + b)``, so
+    ``Sigma' = Ad_{(ZB)^-1} Sigma_a Ad^T + Ad_{B^-1} Sigma_z Ad^T + Sigma_b`` (twist
+    coordinates, converted in and out). Returns ``(R', t', covariance')``.
     """
-    R = Ra @ se3.exp_so3(tau * se3.log_so3(Ra.T @ Rb))
-    return se3.project_to_so3(R), (1.0 - tau) * ta + tau * tb
+    R, t = np.asarray(ZR, dtype=float), np.asarray(Zt, dtype=float)
+    cov = _STANDARD_TO_TWIST @ np.asarray(covariance, dtype=float) @ _STANDARD_TO_TWIST
+    if after is not None:
+        BR, Bt, Bcov = after
+        J = adjoint(*se3.inverse(BR, Bt))
+        cov = J @ cov @ J.T + _STANDARD_TO_TWIST @ Bcov @ _STANDARD_TO_TWIST
+        R, t = se3.compose(R, t, BR, Bt)
+    if before is not None:
+        AR, At, Acov = before
+        J = adjoint(*se3.inverse(R, t))  # R, t is Z B here
+        cov = J @ (_STANDARD_TO_TWIST @ Acov @ _STANDARD_TO_TWIST) @ J.T + cov
+        R, t = se3.compose(AR, At, R, t)
+    cov = _TWIST_TO_STANDARD @ cov @ _TWIST_TO_STANDARD
+    return se3.project_to_so3(R), t, 0.5 * (cov + cov.T)
+
+
+def invert_with_covariance(R: np.ndarray, t: np.ndarray, covariance: np.ndarray):
+    """``X^-1`` and its covariance (standard parametrisation, right perturbation): ``Ad_X Sigma Ad_X^T``.
+
+    ``(X Exp(x))^-1 = Exp(-x) X^-1 = X^-1 Exp(-Ad_X x)``.
+    """
+    J = adjoint(R, t)
+    cov = _TWIST_TO_STANDARD @ (J @ (_STANDARD_TO_TWIST @ covariance @ _STANDARD_TO_TWIST) @ J.T) @ _TWIST_TO_STANDARD
+    Ri, ti = se3.inverse(R, t)
+    return Ri, ti, 0.5 * (cov + cov.T)
 
 
 def loewner_max(covariance: np.ndarray, floor: np.ndarray) -> np.ndarray:
@@ -361,7 +458,8 @@ class PoseGraphBackend:
         self._odom_t_store = np.zeros((16, 3))
         self._sealed: list[_Keyframe] = []
         self._pending: list[_Keyframe] = []  # sorted by stamp, all later than the last sealed
-        self._buffer: deque[_Sample] = deque(maxlen=self.config.odometry_buffer_max_samples)
+        self._odometry = OdometryHistory(self.config.odometry_history_max_samples,
+                                         keep_covariances=self.config.odometry_covariance_source == "message")
         self._latest: _Sample | None = None
         self._running: OptimizationJob | None = None
         self._job_sequence = 0
@@ -392,9 +490,7 @@ class PoseGraphBackend:
                 self._latest.path_length_m + float(np.linalg.norm(t - self._latest.t)))
             sample = _Sample(stamp_ns, R, t, cov, path_length)
             self._latest = sample
-            self._buffer.append(sample)
-            while self._buffer and stamp_ns - self._buffer[0].stamp_ns > self.config.odometry_buffer_duration_ns:
-                self._buffer.popleft()
+            self._odometry.append(stamp_ns, R, t, path_length, cov)
             sealed_before = len(self._sealed)
             if not self._sealed:
                 self._seal(_Keyframe(stamp_ns, R, t, cov, path_length))
@@ -430,28 +526,37 @@ class PoseGraphBackend:
         if match_i is None:
             return Outcome(False, REASON_UNMATCHED_STAMP_I, f"t_i {_seconds(stamp_i)}: {why_i}")
         # a keyframe about to be inserted for t_i is a candidate for t_j too
-        match_j, why_j = self._match(stamp_j, also=match_i)
+        match_j, why_j = self._match(stamp_j, also=match_i.keyframe)
         if match_j is None:
             return Outcome(False, REASON_UNMATCHED_STAMP_J, f"t_j {_seconds(stamp_j)}: {why_j}")
-        if match_i is match_j:
+        if match_i.keyframe is match_j.keyframe:
             return Outcome(False, REASON_SAME_KEYFRAME,
                            f"t_i {_seconds(stamp_i)} and t_j {_seconds(stamp_j)} match the same keyframe")
         # commit: insert new keyframes into the pending list, seal up to the later one
+        self._counts["loop_closure_stamps_uncompensated"] += sum(
+            m.at is None and m.keyframe.stamp_ns != stamp for m, stamp in ((match_i, stamp_i), (match_j, stamp_j)))
         sealed_before = len(self._sealed)
-        for keyframe in (match_i, match_j):
+        for keyframe in (match_i.keyframe, match_j.keyframe):
             if keyframe.vertex_id is None and not any(k is keyframe for k in self._pending):
                 bisect.insort(self._pending, keyframe, key=lambda k: k.stamp_ns)
                 self._counts["keyframes_inserted"] += 1
-        latest_needed = max(match_i.stamp_ns, match_j.stamp_ns)
+        latest_needed = max(match_i.keyframe.stamp_ns, match_j.keyframe.stamp_ns)
         while self._pending and self._pending[0].stamp_ns <= latest_needed:
             self._seal(self._pending.pop(0))
-        id_i, id_j = match_i.vertex_id, match_j.vertex_id
+        id_i, id_j = match_i.keyframe.vertex_id, match_j.keyframe.vertex_id
         if covariance is None:
             covariance = _standard_covariance(self.config.loop_closure_sigma_translation_m,
                                               self.config.loop_closure_sigma_rotation_rad)
             self._counts["default_covariances_used"] += 1
-        self._graph.add_edge(id_i, id_j, se3.project_to_so3(np.asarray(R, dtype=float)), np.array(t, dtype=float),
-                             _information(np.asarray(covariance, dtype=float)), kind=EDGE_KIND_LOOP_CLOSURE)
+        ZR, Zt = se3.project_to_so3(np.asarray(R, dtype=float)), np.array(t, dtype=float)
+        covariance = np.asarray(covariance, dtype=float)
+        before = None if match_i.at is None else self._offset_motion(match_i.keyframe, match_i.at)
+        after = None if match_j.at is None else invert_with_covariance(
+            *self._offset_motion(match_j.keyframe, match_j.at))
+        if before is not None or after is not None:
+            ZR, Zt, covariance = compensate_loop_closure(ZR, Zt, covariance, before, after)
+            self._counts["loop_closure_stamps_compensated"] += (before is not None) + (after is not None)
+        self._graph.add_edge(id_i, id_j, ZR, Zt, _information(covariance), kind=EDGE_KIND_LOOP_CLOSURE)
         return Outcome(True, detail=f"edge {id_i} -> {id_j}", keyframes_sealed=len(self._sealed) - sealed_before)
 
     # ============================================================ keyframes
@@ -505,57 +610,76 @@ class PoseGraphBackend:
         return se3.compose(Rc, tc, odom_R, odom_t)
 
     def _odometry_covariance(self, a: _Keyframe, b: _Keyframe) -> np.ndarray:
+        return self._segment_covariance(a.odom_R, a.covariance, a.path_length_m, b.covariance, b.path_length_m,
+                                        count_default=True)
+
+    def _segment_covariance(self, R_a: np.ndarray, cov_a, path_a: float, cov_b, path_b: float,
+                            count_default: bool = False) -> np.ndarray:
+        """Covariance of the odometry motion from ``a`` to the later ``b`` (module docstring), standard form."""
         cfg = self.config
         if cfg.odometry_covariance_source == "message":
-            if a.covariance is not None and b.covariance is not None:
+            if cov_a is not None and cov_b is not None:
                 B = np.zeros((6, 6))
-                B[:3, :3] = B[3:, 3:] = a.odom_R.T
+                B[:3, :3] = B[3:, 3:] = R_a.T
                 floor = _standard_covariance(np.full(3, cfg.odometry_message_floor_sigma_translation_m),
                                              np.full(3, cfg.odometry_message_floor_sigma_rotation_rad))
-                return loewner_max(B @ (b.covariance - a.covariance) @ B.T, floor)
-            self._counts["default_covariances_used"] += 1
+                return loewner_max(B @ (cov_b - cov_a) @ B.T, floor)
+            if count_default:
+                self._counts["default_covariances_used"] += 1
         base = _standard_covariance(cfg.odometry_sigma_translation_m, cfg.odometry_sigma_rotation_rad)
         if cfg.odometry_noise_model == "distance":
-            return max(b.path_length_m - a.path_length_m, cfg.odometry_distance_floor_m) * base
+            return max(path_b - path_a, cfg.odometry_distance_floor_m) * base
         return base
 
+    def _offset_motion(self, keyframe: _Keyframe, at: OdometryPose):
+        """``D = odom_k^-1 odom(t)`` and its covariance (the odometry model over the offset, in either direction)."""
+        R, t = se3.relative(keyframe.odom_R, keyframe.odom_t, at.R, at.t)
+        if at.stamp_ns > keyframe.stamp_ns:
+            return R, t, self._segment_covariance(keyframe.odom_R, keyframe.covariance, keyframe.path_length_m,
+                                                  at.covariance, at.path_length_m)
+        # the odometry runs from t to t_k: D is the inverse of that forward motion S = odom(t)^-1 odom_k
+        SR, St = se3.inverse(R, t)
+        cov_S = self._segment_covariance(at.R, at.covariance, at.path_length_m, keyframe.covariance,
+                                         keyframe.path_length_m)
+        return invert_with_covariance(SR, St, cov_S)
+
     # ============================================================= matching
-    def _match(self, stamp: int, also: _Keyframe | None = None) -> tuple[_Keyframe | None, str]:
-        """The keyframe for ``stamp``: nearest within tolerance, else a new one from the buffer.
+    def _match(self, stamp: int, also: _Keyframe | None = None) -> tuple[_Match | None, str]:
+        """Where ``stamp`` goes (module docstring, "Loop-closure stamps"), or ``None`` and why.
 
         Candidates are the sealed and pending keyframes and ``also`` (one not inserted yet).
-        Nothing is modified: a new keyframe is returned, not inserted.
+        Nothing is modified: an inserted keyframe is returned, not inserted.
         """
-        tol = self.config.stamp_tolerance_ns
+        cfg = self.config
+        tol, window = cfg.stamp_tolerance_ns, cfg.loop_closure_match_window_ns
         k = bisect.bisect_left(self._stamps, stamp)
         candidates = [self._sealed[c] for c in (k - 1, k) if 0 <= c < len(self._sealed)]
         candidates += self._pending + ([] if also is None else [also])
         best = min(candidates, key=lambda keyframe: abs(keyframe.stamp_ns - stamp))
         best_gap = abs(best.stamp_ns - stamp)
+        if best_gap == 0:
+            return _Match(best), ""
+        history = self._odometry
         if best_gap <= tol:
-            return best, ""
-        if stamp <= self._stamps[-1]:
-            oldest = self._buffer[0].stamp_ns
-            where = "older than the odometry buffer" if stamp < oldest - tol else "between sealed keyframes"
-            return None, (f"no keyframe within {tol} ns (nearest {best_gap} ns away) and the stamp is {where}; "
-                          "a keyframe can only be inserted after the last sealed keyframe")
-        samples = self._buffer
-        stamps = np.fromiter((s.stamp_ns for s in samples), dtype=np.int64, count=len(samples))
-        k = int(np.searchsorted(stamps, stamp))
-        gaps = [abs(int(stamps[c]) - stamp) for c in (k - 1, k) if 0 <= c < len(stamps)]
-        if min(gaps) > tol:
-            return None, (f"no keyframe and no buffered odometry within {tol} ns (odometry spans "
-                          f"{_seconds(int(stamps[0]))} .. {_seconds(int(stamps[-1]))})")
-        if k == 0 or k == len(stamps):
-            s = samples[0 if k == 0 else -1]
-            return _Keyframe(s.stamp_ns, s.R, s.t, s.covariance, s.path_length_m, inserted=True), ""
-        a, b = samples[k - 1], samples[k]
-        tau = (stamp - a.stamp_ns) / (b.stamp_ns - a.stamp_ns)
-        R, t = interpolate_pose(a.R, a.t, b.R, b.t, tau)
-        cov = None if a.covariance is None or b.covariance is None else (
-            (1.0 - tau) * a.covariance + tau * b.covariance)
-        path_length = (1.0 - tau) * a.path_length_m + tau * b.path_length_m
-        return _Keyframe(stamp, R, t, cov, path_length, inserted=True), ""
+            return _Match(best, history.pose_at(stamp, tol)), ""
+        if stamp > self._stamps[-1]:
+            newest = history.sample(-1).stamp_ns
+            first = max(history.first_index_since(newest - cfg.odometry_buffer_duration_ns),
+                        len(history) - cfg.odometry_buffer_max_samples)
+            at = history.pose_at(stamp, tol, first)
+            if at is not None:
+                return _Match(_Keyframe(at.stamp_ns, at.R, at.t, at.covariance, at.path_length_m, inserted=True)), ""
+        if best_gap > window:
+            return None, (f"no keyframe within {window} ns (nearest {best_gap} ns away)"
+                          + ("" if stamp > self._stamps[-1] else
+                             "; a keyframe can only be inserted after the last sealed keyframe"))
+        at = history.pose_at(stamp, tol)
+        if at is None:
+            span = (f"{_seconds(int(history.stamps[0]))} .. {_seconds(int(history.stamps[-1]))}"
+                    if len(history) else "nothing")
+            return None, (f"the nearest keyframe is {best_gap} ns away and there is no odometry within {tol} ns "
+                          f"of the stamp to compensate the offset (odometry history spans {span})")
+        return _Match(best, at), ""
 
     # ========================================================= optimisation
     def request_optimization(self) -> None:
@@ -731,6 +855,10 @@ class PoseGraphBackend:
                 "loop_closures_rejected": sum(self._loop_rejected.values()),
                 "loop_closures_rejected_by_reason": dict(self._loop_rejected),
                 "loop_closures_pending": self._loop_closures_since_snapshot,
+                "loop_closure_stamps_compensated": counts["loop_closure_stamps_compensated"],
+                "loop_closure_stamps_uncompensated": counts["loop_closure_stamps_uncompensated"],
+                "odometry_history_samples": len(self._odometry),
+                "odometry_history_dropped": self._odometry.dropped,
                 "default_covariances_used": counts["default_covariances_used"],
                 "optimizations": counts["optimizations"],
                 "optimizations_fatal": counts["optimizations_fatal"],
@@ -747,6 +875,131 @@ class PoseGraphBackend:
     def optimization_history(self) -> list[dict]:
         with self.lock:
             return [dict(r) for r in self._history]
+
+    # ============================================================ checkpoints
+    @property
+    def num_keyframes(self) -> int:
+        """Sealed keyframes (graph vertices)."""
+        with self.lock:
+            return len(self._sealed)
+
+    def checkpoint_state(self) -> tuple[dict[str, np.ndarray], dict]:
+        """Everything :meth:`from_checkpoint` needs to go on as if never stopped: ``(arrays, meta)``.
+
+        Arrays (copies): the graph (vertices at the current estimate, fixed flags, edges with
+        measurements, information and kinds), the sealed then pending keyframes (stamps, raw
+        odometry poses, path lengths, cumulative covariances or NaN, inserted flags) and the
+        odometry history. ``meta`` (JSON-ready): format and version, the configuration, the
+        counters, the optimisation records and the optimisation state. A job running now is
+        recorded as not run: its loop closures count as pending (and its sequence number is
+        free again), so a resumed back-end re-runs it from the same warm start, the current
+        estimate.
+        """
+        with self.lock:
+            g = self._graph
+            keyframes = self._sealed + self._pending
+            arrays = {
+                "vertex_R": g.rotations.copy(), "vertex_t": g.translations.copy(), "vertex_fixed": g.fixed.copy(),
+                "edge_i": g.edge_i.copy(), "edge_j": g.edge_j.copy(), "edge_R": g.measurement_rotations.copy(),
+                "edge_t": g.measurement_translations.copy(), "edge_information": g.information.copy(),
+                "edge_kind": g.edge_kinds.copy(),
+                "keyframe_stamp": np.array([k.stamp_ns for k in keyframes], dtype=np.int64),
+                "keyframe_odom_R": np.array([k.odom_R for k in keyframes]).reshape(-1, 3, 3),
+                "keyframe_odom_t": np.array([k.odom_t for k in keyframes]).reshape(-1, 3),
+                "keyframe_path_length": np.array([k.path_length_m for k in keyframes], dtype=float),
+                "keyframe_covariance": np.array([np.full((6, 6), np.nan) if k.covariance is None else k.covariance
+                                                 for k in keyframes]).reshape(-1, 6, 6),
+                "keyframe_inserted": np.array([k.inserted for k in keyframes], dtype=bool),
+            }
+            arrays.update({f"odometry_{name}": value for name, value in self._odometry.state().items()})
+            running = self._running
+            meta = {
+                "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+                "config": _json_ready(asdict(self.config)),
+                "keyframes_sealed": len(self._sealed), "keyframes_pending": len(self._pending),
+                "last_odometry_stamp_ns": None if self._latest is None else self._latest.stamp_ns,
+                "counts": dict(self._counts), "odometry_rejected": dict(self._odometry_rejected),
+                "loop_closures_rejected": dict(self._loop_rejected),
+                "job_sequence": self._job_sequence - (running is not None),
+                "loop_closures_pending": self._loop_closures_since_snapshot + (
+                    0 if running is None else running.loop_closures_coalesced),
+                "optimization_requested": self._optimization_requested or (
+                    running is not None and running.loop_closures_coalesced == 0),
+                "optimization_history": [dict(r) for r in self._history],
+            }
+            return arrays, meta
+
+    def config_differences(self, meta: dict) -> list[str]:
+        """The configuration fields whose checkpointed value differs from this back-end's."""
+        ours = _json_ready(asdict(self.config))
+        theirs = meta.get("config", {})
+        return sorted(name for name in set(ours) | set(theirs) if ours.get(name) != theirs.get(name))
+
+    @classmethod
+    def from_checkpoint(cls, arrays, meta: dict, config: BackendConfig | None = None) -> PoseGraphBackend:
+        """A back-end in the state :meth:`checkpoint_state` recorded; raise :class:`PgoError` if inconsistent.
+
+        ``config`` is this run's configuration (default: the checkpoint's own); see
+        :meth:`config_differences`. The solver's caches are rebuilt at the first run.
+        """
+        if meta.get("format") != CHECKPOINT_FORMAT or meta.get("version") != CHECKPOINT_VERSION:
+            raise PgoError(f"not a {CHECKPOINT_FORMAT} version {CHECKPOINT_VERSION} checkpoint "
+                           f"(format {meta.get('format')!r}, version {meta.get('version')!r})")
+        if config is None:
+            config = _config_from_json(meta["config"])
+        backend = cls(config)
+        try:
+            backend._restore(arrays, meta)
+        except (KeyError, ValueError, TypeError, IndexError) as exc:
+            raise PgoError(f"inconsistent checkpoint: {type(exc).__name__}: {exc}") from None
+        return backend
+
+    def _restore(self, arrays, meta: dict) -> None:
+        n = int(meta["keyframes_sealed"])
+        stamps = np.asarray(arrays["keyframe_stamp"], dtype=np.int64)
+        R, t = np.asarray(arrays["vertex_R"], dtype=float), np.asarray(arrays["vertex_t"], dtype=float)
+        if R.shape != (n, 3, 3) or t.shape != (n, 3) or stamps.shape[0] != n + int(meta["keyframes_pending"]):
+            raise ValueError(f"{n} sealed keyframes but vertices {R.shape}, {t.shape} and {stamps.shape[0]} "
+                             f"keyframe stamps")
+        if stamps.shape[0] > 1 and not np.all(np.diff(stamps) > 0):
+            raise ValueError("keyframe stamps are not increasing")
+        edge_i = np.asarray(arrays["edge_i"], dtype=np.int64)
+        self._graph = PoseGraph.from_arrays(
+            np.arange(n), R, t, arrays["vertex_fixed"], edge_i, arrays["edge_j"], arrays["edge_R"],
+            arrays["edge_t"], arrays["edge_information"], arrays["edge_kind"])
+        self._solver_graph = self._graph.copy()
+        odom_R = np.asarray(arrays["keyframe_odom_R"], dtype=float)
+        odom_t = np.asarray(arrays["keyframe_odom_t"], dtype=float)
+        path = np.asarray(arrays["keyframe_path_length"], dtype=float)
+        cov = np.asarray(arrays["keyframe_covariance"], dtype=float)
+        inserted = np.asarray(arrays["keyframe_inserted"], dtype=bool)
+        keyframes = [_Keyframe(int(stamps[k]), odom_R[k].copy(), odom_t[k].copy(),
+                               None if np.isnan(cov[k, 0, 0]) else cov[k].copy(), float(path[k]),
+                               inserted=bool(inserted[k]), vertex_id=k if k < n else None)
+                     for k in range(stamps.shape[0])]
+        self._sealed, self._pending = keyframes[:n], keyframes[n:]
+        self._stamps = stamps[:n].tolist()
+        capacity = max(16, 1 << max(n - 1, 0).bit_length())
+        self._odom_R_store, self._odom_t_store = np.zeros((capacity, 3, 3)), np.zeros((capacity, 3))
+        self._odom_R_store[:n], self._odom_t_store[:n] = odom_R[:n], odom_t[:n]
+        prefix = "odometry_"
+        self._odometry = OdometryHistory.from_state(
+            {name[len(prefix):]: arrays[name] for name in arrays if name.startswith(prefix)},
+            self.config.odometry_history_max_samples, self._odometry.keep_covariances)
+        if len(self._odometry):
+            newest = self._odometry.sample(-1)
+            self._latest = _Sample(newest.stamp_ns, newest.R, newest.t, newest.covariance, newest.path_length_m)
+        elif n:
+            raise ValueError("keyframes but no odometry history")
+        if n and self._stamps[-1] > self._latest.stamp_ns:
+            raise ValueError("a keyframe is newer than the newest odometry")
+        self._counts = Counter(meta["counts"])
+        self._odometry_rejected = Counter(meta["odometry_rejected"])
+        self._loop_rejected = Counter(meta["loop_closures_rejected"])
+        self._job_sequence = int(meta["job_sequence"])
+        self._loop_closures_since_snapshot = int(meta["loop_closures_pending"])
+        self._optimization_requested = bool(meta["optimization_requested"])
+        self._history = [dict(r) for r in meta["optimization_history"]]
 
     # ================================================================== files
     def to_g2o(self, path) -> Path:
@@ -765,6 +1018,20 @@ class PoseGraphBackend:
         path = Path(path)
         path.write_text("".join(line + "\n" for line in lines))
         return path
+
+
+def _json_ready(value):
+    """Tuples to lists (what a JSON round trip gives), so configurations compare equal after one."""
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    return value
+
+
+def _config_from_json(values: dict) -> BackendConfig:
+    known = {f.name for f in fields(BackendConfig)}
+    return BackendConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items() if k in known})
 
 
 def _seconds(stamp_ns: int) -> str:

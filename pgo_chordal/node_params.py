@@ -7,8 +7,8 @@ integer nanoseconds of :class:`~pgo_chordal.backend.BackendConfig`).
 
 The defaults are the values of ``config/pgo.yaml``, tuned for the sample bags (20 Hz
 odometry, loop closures between odometry-sample stamps): keyframes every 0.3 m, stamp
-tolerance 0.05 s (one odometry period, so a loop-closure stamp always finds a keyframe
-at most one sample away).
+tolerance 0.05 s (one odometry period), older loop-closure stamps matched up to 1 s from a
+keyframe with the offset compensated.
 """
 
 from __future__ import annotations
@@ -55,10 +55,17 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
        "can still insert keyframes exactly. Set it above the loop-closure front-end's latency."),
     # -- stamp matching
     _P("stamp_tolerance_s", 0.05,
-       "A loop-closure stamp matches a keyframe (or buffered odometry) at most this far away [s]; "
-       "the offset is not compensated."),
-    _P("odometry_buffer_duration_s", 10.0, "Odometry kept for keyframe insertion [s] (>= seal_delay_s)."),
-    _P("odometry_buffer_max_samples", 2000, "Hard bound on the odometry buffer length."),
+       "A loop-closure stamp takes the nearest keyframe at most this far away [s]; else a stamp in the pending "
+       "window inserts a keyframe; the odometry at a stamp needs a sample this close."),
+    _P("loop_closure_match_window_s", 1.0,
+       "Older loop-closure stamps (no insertion possible) match the nearest keyframe at most this far away [s]; "
+       "the offset is compensated with the odometry between them (>= stamp_tolerance_s)."),
+    _P("odometry_buffer_duration_s", 10.0,
+       "Keyframe insertion uses odometry at most this old, back from the newest sample [s] (>= seal_delay_s)."),
+    _P("odometry_buffer_max_samples", 2000,
+       "Keyframe insertion uses at most this many of the newest odometry samples."),
+    _P("odometry_history_max_samples", 360000,
+       "Odometry samples kept for stamp offset compensation (112 bytes each; 360000 = 5 h at 20 Hz, 40 MB)."),
     # -- odometry edge covariance
     _P("odometry_covariance_source", "config",
        "'config': the noise model below; 'message': from the Odometry messages' cumulative covariances "
@@ -178,8 +185,10 @@ def _settings(values: Mapping[str, Any]) -> NodeSettings:
         keyframe_interval_ns=_seconds_to_ns(v["keyframe_interval_s"]),
         seal_delay_ns=_seconds_to_ns(v["seal_delay_s"]),
         stamp_tolerance_ns=_seconds_to_ns(v["stamp_tolerance_s"]),
+        loop_closure_match_window_ns=_seconds_to_ns(v["loop_closure_match_window_s"]),
         odometry_buffer_duration_ns=_seconds_to_ns(v["odometry_buffer_duration_s"]),
         odometry_buffer_max_samples=int(v["odometry_buffer_max_samples"]),
+        odometry_history_max_samples=int(v["odometry_history_max_samples"]),
         odometry_covariance_source=str(v["odometry_covariance_source"]),
         odometry_noise_model=str(v["odometry_noise_model"]),
         odometry_sigma_translation_m=tuple(float(x) for x in v["odometry_sigma_translation_m"]),

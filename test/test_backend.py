@@ -8,13 +8,21 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from pgo_chordal import se3
-from pgo_chordal.backend import BackendConfig, PoseGraphBackend, interpolate_pose, loewner_max
+from pgo_chordal.backend import (
+    BackendConfig,
+    PoseGraphBackend,
+    compensate_loop_closure,
+    interpolate_pose,
+    invert_with_covariance,
+    loewner_max,
+)
 from pgo_chordal.errors import PgoError
 from pgo_chordal.g2o_io import read_g2o
 from pgo_chordal.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY
@@ -305,8 +313,11 @@ def test_loewner_max_is_above_both_and_keeps_a_dominating_covariance(rng):
 
 
 def test_unmatched_and_invalid_loop_closures_are_rejected_counted_and_change_nothing():
+    # keyframes 5 s apart: a stamp half-way between two is 2.5 s from both, beyond the 1 s match window
+    # (closer ones are matched with their offset compensated, see the compensation tests below)
     run = circle_run(30.2)
-    cfg = BackendConfig(odometry_buffer_duration_ns=5 * NS, seal_delay_ns=0)
+    cfg = BackendConfig(odometry_buffer_duration_ns=5 * NS, seal_delay_ns=0, keyframe_distance_m=0.0,
+                        keyframe_angle_rad=0.0, keyframe_interval_ns=5 * NS)
     backend = PoseGraphBackend(cfg)
     assert backend.add_loop_closure(START_NS, START_NS + NS, np.eye(3), np.zeros(3)).reason == "no_odometry"
     feed(backend, run)
@@ -314,8 +325,9 @@ def test_unmatched_and_invalid_loop_closures_are_rejected_counted_and_change_not
     before = graph_state(backend)
     last = int(run.stamps[-1])
     mid_old = int(stamps[3] + stamps[4]) // 2  # between two old keyframes, far older than the buffer
-    mid_recent = int(stamps[-3] + stamps[-2]) // 2  # between sealed keyframes, inside the buffer
-    assert min(abs(stamps - mid_recent)) > cfg.stamp_tolerance_ns and mid_recent > last - 5 * NS
+    mid_recent = int(stamps[-2] + stamps[-1]) // 2  # between sealed keyframes, inside the buffer
+    assert min(abs(stamps - mid_recent)) > cfg.loop_closure_match_window_ns and mid_recent > last - 5 * NS
+    assert min(abs(stamps - mid_old)) > cfg.loop_closure_match_window_ns
     assert min(abs(stamps - last)) > cfg.stamp_tolerance_ns  # the newest odometry is not a keyframe
     R, t = rz(0.1), np.array([0.2, 0.0, 0.0])
     cases = [
@@ -345,22 +357,40 @@ def test_unmatched_and_invalid_loop_closures_are_rejected_counted_and_change_not
 
 
 def test_stamps_within_tolerance_match_the_nearest_keyframe_and_default_covariance_is_counted():
-    run = circle_run(20.0)
+    """One odometry period (= the tolerance) off two keyframes: matched to them, and (since the
+    offset is compensated) the edge is the true relative pose of the *keyframes* when the odometry
+    is exact; the default covariance is used, counted, and grows by the odometry over the offsets."""
+    run = circle_run(20.0)  # noise-free: odometry == ground truth
     cfg = BackendConfig(seal_delay_ns=0)
     backend = PoseGraphBackend(cfg)
     feed(backend, run)
     stamps, _, _ = backend.corrected_keyframes()
     n_before = backend.graph.num_vertices
-    off = cfg.stamp_tolerance_ns - 1
-    outcome = backend.add_loop_closure(int(stamps[2]) + off, int(stamps[-2]) - off, np.eye(3), np.zeros(3), None)
+    off = cfg.stamp_tolerance_ns
+    assert off == STEP_NS  # both stamps are odometry samples: the truth is known there exactly
+    stamp_i, stamp_j = int(stamps[2]) + off, int(stamps[-2]) - off
+    Z = gt_loop_closure(run, stamp_i, stamp_j)
+    outcome = backend.add_loop_closure(stamp_i, stamp_j, *Z, None)
     assert outcome.accepted and outcome.keyframes_sealed == 0
     g = backend.graph
     assert g.num_vertices == n_before and g.edge_kinds[-1] == EDGE_KIND_LOOP_CLOSURE
     assert (g.edge_i[-1], g.edge_j[-1]) == (2, n_before - 2)
-    expected = std_cov(cfg.loop_closure_sigma_translation_m, cfg.loop_closure_sigma_rotation_rad)
-    np.testing.assert_allclose(g.information[-1], np.linalg.inv(expected), rtol=1e-12)
+    R_true, t_true = gt_loop_closure(run, int(stamps[2]), int(stamps[-2]))
+    np.testing.assert_allclose(g.measurement_rotations[-1], R_true, atol=1e-9)
+    np.testing.assert_allclose(g.measurement_translations[-1], t_true, atol=1e-9)
+    # covariance: the default, plus the distance model over each 5 cm offset (floored at 0.1 m), transported
+    default = std_cov(cfg.loop_closure_sigma_translation_m, cfg.loop_closure_sigma_rotation_rad)
+    offset_cov = cfg.odometry_distance_floor_m * std_cov(cfg.odometry_sigma_translation_m,
+                                                         cfg.odometry_sigma_rotation_rad)
+    i, i_off, j_off, j = (run.index_of(s) for s in (int(stamps[2]), stamp_i, stamp_j, int(stamps[-2])))
+    A = se3.relative(run.odom_R[i], run.odom_t[i], run.odom_R[i_off], run.odom_t[i_off])  # forward: t_i > t_ki
+    B = se3.relative(run.odom_R[j_off], run.odom_t[j_off], run.odom_R[j], run.odom_t[j])  # forward: t_j < t_kj
+    _, _, expected = compensate_loop_closure(*Z, default, (*A, offset_cov), (*B, offset_cov))
+    np.testing.assert_allclose(np.linalg.inv(g.information[-1]), expected, rtol=1e-9, atol=1e-15)
+    assert np.all(np.diag(expected) > np.diag(default))
     stats = backend.statistics()
     assert stats["default_covariances_used"] == 1 and stats["loop_closures_accepted"] == 1
+    assert stats["loop_closure_stamps_compensated"] == 2 and stats["loop_closure_stamps_uncompensated"] == 0
     assert backend.optimization_due()
 
 
@@ -448,6 +478,299 @@ def test_interpolate_pose_endpoints_and_midpoint():
     mid = Rotation.from_matrix(Ra) * Rotation.from_rotvec(0.5 * (expected[0].inv() * expected[1]).as_rotvec())
     np.testing.assert_allclose(R, mid.as_matrix(), atol=1e-12)
     np.testing.assert_allclose(t, [1.0, 1.0, 1.0])
+
+
+# ---------------------------------------------------------------------- loop-closure offset compensation
+
+
+@pytest.mark.parametrize("offsets", [(4, -3), (-4, 3), (6, 2), (-2, -5)])
+def test_an_old_stamp_between_keyframes_is_compensated_to_the_true_keyframe_relative_pose(offsets):
+    """Stamps older than the pending window, a few samples off their nearest keyframes (beyond the
+    tolerance, inside the match window): with ground-truth odometry the edge is the true relative pose
+    of the two keyframes, whichever side of its keyframe each stamp is on."""
+    run = circle_run(60.0, radius=6.0)  # noise-free odometry == ground truth; a gentle z wave too
+    cfg = BackendConfig(seal_delay_ns=0, keyframe_distance_m=0.8, keyframe_angle_rad=0.0, keyframe_interval_ns=0)
+    backend = PoseGraphBackend(cfg)
+    feed(backend, run)
+    stamps, _, _ = backend.corrected_keyframes()
+    k_i, k_j = 5, len(stamps) - 8
+    stamp_i, stamp_j = int(stamps[k_i]) + offsets[0] * STEP_NS, int(stamps[k_j]) + offsets[1] * STEP_NS
+    assert all(cfg.stamp_tolerance_ns < abs(o) * STEP_NS <= cfg.loop_closure_match_window_ns for o in offsets)
+    outcome = backend.add_loop_closure(stamp_i, stamp_j, *gt_loop_closure(run, stamp_i, stamp_j), LOOP_COV)
+    assert outcome.accepted, outcome
+    g = backend.graph
+    assert (g.edge_i[-1], g.edge_j[-1]) == (k_i, k_j) and g.num_vertices == len(stamps)
+    R_true, t_true = gt_loop_closure(run, int(stamps[k_i]), int(stamps[k_j]))
+    np.testing.assert_allclose(g.measurement_rotations[-1], R_true, atol=1e-9)
+    np.testing.assert_allclose(g.measurement_translations[-1], t_true, atol=1e-9)
+    assert np.linalg.norm(t_true - gt_loop_closure(run, stamp_i, stamp_j)[1]) > 0.1  # the offset mattered
+    assert backend.statistics()["loop_closure_stamps_compensated"] == 2
+    assert np.all(np.linalg.eigvalsh(np.linalg.inv(g.information[-1]) - LOOP_COV) > 0)  # less certain than sent
+
+
+def test_compensation_between_samples_is_exact_where_the_interpolation_is():
+    # straight line in the world while spinning at a constant rate: exact under SO(3) x R^3 interpolation
+    n = 600
+    run = body_velocity_run(np.zeros(n - 1), np.full(n - 1, 0.4))
+    run.odom_t = run.gt_t = np.outer(np.arange(n) / RATE_HZ, [0.8, 0.3, 0.05])
+
+    def truth(stamp):
+        s = (stamp - START_NS) / NS
+        return rz(0.4 * s), s * np.array([0.8, 0.3, 0.05])
+
+    backend = PoseGraphBackend(BackendConfig(seal_delay_ns=0, keyframe_angle_rad=0.0, keyframe_interval_ns=0,
+                                             keyframe_distance_m=0.7))
+    feed(backend, run)
+    stamps, _, _ = backend.corrected_keyframes()
+    stamp_i = int(stamps[3]) - 3 * STEP_NS - STEP_NS // 3
+    stamp_j = int(stamps[-4]) + 5 * STEP_NS + STEP_NS // 2
+    assert backend.add_loop_closure(stamp_i, stamp_j, *se3.relative(*truth(stamp_i), *truth(stamp_j)),
+                                    LOOP_COV).accepted
+    g = backend.graph
+    assert (g.edge_i[-1], g.edge_j[-1]) == (3, len(stamps) - 4)
+    R_true, t_true = se3.relative(*truth(int(stamps[3])), *truth(int(stamps[-4])))
+    np.testing.assert_allclose(g.measurement_rotations[-1], R_true, atol=1e-9)
+    np.testing.assert_allclose(g.measurement_translations[-1], t_true, atol=1e-9)
+
+
+def test_compensated_covariance_matches_monte_carlo(rng):
+    """First-order propagation of ``A Z B`` against sampled right perturbations (standard parametrisation)."""
+    def random_pose(scale):
+        return se3.exp_so3(rng.normal(scale=0.8, size=3)), rng.normal(scale=scale, size=3)
+
+    def random_cov(sigma_t, sigma_q):
+        L = rng.normal(size=(6, 6)) * np.concatenate([np.full(3, sigma_t), np.full(3, sigma_q)])[:, None]
+        return L @ L.T / 6 + np.diag(np.concatenate([np.full(3, sigma_t), np.full(3, sigma_q)]) ** 2) / 4
+
+    Z, A, B = random_pose(8.0), random_pose(0.4), random_pose(0.4)
+    cov_z, cov_a, cov_b = random_cov(0.03, 0.004), random_cov(0.01, 0.002), random_cov(0.01, 0.003)
+    R_c, t_c, cov_c = compensate_loop_closure(*Z, cov_z, (*A, cov_a), (*B, cov_b))
+    ZR, Zt = se3.compose(*se3.compose(*A, *Z), *B)
+    np.testing.assert_allclose(R_c, ZR, atol=1e-12)
+    np.testing.assert_allclose(t_c, Zt, atol=1e-12)
+    m = 40_000
+
+    def perturbed(pose, cov):
+        return se3.compose(*pose, *se3.v2t_quat(rng.multivariate_normal(np.zeros(6), cov, size=m)))
+
+    sample = se3.compose(*se3.compose(*perturbed(A, cov_a), *perturbed(Z, cov_z)), *perturbed(B, cov_b))
+    delta = se3.t2v_quat(*se3.relative(R_c, t_c, *sample))
+    empirical = np.cov(delta.T)
+    assert np.linalg.norm(empirical - cov_c) < 0.03 * np.linalg.norm(cov_c)
+    # the inverse on its own
+    R_i, t_i, cov_i = invert_with_covariance(*A, cov_a)
+    sample = se3.inverse(*perturbed(A, cov_a))
+    delta = se3.t2v_quat(*se3.relative(R_i, t_i, *sample))
+    assert np.linalg.norm(np.cov(delta.T) - cov_i) < 0.03 * np.linalg.norm(cov_i)
+
+
+def test_message_covariance_source_compensates_with_the_cumulative_covariances():
+    n = 400
+    run = body_velocity_run(np.full(n - 1, 1.0), np.full(n - 1, 0.05))
+    per_step = np.diag([4e-6, 1e-6, 1e-6, 1e-8, 1e-8, 4e-8])  # odom-frame axes, anisotropic
+    cumulative = np.arange(n)[:, None, None] * per_step
+    cfg = BackendConfig(odometry_covariance_source="message", seal_delay_ns=0, keyframe_distance_m=1.0,
+                        keyframe_angle_rad=0.0, keyframe_interval_ns=0)
+    backend = PoseGraphBackend(cfg)
+    feed(backend, run, covariances=cumulative)
+    stamps, _, _ = backend.corrected_keyframes()
+    stamp_i, stamp_j = int(stamps[2]) + 6 * STEP_NS, int(stamps[-3]) - 7 * STEP_NS
+    Z = gt_loop_closure(run, stamp_i, stamp_j)
+    assert backend.add_loop_closure(stamp_i, stamp_j, *Z, LOOP_COV).accepted
+    i, i_off, j_off, j = (run.index_of(s) for s in (int(stamps[2]), stamp_i, stamp_j, int(stamps[-3])))
+    floor = std_cov([cfg.odometry_message_floor_sigma_translation_m] * 3,
+                    [cfg.odometry_message_floor_sigma_rotation_rad] * 3)
+
+    def forward(a, b):  # the back-end's message model for the motion a -> b, computed here independently
+        B = np.zeros((6, 6))
+        B[:3, :3] = B[3:, 3:] = run.odom_R[a].T
+        return (*se3.relative(run.odom_R[a], run.odom_t[a], run.odom_R[b], run.odom_t[b]),
+                loewner_max(B @ (cumulative[b] - cumulative[a]) @ B.T, floor))
+
+    _, _, expected = compensate_loop_closure(*Z, LOOP_COV, forward(i, i_off), forward(j_off, j))
+    np.testing.assert_allclose(np.linalg.inv(backend.graph.information[-1]), expected, rtol=1e-8, atol=1e-18)
+    assert backend.statistics()["default_covariances_used"] == 0
+
+
+def test_stamps_outside_the_bounded_odometry_history():
+    run = circle_run(40.0)
+    cfg = BackendConfig(seal_delay_ns=0, odometry_buffer_max_samples=50, odometry_history_max_samples=200)
+    backend = PoseGraphBackend(cfg)
+    feed(backend, run)
+    stats = backend.statistics()
+    assert stats["odometry_history_samples"] <= 200 and stats["odometry_history_dropped"] >= len(run.stamps) - 200
+    stamps, _, _ = backend.corrected_keyframes()
+    last = int(stamps[-1])
+    # near an old keyframe, within the tolerance: matched, but no odometry is left there to compensate
+    outcome = backend.add_loop_closure(int(stamps[1]) + STEP_NS, last, np.eye(3), np.zeros(3), LOOP_COV)
+    assert outcome.accepted
+    assert backend.statistics()["loop_closure_stamps_uncompensated"] == 1
+    # beyond the tolerance: cannot be compensated, so rejected, saying why
+    outcome = backend.add_loop_closure(int(stamps[1]) + 4 * STEP_NS, last, np.eye(3), np.zeros(3), LOOP_COV)
+    assert outcome.reason == "unmatched_stamp_i" and "no odometry" in outcome.detail
+
+
+def test_odometry_history_is_bounded_exact_at_samples_and_round_trips():
+    from pgo_chordal.odometry_history import BYTES_PER_SAMPLE, OdometryHistory
+
+    run = circle_run(200.0)  # 4001 samples
+    history = OdometryHistory(1000)
+    sizes = []
+    for k in range(len(run.stamps)):
+        history.append(int(run.stamps[k]), run.odom_R[k], run.odom_t[k], float(k))
+        sizes.append(history.nbytes)
+    assert BYTES_PER_SAMPLE == 112 and max(sizes) == 1000 * BYTES_PER_SAMPLE
+    assert 750 <= len(history) <= 1000 and history.dropped == len(run.stamps) - len(history)
+    np.testing.assert_array_equal(history.stamps, run.stamps[history.dropped:])
+    k = len(run.stamps) - 300
+    pose = history.pose_at(int(run.stamps[k]), 0)
+    assert pose.stamp_ns == run.stamps[k] and pose.path_length_m == k
+    np.testing.assert_array_equal(pose.R, run.odom_R[k])
+    np.testing.assert_array_equal(pose.t, run.odom_t[k])
+    assert history.pose_at(int(run.stamps[history.dropped]) - 2 * STEP_NS, STEP_NS) is None
+    restored = OdometryHistory.from_state(history.state(), 1000, keep_covariances=False)
+    np.testing.assert_array_equal(restored.stamps, history.stamps)
+    assert restored.dropped == history.dropped
+    np.testing.assert_array_equal(restored.sample(-1).R, history.sample(-1).R)
+
+
+# ------------------------------------------------------------ the sample bag and simulated drives, A/B
+GARAGE_BAG = Path(__file__).resolve().parents[1] / "bags" / "garage_sim.mcap"
+
+
+@dataclass
+class Drive:
+    """Odometry, loop closures (as sent) and ground truth of one drive, in arrival order."""
+
+    events: list  # ("odom", stamp, R, t, cov) | ("loop", stamp_i, stamp_j, R, t, cov)
+    gt_stamps: np.ndarray
+    gt_R: np.ndarray
+    gt_t: np.ndarray
+
+
+def bag_drive(path) -> Drive:
+    from msg_adapters.bag import deserialize, read_bag
+    from msg_adapters.loop_closure import parse_loop_closure
+    from msg_adapters.odometry import odometry_to_pose
+
+    events, gt = [], []
+    for message in read_bag(path, ["/odom", "/loop_closure", "/ground_truth"]):
+        msg = deserialize(message)
+        if message.topic == "/odom":
+            sample, _ = odometry_to_pose(msg)
+            events.append(("odom", sample.stamp_ns, sample.rotation, sample.translation, sample.covariance_standard))
+        elif message.topic == "/loop_closure":
+            c, _ = parse_loop_closure(msg)
+            events.append(("loop", c.stamp_i_ns, c.stamp_j_ns, c.rotation, c.translation, c.covariance_standard))
+        else:
+            p, q = msg.pose.pose.position, msg.pose.pose.orientation
+            gt.append((msg.header.stamp.sec * NS + msg.header.stamp.nanosec, q.x, q.y, q.z, q.w, p.x, p.y, p.z))
+    rows = np.array([g[1:] for g in gt])
+    return Drive(events, np.array([g[0] for g in gt], dtype=np.int64), se3.quat_to_rotmat(rows[:, :4]), rows[:, 4:])
+
+
+def sim_drive(seed: int) -> Drive:
+    from pgo_chordal.sim import SimConfig, simulate
+
+    run = simulate(SimConfig(), seed=seed)
+    lc = run.loop_closures
+    timed = [(int(s), 0, k) for k, s in enumerate(run.stamps_ns)] + [(int(s), 1, k) for k, s in
+                                                                      enumerate(lc.publish_stamp_ns)]
+    events = [("odom", int(run.stamps_ns[k]), run.odom_R[k], run.odom_t[k], None) if kind == 0 else
+              ("loop", int(lc.stamp_i_ns[k]), int(lc.stamp_j_ns[k]), lc.R[k], lc.t[k], lc.covariance_standard[k])
+              for _, kind, k in sorted(timed)]
+    return Drive(events, run.stamps_ns, run.gt_R, run.gt_t)
+
+
+def compensation_ab(drive: Drive) -> dict:
+    """Feed a drive through the back-end (node defaults, one batch optimisation at the end, which
+    reaches the incremental runs' optimum), then optimise the same graph with its loop closures
+    (a) compensated, as built, (b) uncompensated (the measurements and covariances as sent), and
+    both restricted to the closures the previous back-end accepted (no offset beyond the
+    tolerance: it rejected the others, and did not compensate). ATE of each against the truth."""
+    from pgo_chordal.commands.replay import trajectory_at
+    from pgo_chordal.graph import PoseGraph
+    from pgo_chordal.node_params import settings_from_values
+    from pgo_chordal.solver import Optimizer
+
+    cfg = replace(settings_from_values({}).backend, loop_closures_per_optimization=10**9)
+    backend = PoseGraphBackend(cfg)
+    sent = []
+    for event in drive.events:
+        if event[0] == "odom":
+            assert backend.add_odometry(*event[1:]).accepted
+        else:
+            assert backend.add_loop_closure(*event[1:]).accepted
+            sent.append(event[1:])
+    g = backend.graph_copy()
+    stamps, _, _ = backend.corrected_keyframes()
+    _, gt_R, gt_t = trajectory_at(stamps, drive.gt_stamps, drive.gt_R, drive.gt_t)
+    loops = np.flatnonzero(g.edge_kinds == EDGE_KIND_LOOP_CLOSURE)
+    assert len(loops) == len(sent)
+    offsets = np.array([[abs(si - stamps[g.edge_i[e]]), abs(sj - stamps[g.edge_j[e]])]
+                        for e, (si, sj, *_) in zip(loops, sent)])
+    old_accepted = offsets.max(axis=1) <= cfg.stamp_tolerance_ns
+    raw_R, raw_t = g.measurement_rotations.copy(), g.measurement_translations.copy()
+    raw_info = g.information.copy()
+    for e, (_, _, R, t, cov) in zip(loops, sent):
+        raw_R[e], raw_t[e], raw_info[e] = R, t, np.linalg.inv(cov)
+    true_R, true_t = se3.relative(gt_R[g.edge_i[loops]], gt_t[g.edge_i[loops]], gt_R[g.edge_j[loops]],
+                                  gt_t[g.edge_j[loops]])
+
+    def ate(compensated: bool, keep_loops: np.ndarray) -> float:
+        keep = np.ones(g.num_edges, dtype=bool)
+        keep[loops[~keep_loops]] = False
+        ZR, Zt, info = (g.measurement_rotations, g.measurement_translations, g.information) if compensated else (
+            raw_R, raw_t, raw_info)
+        graph = PoseGraph.from_arrays(g.ids, g.rotations, g.translations, g.fixed, g.edge_i[keep], g.edge_j[keep],
+                                      ZR[keep], Zt[keep], info[keep], g.edge_kinds[keep])
+        result = Optimizer(cfg.solver_options()).optimize(graph)
+        assert result.status == "converged", result.message
+        return absolute_trajectory_error(result.rotations, result.translations, gt_R, gt_t).position_rmse_m
+
+    _, odom_R, odom_t = backend.odometry_keyframes()
+    everything = np.ones(len(loops), dtype=bool)
+    return {
+        "stats": backend.statistics(), "offsets_ns": offsets, "old_accepted": old_accepted,
+        "edge_error_compensated_m": np.linalg.norm(g.measurement_translations[loops] - true_t, axis=1),
+        "edge_error_uncompensated_m": np.linalg.norm(raw_t[loops] - true_t, axis=1),
+        "ate_odometry": absolute_trajectory_error(odom_R, odom_t, gt_R, gt_t).position_rmse_m,
+        "ate_compensated_all": ate(True, everything), "ate_uncompensated_all": ate(False, everything),
+        "ate_compensated_old_set": ate(True, old_accepted), "ate_previous_backend": ate(False, old_accepted),
+    }
+
+
+def test_garage_bag_every_loop_closure_accepted_and_compensation_beats_no_compensation():
+    """bags/garage_sim.mcap through the back-end: all 45 closures are accepted (the previous back-end
+    rejected the 3 whose t_i lies 100 ms from the nearest keyframe), compensated edges are nearer to
+    the true keyframe-to-keyframe relative poses than the measurements as sent, and on the same
+    closures compensation lowers the ATE. Measured: ATE odometry 0.697 m; previous back-end (42 closures,
+    uncompensated) 0.189 m; the same 42 compensated 0.158 m; all 45 compensated 0.215 m, uncompensated
+    0.594 m. That the 3 extra closures raise the ATE of this realisation is not the compensation: given as
+    *exact* ground-truth measurements they raise it too (0.094 -> 0.202 m with the other 42 exact), and on
+    other seeds of the same simulated drive all closures compensated beat the previous back-end
+    (test below; seeds 1-6 measured: mean ATE 0.226 m against 0.285 m)."""
+    result = compensation_ab(bag_drive(GARAGE_BAG))
+    stats = result["stats"]
+    print({k: v for k, v in result.items() if k.startswith("ate")})
+    assert stats["loop_closures_received"] == stats["loop_closures_accepted"] == 45
+    assert stats["loop_closures_rejected"] == 0
+    assert int((~result["old_accepted"]).sum()) == 3  # what the previous back-end rejected
+    assert stats["loop_closure_stamps_compensated"] >= 30
+    comp, raw = result["edge_error_compensated_m"], result["edge_error_uncompensated_m"]
+    assert comp.mean() < 0.6 * raw.mean() and np.median(comp) < np.median(raw)
+    assert result["ate_compensated_old_set"] < 0.9 * result["ate_previous_backend"]
+    assert result["ate_compensated_all"] < 0.5 * result["ate_uncompensated_all"]
+    assert result["ate_compensated_all"] < 0.35 * result["ate_odometry"]
+
+
+@pytest.mark.parametrize("seed", [1, 3])
+def test_simulated_drives_compensation_beats_the_previous_backend(seed):
+    result = compensation_ab(sim_drive(seed))
+    print(seed, {k: v for k, v in result.items() if k.startswith("ate")})
+    assert result["stats"]["loop_closures_rejected"] == 0
+    assert (~result["old_accepted"]).sum() >= 1
+    assert result["ate_compensated_all"] < 0.9 * result["ate_previous_backend"]
 
 
 # ---------------------------------------------------------------------------------------- optimisation
@@ -673,6 +996,8 @@ def test_save_tum_and_g2o_round_trip(tmp_path):
     dict(loop_closures_per_optimization=0),
     dict(solver_error="huber"),
     dict(epsilon=0.0),
+    dict(loop_closure_match_window_ns=10_000_000),  # below the tolerance
+    dict(odometry_history_max_samples=100),  # below the insertion window's 2000
 ])
 def test_invalid_config_is_refused(change):
     with pytest.raises(PgoError):
