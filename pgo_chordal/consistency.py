@@ -26,6 +26,13 @@ arrived since the last optimisation:
    edge stays, disabled);
 4. re-optimise from the robust optimum with the final options (default: no kernel, i.e.
    the maximum-likelihood estimate over the accepted measurements).
+
+Measured (test/test_robust.py, simulated garage, 717 keyframes, 44 loop closures plus 5
+wrong ones, from odometry): position ATE 0.152 m without the wrong ones, 12.1 m (standard)
+/ 11.2 m (chordal, ``epsilon = 1e-6``) with them and no robust handling, 0.152 m with
+DCS + gate (exactly the 5 wrong ones rejected). The chordal error with ``epsilon = 0.1``
+needs care: see :mod:`pgo_chordal.robust` (its robust optimum is wrong; the gate then
+still rejected the 5 wrong closures, but 11 correct ones with them).
 """
 
 from __future__ import annotations

@@ -23,14 +23,25 @@ Cauchy, a chi2 value ``phi`` for DCS):
   chi2 instead, which is *not* the integral of its own weight;
   :func:`g2o_robust_chi2_per_edge` reproduces g2o's figure, :func:`cost` is what
   the solver minimises (its LM gain ratio and stopping test need the cost whose
-  gradient the weighted system is). For Huber and Cauchy both agree.
+  gradient the weighted system is). For Huber and Cauchy both agree. The weight is the
+  paper's (and g2o's original ``RobustKernelDCS``); the g2o in ``g2opy`` linearises DCS
+  with ``d(w s)/ds = 4 phi^2 (phi - s) / (phi + s)^3`` instead (measured: its GN step
+  matches ours with that weight to 1e-10), negative beyond ``phi``, i.e. an indefinite
+  system: not usable for Gauss-Newton.
 
 Defaults (:data:`DEFAULT_DELTA`): every kernel leaves an edge untouched up to the 95%
 quantile ``q = 12.59`` of chi2 with 6 degrees of freedom (an inlier's standard residual):
 Huber and Cauchy ``delta = sqrt(q)``, DCS ``phi = q``. In the *chordal* error ``s`` is the
 chordal Mahalanobis norm (12-D residual, unscented-projected 12x12 information with the
 ``epsilon`` floor): close to the standard ``s`` for small errors, different for large
-ones, so widths are in that metric.
+ones, so widths are in that metric. Caveat (measured on :mod:`pgo_chordal.sim`'s garage):
+with the default ``epsilon = 0.1`` every singular value of the 12-D covariance of a
+centimetre / sub-degree edge is below the floor, so ``Omega_bar ~ 10 I`` for *every* edge
+(odometry and loop closures alike): the metric no longer says that odometry is precise,
+satisfying a wrong loop closure by bending the odometry becomes the cheaper robust
+optimum, and no width separates outliers (DCS: ATE 11.6 m vs 0.22 m clean). With the
+paper's ``epsilon = 1e-6`` for anisotropic noise the chordal kernels behave as the
+standard ones (same ATE as the clean graph).
 
 Which edges: ``robust_edges = "loop_closures"`` (default) robustifies every edge *not*
 marked :data:`~pgo_chordal.graph.EDGE_KIND_ODOMETRY` (odometry is trusted), ``"all"``
