@@ -112,7 +112,24 @@ pgo_chordal:
     rerun_target: pgo_chordal_log.rrd
     # Minimum wall time [s] between Rerun keyframe updates outside optimisations (small .rrd files).
     rerun_keyframes_period_s: 1.0
+    # MCAP crash safety: at least every this long [s, steady clock] the pending messages are written and
+    # the file is made a complete MCAP (summary and footer rewritten after the data). After a SIGKILL the
+    # file opens with any MCAP reader and holds everything logged more than this long before. 0: only
+    # at shutdown (a killed node then leaves at most what filled whole 8 MiB chunks, recover=True only).
+    mcap_flush_interval_s: 1.0
     # Directory ~/save_graph writes graph.g2o and trajectory.tum (TUM: stamp x y z qx qy qz qw) into.
     output_directory: pgo_chordal_output
     # JSON summary written at shutdown (statistics, latencies, trajectory); "" = off.
     summary_path: ""
+
+    # --- crash safety: checkpoints and resume -------------------------------------------------
+    # Checkpoint file (.npz, one file written atomically: temporary file + fsync + rename): the whole
+    # back-end state (graph, keyframes, estimate, counters, odometry history, pending keyframes and
+    # loop closures); "" = no checkpoints. About 112 bytes per odometry sample held (8 MB per hour at 20 Hz).
+    checkpoint_path: ""
+    # Write the checkpoint each time this many more keyframes are in the graph, and always at shutdown;
+    # 0 = only at shutdown.
+    checkpoint_every_keyframes: 100
+    # Start from this checkpoint instead of an empty graph ("" = fresh start); then feed the odometry
+    # after the checkpoint's newest one (`pgo-chordal replay --resume-from FILE` does).
+    resume_from: ""

@@ -68,6 +68,7 @@ library, zstandard or lz4 on a damaged file becomes a :class:`~pgo_chordal.error
 
 from __future__ import annotations
 
+import copy
 import functools
 import heapq
 import importlib
@@ -77,16 +78,17 @@ import os
 import re
 import struct
 import warnings
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import yaml
-from mcap.data_stream import ReadDataStream
+from mcap.data_stream import ReadDataStream, RecordBuilder
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Message, Schema
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, MetadataIndex, Schema, SummaryOffset
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
@@ -267,6 +269,59 @@ def _qos_profiles_yaml(reliability: str, durability: str) -> str:
 
 
 # --------------------------------------------------------------------------- writer
+class _TailOverwritingStream:
+    """A file the MCAP writer appends to, which can hold a provisional tail (summary, footer).
+
+    :meth:`write_tail` writes bytes at the end and remembers where they start; the next
+    :meth:`write` first truncates the file there, so the data section continues as if the
+    tail had never been written, and :meth:`tell` reports that position meanwhile.
+    """
+
+    def __init__(self, stream) -> None:
+        self._stream = stream
+        self._tail_start: int | None = None
+
+    def write_tail(self, *pieces) -> None:
+        start = self.tell()
+        self._drop_tail()
+        for piece in pieces:
+            self._stream.write(piece)
+        self._tail_start = start
+
+    def _drop_tail(self) -> None:
+        if self._tail_start is not None:
+            self._stream.seek(self._tail_start)
+            self._stream.truncate()
+            self._tail_start = None
+
+    def write(self, data) -> int:
+        if not len(data):  # the writer's empty record flushes must not drop the tail
+            return 0
+        self._drop_tail()
+        return self._stream.write(data)
+
+    def tell(self) -> int:
+        return self._stream.tell() if self._tail_start is None else self._tail_start
+
+    def flush(self) -> None:
+        self._stream.flush()
+
+    def close(self) -> None:
+        self._stream.close()
+
+
+@functools.lru_cache(maxsize=64)
+def _parsed_qos(qos_yaml: str):
+    """The QoS YAML of a topic, parsed once (metadata() is built at every complete flush)."""
+    return yaml.safe_load(qos_yaml)
+
+
+def _write_text_atomically(path: Path, text: str) -> None:
+    partial = path.with_name(f".{path.name}.partial")
+    partial.write_text(text, encoding="utf-8")
+    os.replace(partial, path)
+
+
 @dataclass
 class _Topic:
     name: str
@@ -299,7 +354,7 @@ class BagWriter:
             self.file_path = self.path / f"{self.path.name}_0.mcap"
         try:
             self.file_path.parent.mkdir(parents=True, exist_ok=True)
-            self._stream = open(self.file_path, "wb")  # closed in close()
+            self._stream = _TailOverwritingStream(open(self.file_path, "wb"))  # closed in close()
         except OSError as exc:
             raise BagError(str(self.file_path), f"cannot create bag: {exc.strerror or exc}") from None
         self._writer = McapWriter(self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression],
@@ -310,6 +365,8 @@ class BagWriter:
         self._start_ns: int | None = None
         self._end_ns: int | None = None
         self._closed = False
+        self._chunk_index_bytes = bytearray()  # serialised chunk indexes of the interim summaries
+        self._chunk_indexes_serialised = 0
 
     # ---------------------------------------------------------------- topics
     def register_topic(self, topic: str, type_name: str, *, reliability: str = "reliable",
@@ -367,21 +424,107 @@ class BagWriter:
         self._start_ns = stamp_ns if self._start_ns is None else min(self._start_ns, stamp_ns)
         self._end_ns = stamp_ns if self._end_ns is None else max(self._end_ns, stamp_ns)
 
-    def flush(self) -> None:
+    def flush(self, complete: bool = False) -> None:
         """End the current chunk and hand everything written so far to the operating system.
 
         Afterwards the file holds every message written so far in complete chunks, so it
-        survives the process being killed: :func:`read_bag` with ``recover=True`` reads
-        it (an unfinished file has no summary or footer, so the strict reader refuses it).
-        mcap-python's ``Writer`` has no public way to end a chunk early, hence the call of
-        its private ``__finalize_chunk`` (checked to exist, so a renamed method fails loudly).
+        survives the process being killed (not a power loss: there is no ``fsync``).
+
+        ``complete=False``: the file then ends after the last chunk, with no summary or
+        footer; :func:`read_bag` with ``recover=True`` reads it, the strict reader and
+        ``rosbags`` (which needs the footer) refuse it.
+
+        ``complete=True``: the file is also made a **complete, valid rosbag2 MCAP** as of
+        now: after the data it gets the ``rosbag2`` metadata record, ``DataEnd``, a summary
+        section (schemas, channels, statistics, chunk and metadata indexes, summary offsets)
+        and the footer, exactly what :meth:`close` would write. Nothing is written after
+        it until the next chunk ends (messages wait in memory in the chunk being built), and
+        then the writer goes back to the end of the data and overwrites that tail. A process
+        killed at any moment therefore leaves the file complete as of its last flush
+        (strict reader, ``rosbags``, ``ros2 bag``, Foxglove), except while a chunk is being
+        written: then it is unfinished and ``recover=True`` reads every message up to the
+        last complete chunk. The chunk indexes are serialised once each and kept, so a flush
+        costs O(new chunks) of Python work plus writing the summary bytes (measured, 8 topics:
+        1.5 ms per flush at the start, 2.8 ms after 7200 chunks, i.e. an hour of flushes every
+        0.5 s).
         """
         self._check_open()
-        finalize_chunk = getattr(self._writer, "_Writer__finalize_chunk", None)
-        if finalize_chunk is None:
+        end_chunk = getattr(self._writer, "flush", None) or getattr(self._writer, "_Writer__finalize_chunk", None)
+        if end_chunk is None:
             raise BagError(str(self.file_path), "this mcap version has no way to end a chunk early")
-        finalize_chunk()
+        end_chunk()
+        if complete:
+            self._write_interim_summary()
         self._stream.flush()
+
+    def _write_interim_summary(self) -> None:
+        """Metadata, DataEnd, summary and footer after the data (:meth:`flush`), to be overwritten later."""
+        writer = self._writer
+        try:  # mcap-python keeps these privately; checked so that a renamed attribute fails loudly
+            schemas = writer._Writer__schemas
+            channels = writer._Writer__channels
+            statistics = writer._Writer__statistics
+            chunk_indexes = writer._Writer__chunk_indices
+            metadata_indexes = writer._Writer__metadata_indexes
+        except AttributeError as exc:
+            raise BagError(str(self.file_path), f"this mcap version hides its summary state ({exc})") from None
+        data_end = self._stream.tell()
+        records = RecordBuilder()
+        Metadata(name="rosbag2", metadata=self._rosbag2_metadata()).write(records)
+        interim_metadata = MetadataIndex(offset=data_end, length=records.count, name="rosbag2")
+        DataEnd(data_section_crc=0).write(records)  # the writer computes no data-section CRC
+        summary_start = data_end + records.count
+        for index in chunk_indexes[self._chunk_indexes_serialised:]:
+            one = RecordBuilder()
+            index.write(one)
+            self._chunk_index_bytes += one.end()
+        self._chunk_indexes_serialised = len(chunk_indexes)
+
+        # the summary in three pieces, so the (growing) chunk index section is written without a copy
+        head, tail = RecordBuilder(), RecordBuilder()
+        offsets: list[SummaryOffset] = []
+
+        def group(opcode: Opcode, start: int, length: int) -> None:
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + start, group_length=length))
+
+        for opcode, items in ((Opcode.SCHEMA, schemas.values()), (Opcode.CHANNEL, channels.values())):
+            start = head.count
+            for item in items:
+                item.write(head)
+            group(opcode, start, head.count - start)
+        interim_statistics = copy.copy(statistics)
+        interim_statistics.metadata_count += 1
+        interim_statistics.channel_message_counts = dict(statistics.channel_message_counts)
+        start = head.count
+        interim_statistics.write(head)
+        group(Opcode.STATISTICS, start, head.count - start)
+        chunk_section = memoryview(self._chunk_index_bytes)
+        group(Opcode.CHUNK_INDEX, head.count, len(chunk_section))
+        after_chunks = head.count + len(chunk_section)
+        for index in (*metadata_indexes, interim_metadata):
+            index.write(tail)
+        group(Opcode.METADATA_INDEX, after_chunks, tail.count)
+        summary_offset_start = summary_start + after_chunks + tail.count
+        for offset in offsets:
+            offset.write(tail)
+        pieces = [head.end(), chunk_section, tail.end()]
+        crc = 0
+        for piece in pieces:
+            crc = zlib.crc32(piece, crc)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start), crc)
+        footer = RecordBuilder()
+        Footer(summary_start=summary_start, summary_offset_start=summary_offset_start, summary_crc=crc).write(footer)
+        self._stream.write_tail(records.end(), *pieces, footer.end() + MCAP_MAGIC)
+        if self._directory is not None:
+            dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+            _write_text_atomically(self._directory / "metadata.yaml",
+                                   yaml.dump({"rosbag2_bagfile_information": self.metadata()}, Dumper=dumper,
+                                             sort_keys=False))
+
+    def _rosbag2_metadata(self) -> dict[str, str]:
+        # libyaml's emitter when present: the pure-Python one costs ~35 ms per flush for 8 topics
+        dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+        return {"serialized_metadata": yaml.dump(self.metadata(), Dumper=dumper, sort_keys=False)}
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """An MCAP Metadata record ``name`` of string key/values (e.g. how the bag was made)."""
@@ -412,7 +555,7 @@ class BagWriter:
                         "name": t.name,
                         "type": t.type_name,
                         "serialization_format": "cdr",
-                        "offered_qos_profiles": yaml.safe_load(t.qos_yaml),
+                        "offered_qos_profiles": _parsed_qos(t.qos_yaml),
                         "type_description_hash": type_hash(t.type_name),
                     },
                     "message_count": t.count,
@@ -439,7 +582,7 @@ class BagWriter:
         self._stream.close()
         if self._directory is not None:
             text = yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False)
-            (self._directory / "metadata.yaml").write_text(text, encoding="utf-8")
+            _write_text_atomically(self._directory / "metadata.yaml", text)
 
     def _check_open(self) -> None:
         if self._closed:

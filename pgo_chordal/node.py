@@ -33,6 +33,13 @@ publishes the path, markers and diagnostics. Timers use the steady clock, and ev
 the node writes comes from the messages, so ``use_sim_time`` only changes the ROS clock
 (the MCAP log times).
 
+Crash safety. With ``checkpoint_path`` set, right after the input that brings the graph to
+the next multiple of ``checkpoint_every_keyframes`` keyframes the executor snapshots the
+whole state (:meth:`PgoNode.checkpoint_state`: the back-end's plus the node's input counts)
+and the worker writes it atomically (:mod:`pgo_chordal.checkpoint`); at shutdown the final
+state is written too. ``resume_from`` starts the node from such a file. The MCAP log is made a
+complete file at least twice per ``mcap_flush_interval_s`` (:mod:`pgo_chordal.node_logging`).
+
 A rejected message (any :mod:`msg_adapters.validation` reason, or a back-end reason such
 as ``unmatched_stamp_i``) is counted per reason, warned about (rate-limited per reason,
 :class:`~pgo_chordal.node_state.WarningLimiter`) and changes nothing in the graph. An
@@ -76,6 +83,7 @@ from msg_adapters.validation import Reason
 
 from . import se3
 from .backend import PoseGraphBackend
+from .checkpoint import read_checkpoint, write_checkpoint
 from .errors import PgoError
 from .metrics import standard_chi2
 from .node_logging import NodeLogs
@@ -127,10 +135,15 @@ class PgoNode(Node):
         super().__init__(NODE_NAME, **kwargs)
         self.settings: NodeSettings = self._read_parameters()
         s = self.settings
-        self.backend = PoseGraphBackend(s.backend)
         self.shutdown_requested = threading.Event()
         self._started = time.monotonic()
         self._counters = InputCounters()
+        self.backend = self._start_backend()
+        self._checkpoint_every = s.checkpoint_every_keyframes if s.checkpoint_path else 0
+        self._checkpoint_next = self._next_checkpoint_at(self.backend.num_keyframes)
+        self._checkpoint_pending: tuple[dict, dict] | None = None
+        self._checkpoints_written = 0
+        self._last_checkpoint_keyframes: int | None = None
         self._latency = LatencyTracker()
         self._warnings = WarningLimiter(s.warning_throttle_s)
         # _intake_lock makes "loop closure accepted" and "job snapshot" atomic for the latency bookkeeping;
@@ -166,6 +179,10 @@ class PgoNode(Node):
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(s.diagnostics_period_s, self._publish_diagnostics_guarded, clock=steady)
         self.create_timer(s.input_count_period_s, self._publish_input_count, clock=steady)
+        if self._logs.flush_check_period_s is not None:
+            self.create_timer(self._logs.flush_check_period_s, self._logs.flush_if_due, clock=steady)
+        if s.resume_from:
+            self._path_dirty = True  # the resumed graph's path goes out (latched) before any new input
 
         self._worker = threading.Thread(target=self._worker_loop, name="pgo_chordal optimiser", daemon=True)
         self._worker.start()
@@ -187,6 +204,56 @@ class PgoNode(Node):
             self.declare_parameter(spec.name, spec.default, descriptor)
         values = {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS}
         return settings_from_values(values)
+
+    # ================================================================ checkpoints
+    def _start_backend(self) -> PoseGraphBackend:
+        """A fresh back-end, or the one of ``resume_from`` (raises :class:`PgoError` if unusable)."""
+        s = self.settings
+        if not s.resume_from:
+            return PoseGraphBackend(s.backend)
+        arrays, meta = read_checkpoint(s.resume_from)
+        backend = PoseGraphBackend.from_checkpoint(arrays, meta, s.backend)
+        self._counters.restore(meta.get("node", {}).get("inputs", {}))
+        differences = backend.config_differences(meta)
+        if differences:
+            self.get_logger().warning(f"resuming {s.resume_from} with other settings than it was written with: "
+                                      f"{', '.join(differences)} (the result differs from an uninterrupted run)")
+        stats = backend.statistics()
+        self.get_logger().info(f"resumed from {s.resume_from}: {stats['keyframes']} keyframes, {stats['edges']} edges, "
+                               f"odometry up to {meta.get('last_odometry_stamp_ns')} ns, "
+                               f"{stats['loop_closures_pending']} loop closures pending")
+        return backend
+
+    def _next_checkpoint_at(self, keyframes: int) -> int | None:
+        every = self._checkpoint_every
+        return None if not every else (keyframes // every + 1) * every
+
+    def checkpoint_state(self) -> tuple[dict, dict]:
+        """The back-end's checkpoint plus the node's own section (input counts) in ``meta["node"]``."""
+        arrays, meta = self.backend.checkpoint_state()
+        meta["node"] = {"inputs": self._counters.snapshot(), "wall_time": time.time(),
+                        "parameters": {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS}}
+        return arrays, meta
+
+    def _maybe_checkpoint(self) -> None:
+        """After an input: snapshot now (executor thread, consistent with the inputs) and let the worker write it."""
+        if self._checkpoint_next is None or self.backend.num_keyframes < self._checkpoint_next:
+            return
+        self._checkpoint_next = self._next_checkpoint_at(self.backend.num_keyframes)
+        snapshot = self.checkpoint_state()
+        with self._wake:
+            self._checkpoint_pending = snapshot  # a newer snapshot supersedes one not written yet
+            self._wake.notify()
+
+    def _write_checkpoint(self, snapshot: tuple[dict, dict]) -> None:
+        arrays, meta = snapshot
+        try:
+            write_checkpoint(self.settings.checkpoint_path, arrays, meta)
+        except (OSError, PgoError) as exc:  # a failed checkpoint is reported, the node goes on
+            self.get_logger().error(f"checkpoint {self.settings.checkpoint_path} not written: {exc}")
+            return
+        self._checkpoints_written += 1
+        self._last_checkpoint_keyframes = int(meta["keyframes_sealed"])
 
     # ================================================================ inputs
     def _log_stamp(self, fallback_ns: int) -> int:
@@ -219,6 +286,10 @@ class PgoNode(Node):
                                     + traceback.format_exc())
         finally:
             self._counters.count_taken()
+        try:
+            self._maybe_checkpoint()
+        except Exception as exc:
+            self.get_logger().error(f"checkpoint snapshot failed: {type(exc).__name__}: {exc}")
 
     def _on_odometry(self, data: bytes) -> None:
         self._counters.count_received("odometry")
@@ -324,7 +395,7 @@ class PgoNode(Node):
     # ================================================================ worker
     def _work_pending(self) -> bool:
         """Called with ``_wake`` held."""
-        if self._waiters or self.backend.optimization_due():
+        if self._waiters or self._checkpoint_pending is not None or self.backend.optimization_due():
             return True
         return self._path_dirty and time.monotonic() >= self._path_due_at
 
@@ -337,8 +408,11 @@ class PgoNode(Node):
                 if self._stopping:
                     return
                 waiters, self._waiters = self._waiters, []
+                checkpoint, self._checkpoint_pending = self._checkpoint_pending, None
                 self._busy = True
             try:
+                if checkpoint is not None:
+                    self._write_checkpoint(checkpoint)
                 self._work_once(waiters)
             except Exception as exc:  # the worker must report, not die
                 self.get_logger().error(f"optimisation worker: {type(exc).__name__}: {exc}")
@@ -458,7 +532,10 @@ class PgoNode(Node):
         with self._wake:
             idle = not (self._busy or self._waiters or self._path_dirty)
         idle = idle and not backend_stats["optimization_running"] and not self.backend.optimization_due()
-        return node_statistics(backend_stats, inputs, self._latency.summary(), idle)
+        stats = node_statistics(backend_stats, inputs, self._latency.summary(), idle)
+        stats["checkpoints_written"] = self._checkpoints_written
+        stats["last_checkpoint_keyframes"] = self._last_checkpoint_keyframes
+        return stats
 
     def _publish_diagnostics(self) -> None:
         stats = self.statistics()
@@ -528,6 +605,8 @@ class PgoNode(Node):
         for waiter in waiters:
             waiter.finish(False, "the node is shutting down")
         self._worker.join()
+        if self.settings.checkpoint_path:  # the final state, superseding any snapshot not written yet
+            self._write_checkpoint(self.checkpoint_state())
         try:
             self._publish_diagnostics()
         except Exception as exc:  # the context may already be shut down
@@ -550,7 +629,7 @@ def main(args: list[str] | None = None) -> int:
     try:
         node = PgoNode()
     except PgoError as exc:
-        print(f"pgo_node: invalid parameters: {exc}", file=sys.stderr)
+        print(f"pgo_node: cannot start: {exc}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
 

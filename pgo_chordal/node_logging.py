@@ -13,6 +13,19 @@ MCAP (:class:`msg_adapters.bag.BagWriter`: ``ros2msg`` schemas, ``cdr`` messages
   solver and wall time, keyframes, edges, coalesced loop closures, carried-over
   keyframes, and the loop-closure latencies of that run.
 
+Crash safety (``mcap_flush_interval_s``, default 1 s): messages wait in memory in the chunk
+being built; whenever there are some and half the interval has passed since the last flush
+(checked at every write and by a node timer of that period), the chunk is written and the
+file made a complete MCAP as of now (:meth:`msg_adapters.bag.BagWriter.flush` with
+``complete=True``: metadata, summary and footer after the data, overwritten by the next
+chunk). After a SIGKILL the file is therefore a valid rosbag2 MCAP (``rosbags``, ``ros2
+bag``, Foxglove, :func:`msg_adapters.bag.read_bag`) holding everything logged more than one
+interval before the kill -- flushing twice per interval keeps that true even when the kill
+lands in the middle of a flush, when only ``read_bag(..., recover=True)`` reads the file, up
+to the previous flush. Chunks are at most :data:`MCAP_CHUNK_BYTES` (8 MiB: a chunk ends
+early only past that). No ``fsync``: a killed process loses nothing the kernel has, a power
+loss may.
+
 Log times are those a rosbag2 recorder would write: the node's ROS clock at the moment of
 logging (the bag's time during a replay with ``use_sim_time``, the wall clock live), or
 the message's own stamp before the clock has started.
@@ -39,7 +52,9 @@ import numpy as np
 
 from .node_params import NodeSettings
 
-__all__ = ["NodeLogs"]
+__all__ = ["MCAP_CHUNK_BYTES", "NodeLogs"]
+
+MCAP_CHUNK_BYTES = 8 << 20
 
 
 class NodeLogs:
@@ -52,11 +67,14 @@ class NodeLogs:
         self._rerun = None
         self._last_rerun_keyframes = -float("inf")
         self._rerun_period = settings.rerun_keyframes_period_s
+        self._flush_interval = float(settings.mcap_flush_interval_s)
+        self._last_flush = time.monotonic()
+        self._unflushed = False
         if settings.log_mcap:
             from msg_adapters.bag import BagWriter
 
             # canonical_cdr=False: inputs are written as received; re-encoding outputs would only cost time
-            self._bag = BagWriter(settings.mcap_path, canonical_cdr=False)
+            self._bag = BagWriter(settings.mcap_path, canonical_cdr=False, chunk_size=MCAP_CHUNK_BYTES)
         if settings.log_rerun:
             from .rerun_recorder import RerunRecorder
 
@@ -84,12 +102,35 @@ class NodeLogs:
         with self._lock:
             if self._bag is not None:
                 self._guard_bag(lambda: self._bag.write_serialized(topic, type_name, data, max(int(stamp_ns), 0)))
+                self._unflushed = True
+                self._flush_if_due()
 
     def write(self, topic: str, msg: Any, stamp_ns: int) -> None:
         """An rclpy message the node published."""
         with self._lock:
             if self._bag is not None:
                 self._guard_bag(lambda: self._bag.write(topic, msg, max(int(stamp_ns), 0)))
+                self._unflushed = True
+                self._flush_if_due()
+
+    @property
+    def flush_check_period_s(self) -> float | None:
+        """How often the node should call :meth:`flush_if_due` (``None``: no periodic flush)."""
+        return self._flush_interval / 2 if (self._bag is not None and self._flush_interval > 0) else None
+
+    def flush_if_due(self) -> None:
+        """Write pending messages and complete the file, when due (module docstring, "Crash safety")."""
+        with self._lock:
+            self._flush_if_due()
+
+    def _flush_if_due(self) -> None:
+        if self._bag is None or not self._unflushed or self._flush_interval <= 0:
+            return
+        now = time.monotonic()
+        if now - self._last_flush < self._flush_interval / 2:
+            return
+        self._guard_bag(lambda: self._bag.flush(complete=True))
+        self._last_flush, self._unflushed = now, False
 
     def _guard_bag(self, action: Callable[[], None]) -> None:
         try:

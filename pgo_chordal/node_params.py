@@ -112,8 +112,18 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     _P("rerun_target", "pgo_chordal_log.rrd", "Rerun recording: a .rrd path or a viewer URL (rerun+http://...)."),
     _P("rerun_keyframes_period_s", 1.0,
        "Minimum wall time [s] between Rerun keyframe updates outside optimisations (keeps .rrd files small)."),
+    _P("mcap_flush_interval_s", 1.0,
+       "MCAP log: at least every this long [s, steady clock] the pending messages are written and the file is "
+       "made a complete MCAP (summary, footer); after a crash everything older is readable. 0: only at shutdown."),
     _P("output_directory", "pgo_chordal_output", "Directory ~/save_graph writes graph.g2o and trajectory.tum into."),
     _P("summary_path", "", "JSON summary written at shutdown (statistics, latencies, trajectory); '' = off."),
+    # -- crash safety
+    _P("checkpoint_path", "",
+       "Checkpoint file (.npz, written atomically): the whole back-end state, to resume from; '' = no checkpoints."),
+    _P("checkpoint_every_keyframes", 100,
+       "Write the checkpoint each time this many more keyframes are in the graph, and at shutdown; "
+       "0 = only at shutdown."),
+    _P("resume_from", "", "Start from this checkpoint file instead of an empty graph; '' = fresh start."),
 )
 _BY_NAME = {p.name: p for p in PARAMETERS}
 
@@ -141,6 +151,10 @@ class NodeSettings:
     rerun_keyframes_period_s: float
     output_directory: str
     summary_path: str
+    mcap_flush_interval_s: float
+    checkpoint_path: str
+    checkpoint_every_keyframes: int
+    resume_from: str
 
     @property
     def log_mcap(self) -> bool:
@@ -171,12 +185,14 @@ def _settings(values: Mapping[str, Any]) -> NodeSettings:
     for spec in PARAMETERS:
         if spec.choices and v[spec.name] not in spec.choices:
             raise PgoError(f"parameter {spec.name} must be one of {', '.join(spec.choices)}, got {v[spec.name]!r}")
-    for name in ("path_publish_period_s", "rerun_keyframes_period_s", "warning_throttle_s"):
+    for name in ("path_publish_period_s", "rerun_keyframes_period_s", "warning_throttle_s", "mcap_flush_interval_s"):
         if not float(v[name]) >= 0:
             raise PgoError(f"parameter {name} must be >= 0, got {v[name]!r}")
     for name in ("diagnostics_period_s", "input_count_period_s"):
         if not float(v[name]) > 0:
             raise PgoError(f"parameter {name} must be > 0, got {v[name]!r}")
+    if int(v["checkpoint_every_keyframes"]) < 0:
+        raise PgoError(f"parameter checkpoint_every_keyframes must be >= 0, got {v['checkpoint_every_keyframes']!r}")
     if int(v["qos_depth"]) < 1:
         raise PgoError(f"parameter qos_depth must be >= 1, got {v['qos_depth']!r}")
     backend = BackendConfig(

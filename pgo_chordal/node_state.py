@@ -91,6 +91,18 @@ class InputCounters:
                 "taken": self.taken,
             }
 
+    def restore(self, snapshot: dict) -> None:
+        """Continue the counts of a :meth:`snapshot` (a resumed node), except ``taken``.
+
+        ``taken`` stays this process's own: a replayer paces itself by it against what *it*
+        has published, so it starts from zero in every process.
+        """
+        with self._lock:
+            self.received = Counter(snapshot.get("received", {}))
+            for name in INPUTS:
+                self.rejected[name] = Counter(snapshot.get("rejected", {}).get(name, {}))
+            self.all_zero_covariance = Counter(snapshot.get("all_zero_covariance", {}))
+
 
 def percentile(values, q: float) -> float | None:
     """``numpy.percentile`` (linear) of ``values``, ``None`` when empty."""

@@ -11,14 +11,17 @@ What it does, in order:
 3. starts ``python -m pgo_chordal.node --ros-args --params-file YAML -p use_sim_time:=true
    -p log_backend:=... -p summary_path:=...`` and waits until its subscriptions, its
    ``~/input_count`` and its services are matched;
-4. publishes every message through real rclpy publishers, with ``/clock`` set to each
+4. publishes every message (with ``--resume-from FILE`` only those after the checkpoint,
+   :func:`messages_after_checkpoint`) through real rclpy publishers, with ``/clock`` set to each
    message's log time first: at ``--rate`` times real time (1.0 by default) or as fast as
    the node takes them (``--fast``). It **never drops**: reliable QoS, history deeper than
    the window, and at most ``--window`` messages in flight, counted against the node's
    ``~/input_count`` (messages it has fully processed). It also keeps the bag's order
    *across* topics: each topic is a separate DDS stream the node's executor serves in its
    own order, so at every topic switch (before and after each loop closure) the replayer
-   waits until the node has taken everything sent before;
+   waits until the node has taken everything sent before. With ``--settle`` it also waits,
+   after each loop closure, until the node is idle: the optimisation schedule then depends on
+   the bag only (what makes a resumed run end like an uninterrupted one);
 5. waits until the node is idle (its ``/diagnostics`` say every message sent was taken,
    no optimisation is running or due and the path is published). Loop closures that
    arrived during a run are optimised by the node itself (coalesced into its next run);
@@ -50,6 +53,7 @@ import json
 import os
 import random
 import signal
+import struct
 import subprocess
 import sys
 import tempfile
@@ -70,7 +74,9 @@ __all__ = [
     "ReplayClient",
     "ReplayError",
     "default_params_file",
+    "header_stamp_ns",
     "load_bag",
+    "messages_after_checkpoint",
     "ros_environment",
     "trajectory_at",
 ]
@@ -130,6 +136,43 @@ def load_bag(path, odom_topic: str = "/odom", loop_closure_topic: str = "/loop_c
         contents.gt_R = se3.quat_to_rotmat(rows[:, :4])
         contents.gt_t = rows[:, 4:]
     return contents
+
+
+def header_stamp_ns(cdr: bytes) -> int:
+    """``header.stamp`` of a serialised message that starts with a ``std_msgs/Header`` (Odometry,
+    PoseWithCovarianceStamped, ...), read from the CDR bytes: after the 4-byte encapsulation header
+    (``00 01`` little endian, ``00 00`` big endian) come ``sec`` (int32) and ``nanosec`` (uint32)."""
+    if len(cdr) < 12 or cdr[0] != 0 or cdr[1] not in (0, 1):
+        raise ReplayError(f"not a CDR message with a header ({len(cdr)} bytes)")
+    sec, nanosec = struct.unpack("<iI" if cdr[1] == 1 else ">iI", cdr[4:12])
+    return sec * 1_000_000_000 + nanosec
+
+
+def messages_after_checkpoint(messages, meta: dict, odom_topic: str = "/odom",
+                              loop_closure_topic: str = "/loop_closure") -> list:
+    """What a node resumed from a checkpoint (its ``meta``) still has to be fed, in bag order.
+
+    The odometry messages stamped after the checkpoint's newest odometry, and the loop closures
+    after the ones the checkpointed node had received (it counts every message of that topic, valid
+    or not): with a replay that keeps the bag's order across topics, this is exactly the rest of the
+    bag after the message the checkpoint was taken at.
+    """
+    last_odometry = meta.get("last_odometry_stamp_ns")
+    if last_odometry is None:
+        last_odometry = -1
+    skip_loops = int(meta.get("node", {}).get("inputs", {}).get("received", {}).get("loop_closure", 0))
+    rest, loops_seen = [], 0
+    for message in messages:
+        if message.topic == odom_topic:
+            if header_stamp_ns(message.data) > last_odometry:
+                rest.append(message)
+        elif message.topic == loop_closure_topic:
+            loops_seen += 1
+            if loops_seen > skip_loops:
+                rest.append(message)
+        else:
+            rest.append(message)
+    return rest
 
 
 def trajectory_at(stamps_ns, ref_stamps_ns, ref_R, ref_t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -314,8 +357,14 @@ class ReplayClient:
                 node.check_alive()
 
     def play(self, messages, rate: float | None, node: NodeProcess | None = None, progress=None,
-             stall_timeout_s: float = 120.0) -> None:
-        """Publish ``messages`` (raw CDR) with ``/clock``; ``rate=None`` is as fast as the node takes them."""
+             stall_timeout_s: float = 120.0, settle_after: str | None = None, on_published=None) -> None:
+        """Publish ``messages`` (raw CDR) with ``/clock``; ``rate=None`` is as fast as the node takes them.
+
+        ``settle_after`` (a topic, e.g. the loop closures'): after each message of it, wait until the
+        node is idle (:meth:`wait_idle`) before the next one, so every optimisation runs on exactly the
+        messages before it and nothing arrives during a run: the optimisation schedule, hence the
+        result, depends on the bag only, not on timing. ``on_published(count)`` after each message.
+        """
         from msg_adapters.stamps import ns_to_stamp
 
         if not messages:
@@ -337,6 +386,11 @@ class ReplayClient:
                 self._last_clock = message.stamp_ns
             self._publishers[message.topic].publish(message.data)
             self.published += 1
+            if on_published is not None:
+                on_published(self.published)
+            if settle_after is not None and message.topic == settle_after:
+                self.wait_taken(node, stall_timeout_s)
+                self.wait_idle(node, stall_timeout_s)
             if progress is not None:
                 progress(self.published, len(messages), message.stamp_ns - first_stamp, self.taken)
 
@@ -417,6 +471,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="messages in flight at most (not yet taken by the node; default 100)")
     parser.add_argument("--timeout", type=float, default=300.0, help="seconds to wait for the node at each phase")
     parser.add_argument("--node-log", help="write the node's log output to this file (default: stderr)")
+    parser.add_argument("--settle", action="store_true",
+                        help="after each loop closure wait until the node is idle: a deterministic optimisation "
+                             "schedule (the result depends on the bag only)")
+    parser.add_argument("--checkpoint", metavar="FILE", help="the node checkpoints its graph to FILE (checkpoint_path)")
+    parser.add_argument("--resume-from", metavar="FILE",
+                        help="start the node from this checkpoint and play only the rest of the bag")
     parser.add_argument("--odom-topic", default="/odom")
     parser.add_argument("--loop-closure-topic", default="/loop_closure")
     parser.add_argument("--ground-truth-topic", default="/ground_truth")
@@ -495,6 +555,15 @@ def replay(args: argparse.Namespace) -> dict:
             overrides["rerun_target"] = args.rerun if "://" in args.rerun else str(Path(args.rerun).resolve())
         if args.save_graph:
             overrides["output_directory"] = str(Path(args.save_graph).resolve())
+        if args.checkpoint:
+            overrides["checkpoint_path"] = str(Path(args.checkpoint).resolve())
+        messages = bag.messages
+        if args.resume_from:
+            from ..checkpoint import read_checkpoint
+
+            overrides["resume_from"] = str(Path(args.resume_from).resolve())
+            messages = messages_after_checkpoint(messages, read_checkpoint(args.resume_from)[1], args.odom_topic,
+                                                 args.loop_closure_topic)
         overrides.update(_parse_overrides(args.param))
         remaps = {"odom": args.odom_topic, "loop_closure": args.loop_closure_topic}
         node_log = open(args.node_log, "w") if args.node_log else None  # closed in the finally below
@@ -505,7 +574,9 @@ def replay(args: argparse.Namespace) -> dict:
             client = ReplayClient(bag.topics, window=args.window)
             client.wait_for_node(node, args.timeout)
             play_start = time.monotonic()
-            client.play(bag.messages, None if args.fast else args.rate, node, _Progress(), args.timeout)
+            if messages:
+                client.play(messages, None if args.fast else args.rate, node, _Progress(), args.timeout,
+                            settle_after=args.loop_closure_topic if args.settle else None)
             client.wait_taken(node, args.timeout)
             play_seconds = time.monotonic() - play_start
             client.wait_idle(node, args.timeout)
