@@ -142,7 +142,9 @@ def test_node_exits_cleanly_and_took_every_message(sample_run):
     assert summary["odometry_received"] == n_odom and summary["loop_closures_received"] == n_loop == 45
     assert summary["input_messages_taken"] == n_odom + n_loop
     assert summary["odometry_rejected"] == 0
-    assert summary["loop_closures_accepted"] >= 40
+    # every loop closure: stamps off their keyframes are moved onto them with the odometry (backend.py)
+    assert summary["loop_closures_accepted"] == 45 and summary["loop_closures_rejected"] == 0
+    assert summary["loop_closure_stamps_compensated"] >= 30
     assert summary["optimizations"] >= 1 and summary["optimizations_fatal"] == 0
 
 
@@ -242,7 +244,8 @@ def test_replay_fast_reaches_the_offline_optimum_of_the_saved_graph(ros_env, tmp
                 "latency_ms_p50", "latency_ms_p95"):
         assert result[key] is not None, key
     assert result["ros_domain_id"] == int(DOMAIN_ID)
-    assert result["loop_closures_received"] == 45 and result["odometry_received"] == 5497
+    assert result["loop_closures_received"] == result["loop_closures_accepted"] == 45
+    assert result["odometry_received"] == 5497
     assert len(result["optimization_seconds"]) == result["optimizations"] >= 1
     assert result["ate_position_m_optimized"] <= 0.5 * result["ate_position_m_odometry"]
     assert "[replay]" in done.stderr  # progress line
