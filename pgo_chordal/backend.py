@@ -75,9 +75,18 @@ them; ``"fixed"``: one edge's covariance, the model having no notion of length; 
 the right end of the product with the adjoint (first order, :func:`compensate_loop_closure`).
 It is not negligible: with the default sigmas (0.05 m per sqrt(m)) an offset over 0.5 m of
 path adds a 0.035 m sigma to a loop closure of 0.1 m. A stamp equal to its keyframe's is
-used as is (no composition, bit-identical). A stamp within the tolerance of a keyframe but
-outside the odometry history (dropped from its old end) is used uncompensated and counted
-(``loop_closure_stamps_uncompensated``).
+used as is (no composition, bit-identical). A stamp within the tolerance of a keyframe with
+no odometry known at it (older than the history, dropped from its old end, or just after the
+newest sample) is used uncompensated and counted (``loop_closure_stamps_uncompensated``).
+
+Checkpoints
+-----------
+
+:meth:`PoseGraphBackend.checkpoint_state` returns everything needed to go on (graph, estimate,
+sealed and pending keyframes, odometry history, counters, optimisation records and state) as
+arrays plus a JSON-ready dictionary; :meth:`PoseGraphBackend.from_checkpoint` rebuilds the
+back-end from them (:mod:`pgo_chordal.checkpoint` writes them as one file). Fed the same inputs
+afterwards, it computes what the uninterrupted back-end computes.
 
 Odometry edge information
 -------------------------

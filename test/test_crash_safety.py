@@ -303,8 +303,7 @@ def test_the_checkpoint_of_the_killed_node_loads_and_is_recent(crash):
     assert stats["edges"] == stats["keyframes"] - 1 + stats["loop_closure_edges"] and stats["loop_closure_edges"] >= 1
     # written at the 40-keyframe steps: at most two steps (one written, one maybe still queued) behind the kill
     inputs = meta["node"]["inputs"]["received"]
-    taken_at_kill = crash["progress"][-1][1]
-    assert 0 < taken_at_kill - (inputs["odometry"] + inputs.get("loop_closure", 0)) < 500
+    assert 0 <= crash["cut"] - (inputs["odometry"] + inputs.get("loop_closure", 0)) < 500
     # the rest of the bag: odometry after the newest checkpointed one, the loop closures not received
     rest = crash["rest"]
     assert all(header_stamp_ns(m.data) > meta["last_odometry_stamp_ns"] for m in rest if m.topic == "/odom")
