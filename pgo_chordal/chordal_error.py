@@ -59,18 +59,24 @@ def relative_residuals(RA, tA, Z_flat) -> np.ndarray:
     return flatten(RA, tA) - Z_flat
 
 
-def _skew_stack_map() -> np.ndarray:
-    """Constant ``(13, 72)`` map from ``(a_0, a_1, a_2, a_3, 1)`` to the flattened ``(12, 6)`` matrix
-    ``P = [[0, -[a_0]_x], [0, -[a_1]_x], [0, -[a_2]_x], [I, -[a_3]_x]]``."""
+def _skew_stack_map() -> tuple[np.ndarray, np.ndarray]:
+    """Where each entry of the flattened ``(12, 6)`` matrix
+    ``P = [[0, -[a_0]_x], [0, -[a_1]_x], [0, -[a_2]_x], [I, -[a_3]_x]]`` comes from.
+
+    Every entry is one entry of ``(a_0, a_1, a_2, a_3, 1)`` times a sign in ``{-1, 0, 1}``:
+    returns ``(source (72,), sign (72,))``.
+    """
     E = np.zeros((13, 12, 6))
     for k in range(4):
         for n in range(3):
             E[3 * k + n, 3 * k:3 * k + 3, 3:] = -skew(np.eye(3)[n])
     E[12, 9:, :3] = np.eye(3)
-    return E.reshape(13, 72)
+    E = E.reshape(13, 72)
+    assert np.all(np.count_nonzero(E, axis=0) <= 1)
+    return np.argmax(np.abs(E), axis=0), E.sum(axis=0)
 
 
-_SKEW_STACK_MAP = _skew_stack_map()
+_P_SOURCE, _P_SIGN = _skew_stack_map()
 
 
 def jacobian_j(Ri, Rj, tj) -> np.ndarray:
@@ -79,9 +85,11 @@ def jacobian_j(Ri, Rj, tj) -> np.ndarray:
     Rows 0..8 use the columns ``c`` of ``R_j``, rows 9..11 use ``t_j``: each block is
     ``-R_i^T [c]_x``; rows 9..11 of the ``dt`` columns are ``R_i^T``. With
     ``R^T [c]_x = [R^T c]_x R^T`` this is ``J_j = P blockdiag(R_i^T, R_i^T)``, where ``P``
-    (see :func:`_skew_stack_map`) is linear in ``a = (R_i^T R_j, R_i^T t_j)`` (columns
-    of the relative rotation, then the translation): one small GEMM and one batched
-    6x6 product instead of per-entry arithmetic on 3-element inner loops.
+    (see :func:`_skew_stack_map`) holds signed copies of ``a = (R_i^T R_j, R_i^T t_j)``
+    (columns of the relative rotation, then the translation): one gather and one batched
+    6x6 product instead of per-entry arithmetic on 3-element inner loops. (No
+    multi-threaded BLAS call: on a loaded 2-core machine OpenBLAS's spinning worker
+    threads would slow the whole iteration down.)
     """
     Ri, Rj, tj = np.asarray(Ri, dtype=float), np.asarray(Rj, dtype=float), np.asarray(tj, dtype=float)
     batch = Rj.shape[:-2]
@@ -91,7 +99,7 @@ def jacobian_j(Ri, Rj, tj) -> np.ndarray:
     a[:, :9] = np.swapaxes(Rit @ Rj.reshape(m, 3, 3), -1, -2).reshape(m, 9)
     a[:, 9:12] = (Rit @ tj.reshape(m, 3, 1))[..., 0]
     a[:, 12] = 1.0
-    P = (a @ _SKEW_STACK_MAP).reshape(m, 12, 6)
+    P = (np.take(a, _P_SOURCE, axis=1) * _P_SIGN).reshape(m, 12, 6)
     D = np.zeros((m, 6, 6))
     D[:, :3, :3] = Rit
     D[:, 3:, 3:] = Rit

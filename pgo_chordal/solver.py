@@ -8,7 +8,8 @@ Conventions:
   (``X <- X v2t(dx)``); ``chordal``: paper eq. 13 with the 12x12 information
   projected by the unscented transform (:mod:`pgo_chordal.information`), Euler
   increments on the left (``X <- ev2t(dx) X``); ``chordal-then-standard``: the chordal
-  run, then ``finish_iterations`` standard iterations from its result.
+  run (stopped at a relative chi2 change of ``chordal_phase_tolerance``), then up to
+  ``finish_iterations`` standard iterations from its result.
 * Every iteration records the **standard chi2** (for chordal runs: the paper's
   "chordal reprojected chi2") besides the optimised error's own chi2.
 * A step that produces non-finite numbers, or a system matrix that is not positive
@@ -92,6 +93,10 @@ class SolverOptions:
     step_tolerance: float = 1e-9
     linear_solver: str = "auto"
     finish_iterations: int = 5
+    # chordal-then-standard: the chordal phase only has to bring the estimate into the standard
+    # optimum's basin, so it stops at this relative change of the chordal chi2 (its own optimum
+    # is not the target: DESIGN.md section 3); the standard phase then converges as usual
+    chordal_phase_tolerance: float = 1e-3
     lm_initial_lambda_factor: float = 1e-5
     lm_max_trials: int = 10
     # robust kernel and edge weights: pgo_chordal.robust (delta None: the kernel's documented default)
@@ -171,8 +176,9 @@ class OptimizationResult:
 
 
 def _chi2(e: np.ndarray, information: np.ndarray) -> float:
-    # e^T (Omega e) through batched mat-vecs: several times faster than a 3-operand einsum
-    return float(np.vdot(information @ e[..., None], e))
+    # e^T (Omega e) through batched mat-vecs: several times faster than a 3-operand einsum. No BLAS
+    # dot: OpenBLAS threads a long ddot, and its spinning threads then slow a loaded 2-core machine
+    return float(np.sum((information @ e[..., None])[..., 0] * e))
 
 
 @dataclass
@@ -346,7 +352,8 @@ class Optimizer:
         R = np.array(graph.rotations if rotations is None else rotations, dtype=float)
         t = np.array(graph.translations if translations is None else translations, dtype=float)
         if opts.error == "chordal-then-standard":
-            first = self._run("chordal", graph, R, t, opts.max_iterations, callback)
+            first = self._run("chordal", graph, R, t, opts.max_iterations, callback,
+                              relative_tolerance=max(opts.chordal_phase_tolerance, opts.relative_chi2_tolerance))
             if first.status == STATUS_FATAL:
                 first.error = opts.error
                 return first
@@ -359,8 +366,10 @@ class Optimizer:
         return self._run(opts.error, graph, R, t, opts.max_iterations, callback)
 
     def _run(self, error: str, graph: PoseGraph, R: np.ndarray, t: np.ndarray, max_iterations: int,
-             callback, offset: int = 0) -> OptimizationResult:
+             callback, offset: int = 0, relative_tolerance: float | None = None) -> OptimizationResult:
         opts = self.options
+        if relative_tolerance is None:
+            relative_tolerance = opts.relative_chi2_tolerance
         pattern, linear_solver = self._pattern_for(graph)
         result = OptimizationResult(
             status=STATUS_MAX_ITERATIONS, message="", error=error, algorithm=opts.algorithm,
@@ -433,7 +442,7 @@ class Optimizer:
                         new_state = problem.evaluate(*problem.retract(R, t, pattern.expand_step(dx)))
                         new_error_chi2 = new_state.error_chi2
                     # g2o's gain ratio: actual / predicted decrease of the optimised chi2
-                    predicted = float(dx @ (lm_lambda * dx - gradient))
+                    predicted = float(np.sum(dx * (lm_lambda * dx - gradient)))
                     rho = (error_chi2 - new_error_chi2) / predicted if predicted > 0 else -1.0
                     if np.isfinite(new_error_chi2) and rho > 0:
                         lm_lambda *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
@@ -446,7 +455,7 @@ class Optimizer:
                     # no damping improves the cost: the current estimate is a minimum for LM
                     result.status, result.message = STATUS_CONVERGED, "LM: no improving step found"
                     return result
-            step_norm = float(np.linalg.norm(dx))
+            step_norm = float(np.sqrt(np.sum(dx * dx)))  # not BLAS nrm2 (see _chi2)
             state = new_state
             R, t = state.R, state.t
             with np.errstate(all="ignore"):
@@ -463,7 +472,7 @@ class Optimizer:
                 callback(record)
             relative_change = abs(error_chi2 - new_error_chi2) / max(error_chi2, 1e-300)
             error_chi2 = new_error_chi2
-            if relative_change < opts.relative_chi2_tolerance:
+            if relative_change < relative_tolerance:
                 result.status, result.message = STATUS_CONVERGED, "relative chi2 change below tolerance"
                 return result
             if step_norm < opts.step_tolerance:

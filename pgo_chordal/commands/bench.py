@@ -164,13 +164,16 @@ def machine_report() -> dict:
 
 # --------------------------------------------------------------------------- synthetic graphs
 def synthetic_graph(num_vertices: int, seed: int = 0):
-    """A deterministic Manhattan-world pose graph: a lattice walk over a few floors, odometry + loop closures.
+    """A deterministic Manhattan-world pose graph: a drive on a street grid over two floors, odometry + loop closures.
 
-    The robot moves 1 m per step along the lattice axes (straight 70%, turn 25%,
-    change floor 5%) inside a box sized for about four visits per cell; a vertex that
+    Streets run along the lattice lines ``x = 0 (mod 8)`` and ``y = 0 (mod 8)`` of a
+    square sized for about four visits per street cell. The robot moves 1 m per step;
+    at an intersection it goes straight (40%), turns left or right (25% each) or takes
+    the ramp to the other floor (10%), and turns back at the border. A vertex that
     re-enters a cell visited at least 20 steps earlier gets a loop closure to the most
-    recent such visit with probability 0.5. Measurements are the true relative poses
-    with right-multiplied noise (0.02 m, 0.005 rad); the information is the inverse
+    recent such visit with probability 0.5 (a revisited street gives a run of closures,
+    as a real front-end would). Measurements are the true relative poses with
+    right-multiplied noise (0.02 m, 0.005 rad); the information is the inverse
     covariance in g2o's ``(t, q_v)`` (``q_v ~ rot/2``). The initial estimate composes
     the noisy odometry. Per-step Python code is fine here: this is a generator, not a
     solver path.
@@ -179,27 +182,28 @@ def synthetic_graph(num_vertices: int, seed: int = 0):
     from ..se3 import compose, exp_so3, relative
 
     rng = np.random.default_rng(seed)
-    floors = 4
-    side = max(4, int(round(math.sqrt(num_vertices / (4.0 * floors)))))
+    floors, block = 2, 8
+    side = block * max(2, int(round(math.sqrt(num_vertices * block / (8.0 * floors)) / block)))
     headings = np.array([[1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0]])
     position = np.zeros((num_vertices, 3), dtype=np.int64)
     heading = np.zeros(num_vertices, dtype=np.int64)
-    moves = rng.random(num_vertices)
-    turns = rng.integers(0, 2, num_vertices) * 2 - 1
+    choice = rng.random(num_vertices)
     for k in range(1, num_vertices):
-        h, p = heading[k - 1], position[k - 1].copy()
-        if moves[k] < 0.05:
-            dz = 1 if (p[2] == 0 or (p[2] < floors - 1 and turns[k] > 0)) else -1
-            p[2] += dz
-        else:
-            if moves[k] < 0.30:
-                h = (h + turns[k]) % 4
-            step = p + np.r_[headings[h][:2], 0]
-            if not (0 <= step[0] < side and 0 <= step[1] < side):
-                h = (h + 2) % 4
-                step = p + np.r_[headings[h][:2], 0]
-            p = step
-        heading[k], position[k] = h, p
+        h, p = int(heading[k - 1]), position[k - 1].copy()
+        if p[0] % block == 0 and p[1] % block == 0:  # an intersection
+            if choice[k] < 0.10 and position[k - 1 - min(k - 1, 1), 2] == p[2]:
+                p[2] = 1 - p[2]  # the ramp: a vertical step, same heading
+                heading[k], position[k] = h, p
+                continue
+            if choice[k] < 0.35:
+                h = (h + 1) % 4
+            elif choice[k] < 0.60:
+                h = (h - 1) % 4
+        step = p + headings[h]
+        if not (0 <= step[0] <= side and 0 <= step[1] <= side):
+            h = (h + 2) % 4
+            step = p + headings[h]
+        heading[k], position[k] = h, step
     yaw = heading * (np.pi / 2)
     c, s = np.cos(yaw), np.sin(yaw)
     R = np.zeros((num_vertices, 3, 3))
@@ -207,7 +211,7 @@ def synthetic_graph(num_vertices: int, seed: int = 0):
     t = position * np.array([1.0, 1.0, 3.0])
 
     # loop closures: most recent earlier visit of the same cell, at least 20 steps back
-    cell = (position[:, 2] * side + position[:, 1]) * side + position[:, 0]
+    cell = (position[:, 2] * (side + 1) + position[:, 1]) * (side + 1) + position[:, 0]
     last_visit: dict[int, int] = {}
     loop_i, loop_j = [], []
     accept = rng.random(num_vertices) < 0.5
