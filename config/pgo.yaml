@@ -81,8 +81,26 @@ pgo_chordal:
     solver: gn
     # Maximum iterations of one optimisation (warm-started from the current estimate).
     max_iterations: 20
-    # Singular-value floor of the 12-D information projection (paper V-E; 1e-6 for very anisotropic noise).
-    epsilon: 0.1
+    # Singular-value floor of the 12-D information projection (paper V-E). 1e-6 is the paper's value for
+    # anisotropic noise; with 0.1 every singular value of a centimetre / sub-degree edge's 12-D covariance
+    # is below the floor, every edge gets ~10 I, and the robust kernel cannot tell a wrong loop closure
+    # from bent odometry (garage_outliers.mcap: ATE 4.4 m with 0.1, 0.20 m with 1e-6, as without them).
+    epsilon: 1.0e-6
+
+    # --- wrong loop closures ----------------------------------------------------------------
+    # Robust kernel on the loop closures: dcs (dynamic covariance scaling) | huber | cauchy | none.
+    robust_kernel: dcs
+    # Kernel width (huber/cauchy: a residual norm; dcs: phi, a chi2 value); 0.0 = the kernel's default
+    # (the 95% chi2 quantile with 6 dof, 12.59, or its square root).
+    robust_delta: 0.0
+    # Consistency gate: after the robust optimisation, reject a new loop closure whose standard
+    # residual exceeds gate_max_ratio times the gate_quantile chi2 (6 dof) quantile (weight 0, counted
+    # as "inconsistent", drawn in the markers' rejected_edges), then re-optimise without it.
+    consistency_gate: true
+    # Chi2 (6 dof) quantile the residual is normalised by (0.99: 16.81).
+    gate_quantile: 0.99
+    # A new loop closure is rejected when its normalised residual exceeds this.
+    gate_max_ratio: 1.0
 
     # --- outputs ----------------------------------------------------------------------------
     # Also broadcast map -> odom on /tf (only when tf2_ros is importable; ~/map_to_odom always).

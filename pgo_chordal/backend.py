@@ -122,12 +122,30 @@ snapshot: the solver's own copy of the graph (grown by the edges added since the
 run, so the one :class:`~pgo_chordal.solver.Optimizer` keeps its cached projected
 information) and the current estimate as the warm start. :meth:`~PoseGraphBackend.run_job`
 runs the optimiser without the lock, on any thread. :meth:`~PoseGraphBackend.finish_optimization`
-applies the result under the lock: the snapshot's vertices take the optimised poses,
+applies the result under the lock (and the gate's decisions, below): the snapshot's vertices take the optimised poses,
 keyframes sealed meanwhile are carried over by odometry,
 ``X_new = X*_a odom_a^-1 odom_new`` with ``a`` the last keyframe of the snapshot, and
 loop closures accepted meanwhile stay pending, so any number of them are coalesced into
 one next run. A fatal result (or a non-finite one, or an exception in the optimiser)
 leaves the estimate unchanged and is counted. Only one job runs at a time.
+
+Wrong loop closures
+-------------------
+
+The solver runs with ``robust_kernel`` (default DCS, :mod:`pgo_chordal.robust`) on the loop
+closures. With ``consistency_gate`` (default on), a run whose snapshot holds loop closures not
+yet gated follows :func:`pgo_chordal.consistency.optimize_with_gate`: the robust optimisation,
+then the gate on those new closures (standard normalised residual at the robust optimum against
+``gate_max_ratio`` times the ``gate_quantile`` chi2 quantile), weight 0 on the rejected ones, and
+a re-optimisation without kernel (the maximum-likelihood estimate over the accepted closures);
+runs with nothing new to gate use no kernel either. The record of such a run covers both stages
+(initial chi2 of the first, final of the second, the iterations of both) and gives
+``loop_closures_gated``, ``loop_closures_rejected`` and ``rejected_edges`` (edge indices).
+Rejections are applied with the result (never by a fatal run): the edge stays in the graph with
+weight 0 (:meth:`PoseGraphBackend.edge_accepted` is false for it), the closure moves from
+``loop_closures_accepted`` to ``loop_closures_rejected_by_reason["inconsistent"]`` (so
+``loop_closures_accepted`` counts the closures in use), and a closure is gated once: it is never
+re-admitted. Without the gate, the kernel alone down-weights wrong closures.
 """
 
 from __future__ import annotations
@@ -136,13 +154,14 @@ import bisect
 import threading
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
 
 from . import se3
-from .errors import PgoError
+from .consistency import DEFAULT_MAX_RATIO, DEFAULT_QUANTILE, GateResult, optimize_with_gate
+from .errors import PgoError, SolverError
 from .graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, PoseGraph
 from .odometry_history import OdometryHistory, OdometryPose, interpolate_pose
 from .solver import STATUS_FATAL, OptimizationResult, Optimizer, SolverOptions
@@ -172,6 +191,7 @@ REASON_NO_ODOMETRY = "no_odometry"
 REASON_UNMATCHED_STAMP_I = "unmatched_stamp_i"
 REASON_UNMATCHED_STAMP_J = "unmatched_stamp_j"
 REASON_SAME_KEYFRAME = "same_keyframe"
+REASON_INCONSISTENT = "inconsistent"
 
 _ROTATION_TOLERANCE = 1e-6
 CHECKPOINT_FORMAT = "pgo_chordal.backend"
@@ -238,12 +258,29 @@ class BackendConfig:
     solver_algorithm: str = "gn"
     """``"gn"`` or ``"lm"``."""
     max_iterations: int = 20
-    epsilon: float = 0.1
-    """Singular-value floor of the 12-D information projection (paper V-E)."""
+    epsilon: float = 1e-6
+    """Singular-value floor of the 12-D information projection (paper V-E). 1e-6, the paper's value for
+    anisotropic noise: with 0.1 every singular value of a centimetre edge's 12-D covariance is floored, every
+    edge gets ``~10 I`` and the robust kernel cannot tell a wrong loop closure from bent odometry
+    (:mod:`pgo_chordal.robust`)."""
+
+    # -- wrong loop closures (pgo_chordal.robust, pgo_chordal.consistency)
+    robust_kernel: str = "dcs"
+    """Kernel on the loop closures: ``"none"``, ``"huber"``, ``"cauchy"`` or ``"dcs"`` (see "Wrong loop closures")."""
+    robust_delta: float | None = None
+    """Kernel width (Huber / Cauchy: a residual norm, DCS: phi); ``None``: the kernel's default."""
+    consistency_gate: bool = True
+    """Gate each new loop closure on its normalised residual after the (robust) optimisation."""
+    gate_quantile: float = DEFAULT_QUANTILE
+    """Chi2 (6 dof) quantile the gate normalises the residual by."""
+    gate_max_ratio: float = DEFAULT_MAX_RATIO
+    """A loop closure is rejected when its residual exceeds this times the quantile."""
 
     def solver_options(self) -> SolverOptions:
+        """The options of a plain run: with the robust kernel (with the gate, the robust stage's)."""
         return SolverOptions(error=self.solver_error, algorithm=self.solver_algorithm,
-                             max_iterations=self.max_iterations, epsilon=self.epsilon)
+                             max_iterations=self.max_iterations, epsilon=self.epsilon,
+                             robust_kernel=self.robust_kernel, robust_delta=self.robust_delta)
 
     def validate(self) -> None:
         """Raise :class:`PgoError` naming the first invalid field."""
@@ -278,7 +315,14 @@ class BackendConfig:
                 raise PgoError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.loop_closures_per_optimization < 1:
             raise PgoError("loop_closures_per_optimization must be >= 1")
-        self.solver_options().validate()
+        if not 0.0 < self.gate_quantile < 1.0:
+            raise PgoError(f"gate_quantile must be in (0, 1), got {self.gate_quantile!r}")
+        if not (np.isfinite(self.gate_max_ratio) and self.gate_max_ratio > 0):
+            raise PgoError(f"gate_max_ratio must be a positive finite number, got {self.gate_max_ratio!r}")
+        try:
+            self.solver_options().validate()
+        except SolverError as exc:
+            raise PgoError(str(exc)) from None
 
 
 @dataclass(frozen=True)
@@ -303,6 +347,10 @@ class OptimizationJob:
     num_vertices: int
     num_edges: int
     loop_closures_coalesced: int
+    gate_candidates: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64), repr=False)
+    """Edge indices of the loop closures the consistency gate decides on in this run."""
+    gate: GateResult | None = field(default=None, repr=False)
+    """The gate's decisions, set by :meth:`PoseGraphBackend.run_job` (``None``: not gated)."""
     """Loop closures accepted since the previous snapshot (all handled by this one run)."""
     run_seconds: float = 0.0
     """Wall time of :meth:`PoseGraphBackend.run_job` (includes the information projection of new edges)."""
@@ -462,6 +510,8 @@ class PoseGraphBackend:
         self._optimizer = Optimizer(self.config.solver_options())
         self._graph = PoseGraph()
         self._solver_graph = PoseGraph()  # the optimiser's mirror: touched only while no job runs
+        self._synced_weights_version = -1  # live graph's edge_weights_version last copied to the mirror
+        self._edges_gated = 0  # edges [0, _edges_gated) were offered to the consistency gate (or predate it)
         self._stamps: list[int] = []  # of sealed keyframes, increasing
         self._odom_R_store = np.zeros((16, 3, 3))  # raw odometry poses of the sealed keyframes, grown by doubling
         self._odom_t_store = np.zeros((16, 3))
@@ -718,11 +768,16 @@ class PoseGraphBackend:
                 return None
             self._sync_solver_graph()
             self._job_sequence += 1
+            g = self._graph
+            candidates = np.zeros(0, dtype=np.int64)
+            if self.config.consistency_gate:
+                new = np.arange(self._edges_gated, g.num_edges)
+                candidates = new[(g.edge_kinds[new] == EDGE_KIND_LOOP_CLOSURE) & (g.edge_weights[new] > 0)]
             job = OptimizationJob(
                 sequence=self._job_sequence, graph=self._solver_graph,
-                rotations=self._graph.rotations.copy(), translations=self._graph.translations.copy(),
-                num_vertices=self._graph.num_vertices, num_edges=self._graph.num_edges,
-                loop_closures_coalesced=self._loop_closures_since_snapshot)
+                rotations=g.rotations.copy(), translations=g.translations.copy(),
+                num_vertices=g.num_vertices, num_edges=g.num_edges,
+                loop_closures_coalesced=self._loop_closures_since_snapshot, gate_candidates=candidates)
             self._loop_closures_since_snapshot = 0
             self._optimization_requested = False
             self._running = job
@@ -736,12 +791,37 @@ class PoseGraphBackend:
         for e in range(mirror.num_edges, live.num_edges):
             edge = live.edge(e)
             mirror.add_edge(edge.i, edge.j, edge.rotation, edge.translation, edge.information, kind=edge.kind)
+        # the weights the gate set on the mirror are copied to the live graph only when the run is applied,
+        # so after an unusable run the mirror is reset from the live graph (any difference is copied)
+        if live.edge_weights_version != self._synced_weights_version or not np.array_equal(
+                live.edge_weights, mirror.edge_weights):
+            differs = np.flatnonzero(live.edge_weights != mirror.edge_weights)
+            for w in np.unique(live.edge_weights[differs]):
+                mirror.set_edge_weight(differs[live.edge_weights[differs] == w], float(w))
+            self._synced_weights_version = live.edge_weights_version
 
     def run_job(self, job: OptimizationJob) -> OptimizationResult:
         """Optimise the job's snapshot (no lock: call from any thread). Never raises."""
         start = time.perf_counter()
         try:
-            return self._optimizer.optimize(job.graph, job.rotations, job.translations)
+            if not self.config.consistency_gate:
+                return self._optimizer.optimize(job.graph, job.rotations, job.translations)
+            final_options = replace(self.config.solver_options(), robust_kernel="none")
+            if job.gate_candidates.size == 0:
+                self._optimizer.options = final_options
+                return self._optimizer.optimize(job.graph, job.rotations, job.translations)
+            gated = optimize_with_gate(
+                job.graph, final_options, job.gate_candidates, robust_kernel=self.config.robust_kernel,
+                robust_delta=self.config.robust_delta, final_kernel="none", quantile=self.config.gate_quantile,
+                max_ratio=self.config.gate_max_ratio, optimizer=self._optimizer, rotations=job.rotations,
+                translations=job.translations)
+            job.gate = gated.gate
+            if gated.final is gated.robust:
+                return gated.robust
+            # one record for both stages: from the warm start to the gated optimum
+            return replace(gated.final, initial_chi2=gated.robust.initial_chi2,
+                           initial_error_chi2=gated.robust.initial_error_chi2,
+                           iterations=list(gated.robust.iterations) + list(gated.final.iterations))
         except Exception as exc:  # a worker thread must report, not die
             return OptimizationResult(
                 status=STATUS_FATAL, message=f"optimiser raised {type(exc).__name__}: {exc}",
@@ -772,8 +852,10 @@ class PoseGraphBackend:
                     R[n:], t[n:] = se3.compose(Rc, tc, self._odom_R[n:], self._odom_t[n:])
                 self._graph.set_poses(R, t)
                 self._counts["optimizations"] += 1
+                rejected = self._apply_gate(job)
             else:
                 self._counts["optimizations_fatal"] += 1
+                rejected = np.zeros(0, dtype=np.int64)
             record = {
                 "sequence": job.sequence, "status": result.status if usable else STATUS_FATAL,
                 "message": result.message, "applied": bool(usable), "iterations": result.num_iterations,
@@ -781,10 +863,33 @@ class PoseGraphBackend:
                 "seconds": result.total_seconds, "wall_seconds": job.run_seconds,
                 "keyframes": n, "edges": job.num_edges,
                 "loop_closures_coalesced": job.loop_closures_coalesced, "keyframes_carried_over": carried,
+                "loop_closures_gated": int(job.gate_candidates.size) if usable else 0,
+                "loop_closures_rejected": int(rejected.size), "rejected_edges": rejected.tolist(),
                 "wall_time": time.time(),
             }
             self._history.append(record)
             return record
+
+    def _apply_gate(self, job: OptimizationJob) -> np.ndarray:
+        """After an applied run: disable the loop closures the gate rejected (live graph) and count them.
+
+        A rejected loop closure moves from the accepted count to ``loop_closures_rejected_by_reason
+        ["inconsistent"]``: ``loop_closures_accepted`` counts the closures in use.
+        """
+        self._edges_gated = job.num_edges
+        if job.gate is None or job.gate.rejected_indices.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        rejected = job.gate.rejected_indices
+        self._graph.set_edge_weight(rejected, 0.0)
+        self._synced_weights_version = self._graph.edge_weights_version  # the mirror has them already
+        self._counts["loop_closures_accepted"] -= int(rejected.size)
+        self._loop_rejected[REASON_INCONSISTENT] += int(rejected.size)
+        return rejected
+
+    def edge_accepted(self) -> np.ndarray:
+        """``(M,)`` bool per edge: in use (weight > 0); false for loop closures rejected by the gate."""
+        with self.lock:
+            return self._graph.edge_weights > 0
 
     def optimize_now(self, force: bool = True) -> dict | None:
         """Start, run and finish one job on the calling thread (offline use and tests)."""
@@ -911,7 +1016,7 @@ class PoseGraphBackend:
                 "vertex_R": g.rotations.copy(), "vertex_t": g.translations.copy(), "vertex_fixed": g.fixed.copy(),
                 "edge_i": g.edge_i.copy(), "edge_j": g.edge_j.copy(), "edge_R": g.measurement_rotations.copy(),
                 "edge_t": g.measurement_translations.copy(), "edge_information": g.information.copy(),
-                "edge_kind": g.edge_kinds.copy(),
+                "edge_kind": g.edge_kinds.copy(), "edge_weight": g.edge_weights.copy(),
                 "keyframe_stamp": np.array([k.stamp_ns for k in keyframes], dtype=np.int64),
                 "keyframe_odom_R": np.array([k.odom_R for k in keyframes]).reshape(-1, 3, 3),
                 "keyframe_odom_t": np.array([k.odom_t for k in keyframes]).reshape(-1, 3),
@@ -935,6 +1040,7 @@ class PoseGraphBackend:
                 "optimization_requested": self._optimization_requested or (
                     running is not None and running.loop_closures_coalesced == 0),
                 "optimization_history": [dict(r) for r in self._history],
+                "edges_gated": self._edges_gated,
             }
             return arrays, meta
 
@@ -976,7 +1082,15 @@ class PoseGraphBackend:
         self._graph = PoseGraph.from_arrays(
             np.arange(n), R, t, arrays["vertex_fixed"], edge_i, arrays["edge_j"], arrays["edge_R"],
             arrays["edge_t"], arrays["edge_information"], arrays["edge_kind"])
+        if "edge_weight" in arrays:
+            weights = np.asarray(arrays["edge_weight"], dtype=float)
+            if weights.shape != (self._graph.num_edges,):
+                raise ValueError(f"{self._graph.num_edges} edges but {weights.shape} edge weights")
+            for w in np.unique(weights[weights != 1.0]):
+                self._graph.set_edge_weight(np.flatnonzero(weights == w), float(w))
+        self._edges_gated = int(meta.get("edges_gated", self._graph.num_edges))
         self._solver_graph = self._graph.copy()
+        self._synced_weights_version = -1
         odom_R = np.asarray(arrays["keyframe_odom_R"], dtype=float)
         odom_t = np.asarray(arrays["keyframe_odom_t"], dtype=float)
         path = np.asarray(arrays["keyframe_path_length"], dtype=float)

@@ -16,6 +16,7 @@ Interface (names relative to the node, so ``--ros-args -r odom:=/x`` remaps them
 ``~/map_to_odom``           pub ``geometry_msgs/TransformStamped`` ``map -> odom`` correction (also on ``/tf``
                                                                   when ``tf2_ros`` is importable)
 ``~/graph_markers``         pub ``visualization_msgs/MarkerArray`` keyframes, odometry and loop-closure edges
+                                                                  (rejected loop closures: ``rejected_edges``)
 ``/diagnostics``            pub ``diagnostic_msgs/DiagnosticArray`` every ``diagnostics_period_s`` and after each
                                                                   optimisation (:func:`node_state.diagnostic_values`)
 ``~/optimization``          pub ``DiagnosticArray``                one per optimisation (its statistics)
@@ -125,7 +126,9 @@ def _qos(depth: int, durability: DurabilityPolicy = DurabilityPolicy.VOLATILE) -
 def _record_text(record: dict) -> str:
     return (f"optimisation {record['sequence']}: {record['status']}, {record['iterations']} iterations, "
             f"chi2 {record['initial_chi2']:.6g} -> {record['final_chi2']:.6g}, {1e3 * record['seconds']:.1f} ms, "
-            f"{record['keyframes']} keyframes, {record['edges']} edges")
+            f"{record['keyframes']} keyframes, {record['edges']} edges"
+            + (f", {record['loop_closures_rejected']} of {record['loop_closures_gated']} new loop closures "
+               f"rejected as inconsistent" if record.get("loop_closures_rejected") else ""))
 
 
 class PgoNode(Node):
@@ -449,6 +452,8 @@ class PgoNode(Node):
             job.graph.edge_i[: job.num_edges], job.graph.edge_j[: job.num_edges], job.graph.edge_kinds[: job.num_edges],
             {"chi2_before": record["initial_chi2"], "chi2_after": record["final_chi2"],
              "iterations": record["iterations"], "optimization_ms": 1e3 * record["seconds"],
+             "loop_closures_gated": record["loop_closures_gated"],
+             "loop_closures_rejected": record["loop_closures_rejected"],
              **({"latency_ms": 1e3 * max(latencies)} if latencies else {})})
         self._publish_diagnostics()
         text = _record_text(record)
@@ -506,6 +511,7 @@ class PgoNode(Node):
         with backend.lock:
             stamps, R, t = backend.corrected_keyframes()
             edge_i, edge_j, kinds = backend.edges()
+            in_use = backend.edge_accepted()
             snapshot = (backend.current_pose(), backend.map_to_odom())
         if len(stamps) == 0:
             return time.monotonic()
@@ -518,7 +524,8 @@ class PgoNode(Node):
         self._logs.write_serialized(self._path_pub.topic_name, "nav_msgs/msg/Path", path_data, self._log_stamp(stamp))
         self._publish_current_pose(snapshot)
         if self._markers_pub is not None:
-            self._publish(self._markers_pub, outputs.graph_markers(R, t, edge_i, edge_j, kinds, s.map_frame, stamp),
+            self._publish(self._markers_pub, outputs.graph_markers(R, t, edge_i, edge_j, kinds, s.map_frame, stamp,
+                                                                     accepted=in_use),
                           stamp)
         self._logs.log_keyframes(stamp, R, t)
         return path_published
@@ -561,6 +568,7 @@ class PgoNode(Node):
 
     def _publish_optimization(self, record: dict, latencies: list[float]) -> None:
         values = {k: v for k, v in record.items()}
+        values["rejected_edges"] = ",".join(str(k) for k in record["rejected_edges"])
         values["latency_ms"] = ",".join(f"{1e3 * x:.3f}" for x in latencies)
         stamp = self._last_keyframe_stamp()
         msg = outputs.diagnostics_message(stamp, f"{NODE_NAME}: optimization", 0 if record["applied"] else 2,

@@ -93,7 +93,21 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                                                                             "chordal-then-standard")),
     _P("solver", "gn", "Gauss-Newton ('gn') or Levenberg-Marquardt ('lm').", ("gn", "lm")),
     _P("max_iterations", 20, "Maximum iterations of one optimisation."),
-    _P("epsilon", 0.1, "Singular-value floor of the 12-D information projection (paper V-E)."),
+    _P("epsilon", 1e-6,
+       "Singular-value floor of the 12-D information projection (paper V-E; 1e-6 for anisotropic noise: "
+       "with 0.1 the robust kernel cannot single out wrong loop closures)."),
+    # -- wrong loop closures
+    _P("robust_kernel", "dcs",
+       "Robust kernel on the loop closures (dynamic covariance scaling, Huber, Cauchy or none).",
+       ("none", "huber", "cauchy", "dcs")),
+    _P("robust_delta", 0.0,
+       "Kernel width (Huber/Cauchy: residual norm; DCS: phi, a chi2 value); 0 = the kernel's default "
+       "(95% chi2 quantile, 6 dof: 12.59, or its square root)."),
+    _P("consistency_gate", True,
+       "Reject a new loop closure whose normalised residual after the robust optimisation exceeds "
+       "gate_max_ratio (weight 0, counted as inconsistent), then re-optimise without it."),
+    _P("gate_quantile", 0.99, "Chi2 (6 dof) quantile the gate normalises a loop closure's residual by."),
+    _P("gate_max_ratio", 1.0, "A new loop closure is rejected when its residual exceeds this times the quantile."),
     # -- outputs
     _P("publish_tf", True, "Also broadcast map -> odom on /tf (when tf2_ros is importable)."),
     _P("publish_markers", True, "Publish ~/graph_markers (MarkerArray: keyframes, odometry and loop-closure edges)."),
@@ -193,6 +207,8 @@ def _settings(values: Mapping[str, Any]) -> NodeSettings:
             raise PgoError(f"parameter {name} must be > 0, got {v[name]!r}")
     if int(v["checkpoint_every_keyframes"]) < 0:
         raise PgoError(f"parameter checkpoint_every_keyframes must be >= 0, got {v['checkpoint_every_keyframes']!r}")
+    if not float(v["robust_delta"]) >= 0:
+        raise PgoError(f"parameter robust_delta must be >= 0 (0: the kernel's default), got {v['robust_delta']!r}")
     if int(v["qos_depth"]) < 1:
         raise PgoError(f"parameter qos_depth must be >= 1, got {v['qos_depth']!r}")
     backend = BackendConfig(
@@ -219,6 +235,11 @@ def _settings(values: Mapping[str, Any]) -> NodeSettings:
         solver_algorithm=str(v["solver"]),
         max_iterations=int(v["max_iterations"]),
         epsilon=float(v["epsilon"]),
+        robust_kernel=str(v["robust_kernel"]),
+        robust_delta=float(v["robust_delta"]) or None,
+        consistency_gate=bool(v["consistency_gate"]),
+        gate_quantile=float(v["gate_quantile"]),
+        gate_max_ratio=float(v["gate_max_ratio"]),
     )
     backend.validate()
     own = {f.name for f in fields(NodeSettings)} - {"backend"}

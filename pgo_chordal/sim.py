@@ -54,8 +54,20 @@ Covariances are reported in the *standard* parametrisation ``(x, y, z, q_x, q_y,
 (``q_v ~ dw / 2``, so the rotation block is a quarter of the rotation vector's), which is
 what :class:`~pgo_chordal.graph.PoseGraph`'s information and the ROS message adapters use.
 
+Wrong loop closures (``wrong_loop_closure_fraction`` ``f > 0``, default 0): a front-end's
+false positives. ``round(f L / (1 - f))`` of them are appended to the ``L`` correct ones, so
+they are the share ``f`` of all loop closures: each joins a random keyframe ``j`` to a random
+keyframe ``i`` at least ``loop_min_time_gap_s`` earlier, and measures the true ``X_i^-1 X_j``
+composed on the right with a large error (translation of uniform norm in
+``[wrong_loop_closure_min_error_m, wrong_loop_closure_max_error_m]`` in a uniform direction,
+rotation about a uniform axis by an angle uniform in
+``[wrong_loop_closure_min_angle_rad, wrong_loop_closure_max_angle_rad]``), with the normal loop
+covariance ``C_loop`` (it claims to be as precise as a correct one), published
+``loop_latency_s`` after ``t_j``. ``LoopClosures.wrong`` flags them.
+
 Determinism: everything comes from ``numpy.random.default_rng(seed)``, drawn in a fixed
-order (odometry step noise, then detection draws, then loop-closure noise).
+order (odometry step noise, then detection draws, then loop-closure noise, then, only when
+``f > 0``, the wrong loop closures: a run with ``f = 0`` is the same as before the option).
 """
 
 from __future__ import annotations
@@ -203,6 +215,12 @@ class SimConfig:
     loop_detection_probability: float = 0.8
     loop_min_interval_s: float = 3.0
     loop_latency_s: float = 0.2
+    wrong_loop_closure_fraction: float = 0.0
+    """Share of *all* published loop closures that are wrong (false positives), module docstring."""
+    wrong_loop_closure_min_error_m: float = 3.0
+    wrong_loop_closure_max_error_m: float = 10.0
+    wrong_loop_closure_min_angle_rad: float = 0.35
+    wrong_loop_closure_max_angle_rad: float = 1.5
 
     @property
     def nominal_step_length(self) -> float:
@@ -233,6 +251,7 @@ class LoopClosures:
     t: np.ndarray  # (L, 3)
     covariance_standard: np.ndarray  # (L, 6, 6)
     publish_stamp_ns: np.ndarray  # (L,) when a front-end would publish it (t_j + latency)
+    wrong: np.ndarray | None = None  # (L,) bool: a false positive (None: none is)
 
     def __len__(self) -> int:
         return int(self.index_i.shape[0])
@@ -453,8 +472,49 @@ def _detect_loop_closures(config: SimConfig, stamps, gt_R, gt_t, keyframes, rng)
     Z_R, Z_t = se3.compose(Z_R, Z_t, E_R, E_t)
     cov = np.broadcast_to(config.noise.loop_covariance_standard, (j.shape[0], 6, 6)).copy()
     latency = int(round(config.loop_latency_s * 1e9))
-    return LoopClosures(index_i, index_j, stamps[index_i], stamps[index_j], Z_R, Z_t, cov,
-                        stamps[index_j] + latency)
+    loops = LoopClosures(index_i, index_j, stamps[index_i], stamps[index_j], Z_R, Z_t, cov,
+                         stamps[index_j] + latency)
+    if config.wrong_loop_closure_fraction > 0:
+        loops = _with_wrong_loop_closures(config, loops, stamps, gt_R, gt_t, keyframes, rng)
+    return loops
+
+
+def _with_wrong_loop_closures(config: SimConfig, loops: LoopClosures, stamps, gt_R, gt_t, keyframes,
+                              rng) -> LoopClosures:
+    """``loops`` plus the false positives of the module docstring (the last entries, ``wrong`` set)."""
+    f = config.wrong_loop_closure_fraction
+    if not 0 <= f < 1:
+        raise ValueError(f"wrong_loop_closure_fraction must be in [0, 1), got {f!r}")
+    count = int(round(f * len(loops) / (1.0 - f)))
+    kf_stamp = stamps[keyframes]
+    gap = int(config.loop_min_time_gap_s * 1e9)
+    # j among the keyframes with at least one keyframe the time gap earlier, i uniform among those
+    first_j = int(np.searchsorted(kf_stamp, kf_stamp[0] + gap, side="left"))
+    if first_j >= keyframes.shape[0]:
+        raise ValueError("the drive is too short for wrong loop closures (no keyframe pair loop_min_time_gap_s apart)")
+    j = rng.integers(first_j, keyframes.shape[0], size=count)
+    last_i = np.searchsorted(kf_stamp, kf_stamp[j] - gap, side="right")  # i < last_i
+    i = np.floor(rng.random(count) * last_i).astype(np.int64)
+    direction = rng.normal(size=(count, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    error_t = direction * rng.uniform(config.wrong_loop_closure_min_error_m, config.wrong_loop_closure_max_error_m,
+                                      size=(count, 1))
+    axis = rng.normal(size=(count, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    error_R = se3.exp_so3(axis * rng.uniform(config.wrong_loop_closure_min_angle_rad,
+                                              config.wrong_loop_closure_max_angle_rad, size=(count, 1)))
+    index_i, index_j = keyframes[i], keyframes[j]
+    Z_R, Z_t = se3.compose(*se3.relative(gt_R[index_i], gt_t[index_i], gt_R[index_j], gt_t[index_j]),
+                           error_R, error_t)
+    cov = np.broadcast_to(config.noise.loop_covariance_standard, (count, 6, 6))
+    latency = int(round(config.loop_latency_s * 1e9))
+    return LoopClosures(
+        np.concatenate([loops.index_i, index_i]), np.concatenate([loops.index_j, index_j]),
+        np.concatenate([loops.stamp_i_ns, stamps[index_i]]), np.concatenate([loops.stamp_j_ns, stamps[index_j]]),
+        np.concatenate([loops.R, Z_R]), np.concatenate([loops.t, Z_t]),
+        np.concatenate([loops.covariance_standard, cov]),
+        np.concatenate([loops.publish_stamp_ns, stamps[index_j] + latency]),
+        np.concatenate([np.zeros(len(loops), dtype=bool), np.ones(count, dtype=bool)]))
 
 
 def simulate(config: SimConfig | None = None, seed: int = 0) -> SimulatedRun:

@@ -6,7 +6,11 @@ Bags written (rosbag2-compatible MCAP files, :mod:`msg_adapters.bag`):
   three floors joined by ramps, about 750 m in 4.6 minutes, ~720 keyframes at 1 m, ~45
   loop closures, default (lidar-like) noise;
 * ``garage_tiny.mcap`` -- :data:`pgo_chordal.sim.TINY_CONFIG`: two floors, about 200 m,
-  for fast tests.
+  for fast tests;
+* ``garage_outliers.mcap`` -- ``garage_sim.mcap``'s drive (same configuration and seed, so the
+  same odometry, ground truth and 45 correct loop closures) plus 5 wrong ones, 10% of all
+  (``SimConfig.wrong_loop_closure_fraction = 0.1``: random keyframe pairs, metres and tens of
+  degrees off, with the normal loop-closure covariance).
 
 Topics (DESIGN §4):
 
@@ -38,6 +42,8 @@ import numpy as np
 
 from ..sim import TINY_CONFIG, SimConfig, SimulatedRun, simulate
 
+WRONG_LOOP_CLOSURE_FRACTION = 0.1
+
 DEFAULT_SEED = 7
 
 ODOM_TOPIC = "/odom"
@@ -50,6 +56,7 @@ WORLD_FRAME = "world"
 SAMPLE_BAGS: dict[str, SimConfig] = {
     "garage_sim.mcap": SimConfig(),
     "garage_tiny.mcap": TINY_CONFIG,
+    "garage_outliers.mcap": dataclasses.replace(SimConfig(), wrong_loop_closure_fraction=WRONG_LOOP_CLOSURE_FRACTION),
 }
 
 
