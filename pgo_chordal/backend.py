@@ -158,9 +158,10 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import chi2 as chi2_distribution
 
 from . import se3
-from .consistency import DEFAULT_MAX_RATIO, DEFAULT_QUANTILE, GateResult, optimize_with_gate
+from .consistency import DEFAULT_MAX_RATIO, DEFAULT_QUANTILE, GateResult, normalized_residual_gate
 from .errors import PgoError, SolverError
 from .graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, PoseGraph
 from .odometry_history import OdometryHistory, OdometryPose, interpolate_pose
@@ -805,23 +806,11 @@ class PoseGraphBackend:
         start = time.perf_counter()
         try:
             if not self.config.consistency_gate:
-                return self._optimizer.optimize(job.graph, job.rotations, job.translations)
+                return self._optimize(job.graph, self.config.solver_options(), job.rotations, job.translations)
             final_options = replace(self.config.solver_options(), robust_kernel="none")
             if job.gate_candidates.size == 0:
-                self._optimizer.options = final_options
-                return self._optimizer.optimize(job.graph, job.rotations, job.translations)
-            gated = optimize_with_gate(
-                job.graph, final_options, job.gate_candidates, robust_kernel=self.config.robust_kernel,
-                robust_delta=self.config.robust_delta, final_kernel="none", quantile=self.config.gate_quantile,
-                max_ratio=self.config.gate_max_ratio, optimizer=self._optimizer, rotations=job.rotations,
-                translations=job.translations)
-            job.gate = gated.gate
-            if gated.final is gated.robust:
-                return gated.robust
-            # one record for both stages: from the warm start to the gated optimum
-            return replace(gated.final, initial_chi2=gated.robust.initial_chi2,
-                           initial_error_chi2=gated.robust.initial_error_chi2,
-                           iterations=list(gated.robust.iterations) + list(gated.final.iterations))
+                return self._optimize(job.graph, final_options, job.rotations, job.translations)
+            return self._optimize_gated(job, final_options)
         except Exception as exc:  # a worker thread must report, not die
             return OptimizationResult(
                 status=STATUS_FATAL, message=f"optimiser raised {type(exc).__name__}: {exc}",
@@ -830,6 +819,44 @@ class PoseGraphBackend:
                 final_error_chi2=float("nan"), rotations=job.rotations, translations=job.translations)
         finally:
             job.run_seconds = time.perf_counter() - start
+
+    def _optimize(self, graph: PoseGraph, options: SolverOptions, R: np.ndarray, t: np.ndarray) -> OptimizationResult:
+        self._optimizer.options = options
+        return self._optimizer.optimize(graph, R, t)
+
+    def _optimize_gated(self, job: OptimizationJob, final_options: SolverOptions) -> OptimizationResult:
+        """Robust run, gate, (plain run, second gate), weight 0 on the rejected, final run (module docstring)."""
+        graph, candidates, config = job.graph, job.gate_candidates, self.config
+        robust_options = replace(final_options, robust_kernel=config.robust_kernel)
+        robust = self._optimize(graph, robust_options, job.rotations, job.translations)
+        if robust.status == STATUS_FATAL:
+            return robust
+        gate = normalized_residual_gate(graph, robust.rotations, robust.translations, candidates,
+                                        quantile=config.gate_quantile, max_ratio=config.gate_max_ratio)
+        stages = [robust]
+        start_R, start_t = robust.rotations, robust.translations
+        if gate.rejected_indices.size:
+            # a correct closure after a large drift: the kernel, started from the odometry, gives it almost no
+            # weight, so its residual stays large. Second opinion: what the new closures cost the map, the
+            # increase of the optimum's chi2 with them (the innovation's chi2 for a linear problem), against
+            # the chi2 quantile with 6 dof per closure. A wrong closure strains the odometry; a correct one not.
+            plain = self._optimize(graph, final_options, job.rotations, job.translations)
+            graph.set_edge_weight(candidates, 0.0)
+            without = self._optimize(graph, final_options, job.rotations, job.translations)
+            graph.set_edge_weight(candidates, 1.0)
+            stages += [plain, without]
+            if STATUS_FATAL not in (plain.status, without.status):
+                increase = plain.final_chi2 - without.final_chi2
+                threshold = config.gate_max_ratio * float(chi2_distribution.ppf(config.gate_quantile,
+                                                                                 6 * candidates.size))
+                if increase <= threshold:
+                    job.gate = replace(gate, accepted=np.ones_like(gate.accepted))
+                    return _merged([robust, without, plain])
+        job.gate = gate
+        if gate.rejected_indices.size:
+            graph.set_edge_weight(gate.rejected_indices, 0.0)
+        stages.append(self._optimize(graph, final_options, start_R, start_t))
+        return _merged(stages)
 
     def finish_optimization(self, job: OptimizationJob, result: OptimizationResult) -> dict:
         """Apply ``result`` to the live estimate (carrying over newer keyframes); returns the run record."""
@@ -1141,6 +1168,13 @@ class PoseGraphBackend:
         path = Path(path)
         path.write_text("".join(line + "\n" for line in lines))
         return path
+
+
+def _merged(stages: list[OptimizationResult]) -> OptimizationResult:
+    """The last stage's result with the first's initial chi2 and the iterations of all (one record per job)."""
+    first, last = stages[0], stages[-1]
+    return replace(last, initial_chi2=first.initial_chi2, initial_error_chi2=first.initial_error_chi2,
+                   iterations=[it for stage in stages for it in stage.iterations])
 
 
 def _json_ready(value):

@@ -164,5 +164,6 @@ def test_ros_environment_keeps_a_set_domain_and_draws_a_private_one_otherwise():
 def test_the_interface_document_lists_every_parameter_with_its_default():
     text = (REPO / "docs" / "ros_interface.md").read_text()
     for spec in PARAMETERS:
-        default = str(spec.default).lower() if isinstance(spec.default, bool) else (spec.default or '""')
+        default = str(spec.default).lower() if isinstance(spec.default, bool) else spec.default
+        default = '""' if default == "" else default  # (not `or`: a 0.0 default is written 0.0)
         assert f"| `{spec.name}` | `{default}` |" in text, spec.name

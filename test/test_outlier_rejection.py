@@ -98,7 +98,8 @@ def test_wrong_loop_closures_are_rejected_and_the_map_is_as_good_as_without_them
     assert stats["loop_closures_accepted"] == int(np.count_nonzero(
         accepted[robust.graph_copy().edge_kinds == EDGE_KIND_LOOP_CLOSURE]))
     history = robust.optimization_history()
-    assert sum(r["loop_closures_rejected"] for r in history) == stats["loop_closures_rejected_by_reason"]["inconsistent"]
+    rejected = stats["loop_closures_rejected_by_reason"]["inconsistent"]
+    assert sum(r["loop_closures_rejected"] for r in history) == rejected
     assert sorted(e for r in history for e in r["rejected_edges"]) == sorted(np.flatnonzero(~accepted).tolist())
     clean_stats = clean.statistics()
     assert clean_stats["loop_closures_accepted"] == 45 and clean_stats["loop_closures_rejected"] == 0
