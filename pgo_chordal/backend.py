@@ -137,9 +137,18 @@ closures. With ``consistency_gate`` (default on), a run whose snapshot holds loo
 yet gated follows :func:`pgo_chordal.consistency.optimize_with_gate`: the robust optimisation,
 then the gate on those new closures (standard normalised residual at the robust optimum against
 ``gate_max_ratio`` times the ``gate_quantile`` chi2 quantile), weight 0 on the rejected ones, and
-a re-optimisation without kernel (the maximum-likelihood estimate over the accepted closures);
-runs with nothing new to gate use no kernel either. The record of such a run covers both stages
-(initial chi2 of the first, final of the second, the iterations of both) and gives
+a re-optimisation without kernel from the robust optimum (the maximum-likelihood estimate over the
+accepted closures); runs with nothing new to gate use no kernel either. When the gate rejects
+something, a second opinion first: a correct loop closure after a drift far beyond its own
+covariance looks like an outlier to the kernel started from the odometry (it gets almost no weight,
+so its residual stays large: on test_backend's circle, 1.7 m of drift and 1 cm closures, every
+closure was rejected). So the plain optima with and without the new closures are computed; when
+the chi2 increase ``chi2_with - chi2_without`` (for a linear problem the new closures' innovation
+chi2 against the map's predicted uncertainty) is within ``gate_max_ratio`` times the
+``gate_quantile`` quantile of chi2 with ``6 K`` dof (``K`` new closures), all are accepted and the
+optimum with them is the result. A wrong closure strains the odometry and the other closures: its
+increase is far above (garage_outliers.mcap: all 5 caught, no correct one lost). The record of a
+gated run covers every stage (initial chi2 of the first, final of the last, all iterations) and gives
 ``loop_closures_gated``, ``loop_closures_rejected`` and ``rejected_edges`` (edge indices).
 Rejections are applied with the result (never by a fatal run): the edge stays in the graph with
 weight 0 (:meth:`PoseGraphBackend.edge_accepted` is false for it), the closure moves from
