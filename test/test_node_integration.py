@@ -230,7 +230,7 @@ def test_replay_fast_reaches_the_offline_optimum_of_the_saved_graph(ros_env, tmp
     the ``final_chi2`` of ``pgo-chordal optimize`` run on the g2o file the node saved
     (``--save-graph``), started from a fresh odometry initialisation (so it does not just
     read back the node's estimate), with the node's settings: chordal error, Gauss-Newton,
-    epsilon 0.1. Both minimise the same chordal cost on the same graph: the node
+    epsilon 1e-6. Both minimise the same chordal cost on the same graph: the node
     incrementally, warm-started at every loop closure; ``optimize`` in one batch.
     """
     out = tmp_path / "saved"
@@ -250,7 +250,7 @@ def test_replay_fast_reaches_the_offline_optimum_of_the_saved_graph(ros_env, tmp
     assert result["ate_position_m_optimized"] <= 0.5 * result["ate_position_m_odometry"]
     assert "[replay]" in done.stderr  # progress line
     offline = subprocess.run([sys.executable, "-m", "pgo_chordal.cli", "optimize", str(out / "graph.g2o"),
-                              "--init", "odometry", "--error", "chordal", "--solver", "gn", "--epsilon", "0.1",
+                              "--init", "odometry", "--error", "chordal", "--solver", "gn", "--epsilon", "1e-6",
                               "--iterations", "100", "--json"],
                              env={**ros_env, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=300)
     assert offline.returncode == 0, offline.stderr
