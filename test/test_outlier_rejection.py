@@ -117,3 +117,23 @@ def test_rejections_survive_a_checkpoint_round_trip(runs):
     record = restored.optimize_now(force=True)
     assert record["applied"] and record["loop_closures_gated"] == 0
     np.testing.assert_allclose(restored.corrected_keyframes()[2], before, atol=1e-3)  # metres if the weights were lost
+
+
+def test_rejected_loop_closures_are_drawn_in_their_own_marker_namespace(runs):
+    """What the node publishes on ~/graph_markers: the back-end's edges with its per-edge acceptance."""
+    from msg_adapters.outputs import graph_markers
+    from pgo_chordal.node_state import diagnostic_values
+
+    backend, _ = runs["outliers"]
+    _, R, t = backend.corrected_keyframes()
+    edge_i, edge_j, kinds = backend.edges()
+    accepted = backend.edge_accepted()
+    markers = {m.ns: m for m in graph_markers(R, t, edge_i, edge_j, kinds, "map", 0, accepted=accepted).markers}
+    wrong = wrong_loop_closure_edges(backend, OUTLIER_BAG)
+    drawn = np.array([[p.x, p.y, p.z] for p in markers["rejected_edges"].points]).reshape(-1, 2, 3)
+    np.testing.assert_array_equal(drawn, np.stack([t[edge_i[~accepted]], t[edge_j[~accepted]]], axis=1))
+    assert set(wrong.tolist()) <= set(np.flatnonzero(~accepted).tolist())
+    in_use = int(np.count_nonzero(accepted & (kinds == EDGE_KIND_LOOP_CLOSURE)))
+    assert len(markers["loop_closure_edges"].points) == 2 * in_use
+    values = diagnostic_values(backend.statistics())
+    assert values["loop_closures_rejected_by_reason.inconsistent"] == str(int(np.count_nonzero(~accepted)))
