@@ -130,6 +130,8 @@ def drive_with_loop_closures(backend: PoseGraphBackend, run: Run, every: int = 4
         accepted += 1
         if optimise and backend.optimization_due():
             job = backend.start_optimization()
+            # hold the snapshot a little so feeding always overlaps a run (carry-over is exercised)
+            time.sleep(0.02)
             backend.finish_optimization(job, backend.run_job(job))
     return accepted
 
@@ -910,7 +912,8 @@ def test_a_fatal_or_raising_optimisation_leaves_the_estimate_unchanged_and_is_co
 
 def test_thread_safety_smoke():
     run = circle_run(70.0, speed=1.5, yaw_bias=4e-4, seed=6)
-    backend = PoseGraphBackend(BackendConfig(max_iterations=5))
+    # no gate: which closures share a run depends on thread timing, and the gate's verdicts with it
+    backend = PoseGraphBackend(BackendConfig(max_iterations=5, robust_kernel="none", consistency_gate=False))
     errors: list[BaseException] = []
     done = threading.Event()
 
@@ -928,6 +931,8 @@ def test_thread_safety_smoke():
             if job is None:
                 time.sleep(0.001)
                 continue
+            # hold the snapshot a little so feeding always overlaps a run (carry-over is exercised)
+            time.sleep(0.02)
             backend.finish_optimization(job, backend.run_job(job))
 
     def reader():
