@@ -85,7 +85,7 @@ def summarise(result: dict) -> dict:
     split = [(1e3 * rec["seconds"], lat) for rec in records for lat in rec["latency_ms"]]
     run_ms = np.array([s for s, _ in split])
     latency = np.array([lat for _, lat in split])
-    return {"mode": result["mode"], "keyframes": r["keyframes"], "loop_closures_accepted": r["loop_closures_accepted"],
+    return {"mode": r["mode"], "keyframes": r["keyframes"], "loop_closures_accepted": r["loop_closures_accepted"],
             "optimizations": r["optimizations"], "latency_ms_p50": r["latency_ms_p50"],
             "latency_ms_p95": r["latency_ms_p95"], "latency_ms_max": r["latency_ms_max"],
             "p95_within_target": r["latency_ms_p95"] is not None and r["latency_ms_p95"] <= TARGET_P95_MS,
