@@ -149,7 +149,7 @@ def machine_report() -> dict:
 
     lscpu = command("lscpu")
     keep = ("Model name", "CPU(s)", "Thread(s) per core", "L2 cache", "L3 cache", "Hypervisor vendor")
-    lines = [line.strip() for line in lscpu.splitlines() if line.split(":")[0].strip() in keep]
+    lines = [" ".join(line.split()) for line in lscpu.splitlines() if line.split(":")[0].strip() in keep]
     versions = {}
     for name in ("numpy", "scipy", "cvxopt", "g2opy", "gtsam"):
         try:
@@ -565,7 +565,7 @@ def _run_benchmark(args: argparse.Namespace) -> int:
                     if not available[solver.split("-")[0]] or collected.get(solver) is None and repeat:
                         continue
                     spec = {"solver": solver, "path": path, "mode": "periter", "repeats": 1,
-                            "iterations": iterations, "fill": repeat == 0}
+                            "iterations": iterations, "fill": repeat == 0 and solver == "ours-chordal-gn"}
                     print(f"# {dataset}: {solver} per-iteration, repeat {repeat + 1}/{repeats} ...", flush=True)
                     result, error = _spawn(spec, timeout)
                     if result is None:
