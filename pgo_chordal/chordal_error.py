@@ -140,26 +140,33 @@ def retract(R, t, dx) -> tuple[np.ndarray, np.ndarray]:
     return nearest_rotation(dR @ R), (dR @ t[..., None])[..., 0] + dt
 
 
-def nearest_rotation(M: np.ndarray, iterations: int = 2) -> np.ndarray:
+def nearest_rotation(M: np.ndarray, max_iterations: int = 3) -> np.ndarray:
     """The rotation closest to each near-orthonormal ``M`` (Frobenius), as :func:`pgo_chordal.se3.project_to_so3`.
 
     Newton's iteration for the polar factor, ``X <- (X + X^-T) / 2``, converges
-    quadratically to the same ``U V^T`` as the SVD; after a retraction ``M`` is a
-    product of rotations, orthonormal up to rounding, so two steps reach machine
-    precision at a fraction of a batched SVD's cost. Matrices that are still not
-    orthonormal to 1e-12 afterwards (far from SO(3), or ``det <= 0``) go through the SVD.
+    quadratically to the same ``U V^T`` as the SVD, keeping the sign of ``det``. After a
+    retraction ``M`` is a product of rotations, orthonormal up to rounding, and one step
+    reaches machine precision; further steps run only while some matrix is not yet
+    orthonormal to 1e-12. Matrices still not orthonormal after ``max_iterations`` (far from
+    SO(3)) or with ``det(M) <= 0`` go through the SVD.
     """
-    X = np.asarray(M, dtype=float)
-    for _ in range(iterations):
+    M = np.asarray(M, dtype=float)
+    X = M
+    det_m = None
+    for _ in range(max_iterations):
         a, b, c = X[..., :, 0], X[..., :, 1], X[..., :, 2]
         inverse_t = np.stack([_cross(b, c), _cross(c, a), _cross(a, b)], axis=-1)  # det(X) X^-T
         det = np.sum(a * inverse_t[..., :, 0], axis=-1)
+        if det_m is None:
+            det_m = det
         X = 0.5 * (X + inverse_t / det[..., None, None])
-    gram_error = np.abs(np.swapaxes(X, -1, -2) @ X - np.eye(3)).max(axis=(-2, -1))
-    bad = ~(gram_error < 1e-12) | ~(np.linalg.det(X) > 0)
+        gram_error = np.abs(np.swapaxes(X, -1, -2) @ X - np.eye(3)).max(axis=(-2, -1))
+        if np.all(gram_error < 1e-12):
+            break
+    bad = ~(gram_error < 1e-12) | ~(det_m > 0)
     if np.any(bad):
         X = X.copy()
-        X[bad] = project_to_so3(np.asarray(M, dtype=float)[bad])
+        X[bad] = project_to_so3(M[bad])
     return X
 
 
