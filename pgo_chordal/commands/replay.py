@@ -108,19 +108,45 @@ class BagContents:
         return self.gt_stamps_ns is not None and len(self.gt_stamps_ns) > 1
 
 
+ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
+LOOP_CLOSURE_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
+
+
+def _warn(text: str) -> None:
+    print(f"[replay] warning: {text}", file=sys.stderr, flush=True)
+
+
 def load_bag(path, odom_topic: str = "/odom", loop_closure_topic: str = "/loop_closure",
              ground_truth_topic: str = "/ground_truth") -> BagContents:
-    """Read the messages to play and the ground truth (``nav_msgs/Odometry`` poses) of a bag."""
-    from msg_adapters.bag import bag_topics, deserialize, read_bag
+    """Read the messages to play and the ground truth (``nav_msgs/Odometry`` poses) of a bag.
+
+    The bag is checked first (:func:`msg_adapters.bag.inspect_bag`) against the types the node
+    takes: every problem is warned about on stderr; a missing or wrong-typed odometry topic is a
+    :class:`ReplayError` naming the file, the topic and the type found; a loop-closure or
+    ground-truth topic of another type is skipped with a warning.
+    """
+    from msg_adapters.bag import deserialize, inspect_bag, read_bag
     from msg_adapters.stamps import stamp_to_ns
 
-    topics = bag_topics(path)
-    played = [t for t in (odom_topic, loop_closure_topic) if t in topics]
+    expected = {odom_topic: ODOMETRY_TYPE, loop_closure_topic: LOOP_CLOSURE_TYPE, ground_truth_topic: ODOMETRY_TYPE}
+    inspection = inspect_bag(path, expected)
+    for problem in inspection.problems:
+        _warn(problem)
+    wrong = inspection.wrong_type_topics
+    topics = inspection.topics()  # usable channels only: wrong-typed ones are left out
     if odom_topic not in topics:
-        raise ReplayError(f"{path}: no {odom_topic} topic (topics: {', '.join(topics) or 'none'})")
+        if odom_topic in wrong:
+            raise ReplayError(f"{path}: topic {odom_topic} has type {wrong[odom_topic]}, expected {ODOMETRY_TYPE}")
+        raise ReplayError(f"{path}: no usable {odom_topic} topic of type {ODOMETRY_TYPE} "
+                          f"(topics: {', '.join(topics) or 'none'})")
+    for topic in (loop_closure_topic, ground_truth_topic):
+        if topic in wrong and topic not in topics:
+            _warn(f"{path}: topic {topic} has type {wrong[topic]}, expected {expected[topic]}: skipped")
+    played = [t for t in (odom_topic, loop_closure_topic) if t in topics]
     wanted = played + ([ground_truth_topic] if ground_truth_topic in topics else [])
     messages, gt = [], []
-    for message in read_bag(path, wanted):
+    # skipped channels were warned about above (inspection.problems): no second report
+    for message in read_bag(path, wanted, expected_types=expected, on_skip=lambda _text: None):
         if message.topic == ground_truth_topic:
             msg = deserialize(message)
             p, q = msg.pose.pose.position, msg.pose.pose.orientation
