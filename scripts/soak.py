@@ -178,6 +178,8 @@ def sample_replay(replay: subprocess.Popen, monitor: NodeMonitor, period_s: floa
             try:
                 rss = node.memory_info().rss
             except psutil.Error:  # the node has exited (shutdown): the replay is finishing
+                rss = 0
+            if rss == 0:  # gone, or a zombie not yet reaped (psutil reports 0 then): nothing to sample
                 node = None
                 time.sleep(period_s)
                 continue
