@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import private_ros_domain
 from rosbags.highlevel import AnyReader
 
 from msg_adapters.bag import read_bag
@@ -200,14 +201,8 @@ def test_a_job_running_at_checkpoint_time_is_run_again_after_resuming(tiny_event
 # ============================================================== pgo_node killed mid-replay, then resumed
 @pytest.fixture(scope="module")
 def ros_env():
-    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
-    os.environ.update(ROS_DOMAIN_ID=DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    yield dict(os.environ)
-    for key, value in saved.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
+    with private_ros_domain(DOMAIN_ID) as env:
+        yield env
 
 
 @pytest.fixture(scope="module")

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import private_ros_domain
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMessage
@@ -51,14 +52,8 @@ NS = 1_000_000_000
 @pytest.fixture(scope="module")
 def ros_env():
     """This process and its children on a private domain, loopback discovery only."""
-    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
-    os.environ.update(ROS_DOMAIN_ID=DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    yield dict(os.environ)
-    for key, value in saved.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
+    with private_ros_domain(DOMAIN_ID) as env:
+        yield env
 
 
 def start_node(ros_env, tmp: Path, **overrides) -> tuple[NodeProcess, Path]:

@@ -23,7 +23,7 @@ import pytest
 from conftest import dataset_path
 from g2o_reference import build_optimizer, edge_errors, g2o_optimize, graph_of, load_optimizer, poses_of
 from scipy.stats import chi2 as chi2_distribution
-from test_solver import random_graph
+from test_solver import half_chi2_derivative, random_graph
 
 from pgo_chordal import chordal_error, robust, se3, standard_error
 from pgo_chordal.consistency import edge_standard_chi2, normalized_residual_gate, optimize_with_gate
@@ -131,14 +131,7 @@ def test_gradient_is_half_the_robust_cost_derivative(error, kernel, rng):
     assert np.mean(s > 9.0) > 0.3  # many edges beyond the knee
     pattern = NormalEquationsPattern(g.num_vertices, g.edge_i, g.edge_j, g.gauge_indices())
     (_, gradient), _ = problem.linear_system(g.rotations, g.translations, pattern)
-    h = 1e-6
-    numeric = np.zeros(pattern.dim)
-    for k in range(pattern.dim):
-        dx = np.zeros(pattern.dim)
-        dx[k] = h
-        plus = problem.error_chi2(*problem.retract(g.rotations, g.translations, pattern.expand_step(dx)))
-        minus = problem.error_chi2(*problem.retract(g.rotations, g.translations, pattern.expand_step(-dx)))
-        numeric[k] = (plus - minus) / (4 * h)
+    numeric = half_chi2_derivative(problem, g, pattern)
     np.testing.assert_allclose(gradient, numeric, rtol=1e-5, atol=1e-5 * np.abs(numeric).max())
 
 

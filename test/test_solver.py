@@ -68,6 +68,18 @@ def random_graph(rng, n=12, extra=10, noise=0.05) -> PoseGraph:
     return g
 
 
+def half_chi2_derivative(problem, g: PoseGraph, pattern: NormalEquationsPattern, h: float = 1e-6) -> np.ndarray:
+    """1/2 d error_chi2 / d dx by central differences through the problem's own retraction."""
+    numeric = np.zeros(pattern.dim)
+    for k in range(pattern.dim):
+        dx = np.zeros(pattern.dim)
+        dx[k] = h
+        plus = problem.error_chi2(*problem.retract(g.rotations, g.translations, pattern.expand_step(dx)))
+        minus = problem.error_chi2(*problem.retract(g.rotations, g.translations, pattern.expand_step(-dx)))
+        numeric[k] = (plus - minus) / (4 * h)
+    return numeric
+
+
 # ------------------------------------------------------------------ linear system
 @pytest.mark.parametrize("error", ["standard", "chordal"])
 def test_gradient_is_half_the_chi2_derivative(error, rng):
@@ -78,14 +90,7 @@ def test_gradient_is_half_the_chi2_derivative(error, rng):
     problem = _Problem(error, g, info)
     pattern = NormalEquationsPattern(g.num_vertices, g.edge_i, g.edge_j, g.gauge_indices())
     (_, gradient), _ = problem.linear_system(g.rotations, g.translations, pattern)
-    h = 1e-6
-    numeric = np.zeros(pattern.dim)
-    for k in range(pattern.dim):
-        dx = np.zeros(pattern.dim)
-        dx[k] = h
-        plus = problem.error_chi2(*problem.retract(g.rotations, g.translations, pattern.expand_step(dx)))
-        minus = problem.error_chi2(*problem.retract(g.rotations, g.translations, pattern.expand_step(-dx)))
-        numeric[k] = (plus - minus) / (4 * h)
+    numeric = half_chi2_derivative(problem, g, pattern)
     np.testing.assert_allclose(gradient, numeric, rtol=1e-5, atol=1e-5 * np.abs(numeric).max())
 
 
