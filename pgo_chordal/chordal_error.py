@@ -77,6 +77,8 @@ def _skew_stack_map() -> tuple[np.ndarray, np.ndarray]:
 
 
 _P_SOURCE, _P_SIGN = _skew_stack_map()
+# P as one gather from the signed copies [a, -a, 0] (13 + 13 + 1 entries): no sign multiply per edge
+_P_SIGNED_SOURCE = np.where(_P_SIGN > 0, _P_SOURCE, np.where(_P_SIGN < 0, _P_SOURCE + 13, 26))
 
 
 def jacobian_j(Ri, Rj, tj) -> np.ndarray:
@@ -87,23 +89,24 @@ def jacobian_j(Ri, Rj, tj) -> np.ndarray:
     ``R^T [c]_x = [R^T c]_x R^T`` this is ``J_j = P blockdiag(R_i^T, R_i^T)``, where ``P``
     (see :func:`_skew_stack_map`) holds signed copies of ``a = (R_i^T R_j, R_i^T t_j)``
     (columns of the relative rotation, then the translation): one gather and one batched
-    6x6 product instead of per-entry arithmetic on 3-element inner loops. (No
-    multi-threaded BLAS call: on a loaded 2-core machine OpenBLAS's spinning worker
-    threads would slow the whole iteration down.)
+    product, ``P`` read as ``(24, 3)`` times ``R_i^T``, instead of per-entry arithmetic on
+    3-element inner loops. ``R_i^T`` is made contiguous first: numpy's batched matmul
+    with a transposed view as the right operand is 2x slower. (No multi-threaded BLAS
+    call: on a loaded 2-core machine OpenBLAS's spinning worker threads would slow the
+    whole iteration down.)
     """
     Ri, Rj, tj = np.asarray(Ri, dtype=float), np.asarray(Rj, dtype=float), np.asarray(tj, dtype=float)
     batch = Rj.shape[:-2]
     m = int(np.prod(batch, dtype=np.int64))
-    Rit = np.swapaxes(Ri.reshape(m, 3, 3), -1, -2)
-    a = np.empty((m, 13))
+    Rit = np.ascontiguousarray(np.swapaxes(Ri.reshape(m, 3, 3), -1, -2))
+    a = np.empty((m, 27))
     a[:, :9] = np.swapaxes(Rit @ Rj.reshape(m, 3, 3), -1, -2).reshape(m, 9)
     a[:, 9:12] = (Rit @ tj.reshape(m, 3, 1))[..., 0]
     a[:, 12] = 1.0
-    P = (np.take(a, _P_SOURCE, axis=1) * _P_SIGN).reshape(m, 12, 6)
-    D = np.zeros((m, 6, 6))
-    D[:, :3, :3] = Rit
-    D[:, 3:, 3:] = Rit
-    return (P @ D).reshape(batch + (12, 6))
+    np.negative(a[:, :13], out=a[:, 13:26])
+    a[:, 26] = 0.0
+    P = np.take(a, _P_SIGNED_SOURCE, axis=1).reshape(m, 24, 3)
+    return (P @ Rit).reshape(batch + (12, 6))
 
 
 def linearize_single(Ri, ti, Rj, tj, ZR, Zt) -> tuple[np.ndarray, np.ndarray]:

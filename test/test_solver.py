@@ -202,13 +202,14 @@ def test_unconstrained_vertex_is_fatal(error, rng):
 
 
 # ---------------------------------------------------------------- backends, caching
+@pytest.mark.parametrize("backend", ["pardiso", "cholmod"])
 @pytest.mark.parametrize("error", ["standard", "chordal"])
-def test_backends_agree(error):
-    assert "cholmod" in available_backends()  # cvxopt is a runtime dependency
+def test_backends_agree(error, backend):
+    assert backend in available_backends()  # mkl and cvxopt are runtime dependencies
     graph = load("smallGrid3D")
-    a = optimize(graph, error=error, max_iterations=8, linear_solver="cholmod")
+    a = optimize(graph, error=error, max_iterations=8, linear_solver=backend)
     b = optimize(graph, error=error, max_iterations=8, linear_solver="splu")
-    assert a.backend == "cholmod" and b.backend == "splu"
+    assert a.backend == backend and b.backend == "splu"
     np.testing.assert_allclose([it.chi2 for it in a.iterations], [it.chi2 for it in b.iterations], rtol=1e-9)
     np.testing.assert_allclose(a.translations, b.translations, rtol=0, atol=1e-9)
 

@@ -332,18 +332,15 @@ def _worker_ours(spec: dict) -> dict:
 
 
 def _fill_ratio(graph) -> dict:
-    """``nnz(L) / nnz(tril(H))`` of the CHOLMOD factor (after the timing: it converts the factor)."""
+    """``nnz(L) / nnz(tril(H))`` of the default backend's factor (after the timing: CHOLMOD converts its factor)."""
     try:
-        from cvxopt import cholmod
-
         from ..solver import Optimizer, SolverOptions
 
-        optimizer = Optimizer(SolverOptions(error="standard", max_iterations=1, linear_solver="cholmod"))
+        optimizer = Optimizer(SolverOptions(error="standard", max_iterations=1))
         optimizer.optimize(graph)
-        solver = optimizer._linear_solver
-        nnz_l = len(cholmod.getfactor(solver._symbolic).V)
-        return {"nnz_h_lower": int(optimizer._pattern.nnz_lower), "nnz_l": int(nnz_l),
-                "ratio": nnz_l / optimizer._pattern.nnz_lower}
+        nnz_l = optimizer._linear_solver.factor_nonzeros()
+        return {"backend": optimizer._linear_solver.name, "nnz_h_lower": int(optimizer._pattern.nnz_lower),
+                "nnz_l": int(nnz_l), "ratio": nnz_l / optimizer._pattern.nnz_lower}
     except Exception as exc:  # the fill is informative only
         return {"error": str(exc)}
 

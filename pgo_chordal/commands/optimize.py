@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="conditioning of the projected 12x12 information (default: 0.1)")
     parser.add_argument("--finish-iterations", type=int, default=5,
                         help="standard iterations after the chordal ones for --error chordal-then-standard")
-    parser.add_argument("--linear-solver", choices=["auto", "cholmod", "splu"], default="auto")
+    parser.add_argument("--linear-solver", choices=["auto", "pardiso", "cholmod", "splu"], default="auto")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
 
 

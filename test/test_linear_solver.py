@@ -1,0 +1,92 @@
+"""Sparse SPD backends (pgo_chordal.linear_solver) against dense numpy solves.
+
+Each backend gets the lower triangle of a block-sparse SPD matrix in CSC order, is
+refactorised with new values on the same pattern, and must refuse a matrix that is not
+positive definite.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from pgo_chordal.linear_solver import NotPositiveDefiniteError, available_backends, make_solver
+
+BACKENDS = available_backends()
+
+
+def test_every_backend_is_installed():
+    # mkl (PARDISO) and cvxopt (CHOLMOD) are runtime dependencies; SuperLU ships with scipy
+    assert BACKENDS == ["pardiso", "cholmod", "splu"]
+
+
+def random_spd_pattern(rng, n_blocks=40, block=6, extra_pairs=60):
+    """A chain plus random off-diagonal blocks, like a pose graph's normal equations."""
+    pairs = {(k + 1, k) for k in range(n_blocks - 1)}
+    while len(pairs) < n_blocks - 1 + extra_pairs:
+        a, b = sorted(rng.choice(n_blocks, size=2, replace=False))[::-1]
+        pairs.add((int(a), int(b)))
+    mask = np.kron(np.eye(n_blocks), np.ones((block, block)))
+    for a, b in pairs:
+        mask[a * block:(a + 1) * block, b * block:(b + 1) * block] = 1
+    lower = sp.csc_matrix(np.tril(mask))
+    lower.sort_indices()
+    return lower.shape[0], lower.indices.astype(np.int64), lower.indptr.astype(np.int64), np.tril(mask) > 0
+
+
+def spd_values(rng, n, lower_mask):
+    """Lower-triangle values of ``B B^T + I`` restricted to the pattern, made diagonally dominant (so SPD)."""
+    M = np.where(lower_mask, rng.normal(size=(n, n)), 0.0)
+    full = M + np.tril(M, -1).T
+    full += np.eye(n) * (np.abs(full).sum(axis=1) + 1.0)
+    return full
+
+
+def csc_lower_values(full, rows, indptr):
+    cols = np.repeat(np.arange(indptr.size - 1), np.diff(indptr))
+    return full[rows, cols]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_solves_match_dense_solve_across_refactorisations(backend, rng):
+    n, rows, indptr, mask = random_spd_pattern(rng)
+    solver = make_solver(backend, n, rows, indptr)
+    assert solver.name == backend
+    for _ in range(3):  # same pattern, new values: the symbolic analysis is reused
+        full = spd_values(rng, n, mask)
+        rhs = rng.normal(size=n)
+        solver.factorize(csc_lower_values(full, rows, indptr))
+        np.testing.assert_allclose(solver.solve(rhs), np.linalg.solve(full, rhs), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_indefinite_matrix_is_refused(backend, rng):
+    n, rows, indptr, mask = random_spd_pattern(rng)
+    solver = make_solver(backend, n, rows, indptr)
+    full = spd_values(rng, n, mask)
+    solver.factorize(csc_lower_values(full, rows, indptr))
+    indefinite = full.copy()
+    indefinite[7, 7] = -indefinite[7, 7]  # one negative eigenvalue at least (diagonal dominance flips)
+    assert np.linalg.eigvalsh(indefinite).min() < 0
+    with pytest.raises(NotPositiveDefiniteError, match="positive definite"):
+        solver.factorize(csc_lower_values(indefinite, rows, indptr))
+    # the pattern stays usable: a positive definite matrix factorises again
+    solver.factorize(csc_lower_values(full, rows, indptr))
+    rhs = rng.normal(size=n)
+    np.testing.assert_allclose(solver.solve(rhs), np.linalg.solve(full, rhs), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("backend", ["pardiso", "cholmod"])
+def test_factor_nonzeros_cover_the_lower_triangle(backend, rng):
+    n, rows, indptr, mask = random_spd_pattern(rng)
+    solver = make_solver(backend, n, rows, indptr)
+    full = spd_values(rng, n, mask)
+    solver.factorize(csc_lower_values(full, rows, indptr))
+    # L holds at least the pattern of the lower triangle and at most a dense triangle
+    assert rows.size <= solver.factor_nonzeros() <= n * (n + 1) // 2
+
+
+def test_unknown_backend_is_named():
+    with pytest.raises(ValueError, match="unknown linear solver backend 'umfpack'"):
+        make_solver("umfpack", 1, np.zeros(1, dtype=np.int64), np.array([0, 1]))
