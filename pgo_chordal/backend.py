@@ -138,7 +138,9 @@ yet gated follows :func:`pgo_chordal.consistency.optimize_with_gate`: the robust
 then the gate on those new closures (standard normalised residual at the robust optimum against
 ``gate_max_ratio`` times the ``gate_quantile`` chi2 quantile), weight 0 on the rejected ones, and
 a re-optimisation without kernel from the robust optimum (the maximum-likelihood estimate over the
-accepted closures); runs with nothing new to gate use no kernel either. When the gate rejects
+accepted closures) -- skipped when nothing was rejected and every kernel weight is 1 at the robust
+optimum, which is then already that estimate (:meth:`pgo_chordal.solver.Optimizer.robust_weights`);
+runs with nothing new to gate use no kernel either. When the gate rejects
 something, a second opinion first: a correct loop closure after a drift far beyond its own
 covariance looks like an outlier to the kernel started from the odometry (it gets almost no weight,
 so its residual stays large: on test_backend's circle, 1.7 m of drift and 1 cm closures, every
@@ -842,6 +844,12 @@ class PoseGraphBackend:
             return robust
         gate = normalized_residual_gate(graph, robust.rotations, robust.translations, candidates,
                                         quantile=config.gate_quantile, max_ratio=config.gate_max_ratio)
+        if not gate.rejected_indices.size and np.all(
+                self._optimizer.robust_weights(graph, robust.rotations, robust.translations) == 1.0):
+            # every closure is inside the kernel's width at the robust optimum: there the robust cost is the
+            # plain one, so the plain re-optimisation would start at its own optimum (one wasted run)
+            job.gate = gate
+            return robust
         stages = [robust]
         start_R, start_t = robust.rotations, robust.translations
         if gate.rejected_indices.size:

@@ -200,7 +200,8 @@ class RobustProblem:
         self._mask = robust_edge_mask(graph.edge_kinds, edges)
         self._last: tuple[object, np.ndarray] | None = None
 
-    def _irls_weights(self, state) -> np.ndarray:
+    def irls_weights(self, state) -> np.ndarray:
+        """``(M,)`` IRLS weights ``rho'(s)`` at an evaluated state (1 on edges the kernel skips)."""
         if self._last is not None and self._last[0] is state:
             return self._last[1]
         s = per_edge_chi2(state.e, self.information)
@@ -217,7 +218,7 @@ class RobustProblem:
     def linear_system_at(self, state, pattern):
         if self.kernel == "none":
             return self._plain.linear_system_at(state, pattern)
-        w = self._irls_weights(state)
+        w = self.irls_weights(state)
         return _with_information(self._base, self.information * w[:, None, None]).linear_system_at(state, pattern)
 
     def linear_system(self, R, t, pattern):

@@ -42,6 +42,7 @@ from .graph import PoseGraph
 from .information import project_information_12d
 from .linear_solver import NotPositiveDefiniteError, make_solver
 from .normal_equations import NormalEquationsPattern
+from .robust import RobustProblem
 from .robust import validate_options as validate_robust_options
 from .robust import wrap_problem as robust_problem
 from .se3 import flatten
@@ -342,6 +343,27 @@ class Optimizer:
                                               pattern.indptr)
             self._pattern, self._pattern_key = pattern, key
         return self._pattern, self._linear_solver
+
+    def robust_weights(self, graph: PoseGraph, rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:
+        """``(M,)`` IRLS weights of the options' robust kernel at an estimate (1: edge not robustified).
+
+        In the metric of the error a run ends with (``chordal-then-standard``: the standard
+        one). All 1 means the robust cost equals the plain one around the estimate
+        (Huber, DCS: every robustified edge within the kernel's width), so a robust optimum
+        there is also the plain optimum.
+        """
+        opts = self.options
+        if self.error_module is not None:
+            raise SolverError("robust_weights is not available with an error_module")
+        error = "standard" if opts.error == "chordal-then-standard" else opts.error
+        information = self.information_12d(graph) if error == "chordal" else graph.information
+        problem = robust_problem(_Problem(error, graph, information), graph, opts.robust_kernel, opts.robust_delta,
+                                 opts.robust_edges)
+        if not isinstance(problem, RobustProblem) or problem.kernel == "none":
+            return np.ones(graph.num_edges)
+        R, t = np.asarray(rotations, dtype=float), np.asarray(translations, dtype=float)
+        with np.errstate(all="ignore"):
+            return problem.irls_weights(problem.evaluate(R, t))
 
     # ------------------------------------------------------------------- runs
     def optimize(self, graph: PoseGraph, rotations: np.ndarray | None = None,

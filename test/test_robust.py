@@ -15,6 +15,7 @@ Organised by property:
 
 from __future__ import annotations
 
+from dataclasses import replace
 from functools import cache
 
 import g2opy
@@ -385,3 +386,43 @@ def test_wrong_loop_closures_kernel_and_gate_keep_the_map(error, epsilon, record
     assert plain >= 3.0 * clean
     assert set(gated.gate.rejected_indices.tolist()) == set(wrong.tolist())
     assert np.array_equal(graph.edge_weights == 0.0, np.isin(np.arange(graph.num_edges), wrong))
+
+
+# ------------------------------------------------------------------ kernel weights at an estimate
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_robust_weights_are_the_kernel_derivative_of_each_edges_chi2(kernel):
+    graph, R, t = small_grid_near_optimum()
+    mask = np.zeros(graph.num_edges, dtype=bool)
+    mask[::3] = True  # a third of the edges are "loop closures": the kernel's default edge set
+    graph = PoseGraph.from_arrays(graph.ids, graph.rotations, graph.translations, graph.fixed,
+                                  graph.ids[graph.edge_i], graph.ids[graph.edge_j], graph.measurement_rotations,
+                                  graph.measurement_translations, graph.information,
+                                  kinds=np.where(mask, EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY))
+    s = standard_s(graph, R, t)
+    knee = float(np.median(s[mask]))  # half the robustified edges beyond the kernel's width
+    delta = knee if kernel == "dcs" else np.sqrt(knee)
+    options = SolverOptions(error="standard", robust_kernel=kernel, robust_delta=delta)
+    weights = Optimizer(options).robust_weights(graph, R, t)
+    np.testing.assert_allclose(weights[mask], robust.weight(kernel, s[mask], delta), rtol=1e-12)
+    assert np.all(weights[~mask] == 1.0)
+    # Huber and DCS are flat (weight exactly 1) up to the knee, Cauchy nowhere but at s = 0
+    beyond = s[mask] > (0.0 if kernel == "cauchy" else knee)
+    assert np.array_equal(weights[mask] < 1.0, beyond) and beyond.any()
+    no_kernel = Optimizer(SolverOptions(error="standard")).robust_weights(graph, R, t)
+    assert np.all(no_kernel == 1.0)
+
+
+def test_robust_optimum_with_unit_weights_is_the_plain_optimum():
+    """The backend skips the plain re-optimisation when every kernel weight is 1 at the robust optimum: the plain
+    run from there must not move (same chi2, same poses)."""
+    simulated = simulate_graph(SimConfig(), seed=0)
+    for error, epsilon in (("standard", 0.1), ("chordal", 1e-6)):
+        options = SolverOptions(error=error, epsilon=epsilon, max_iterations=50, robust_kernel="dcs")
+        optimizer = Optimizer(options)
+        robust_result = optimizer.optimize(simulated.graph)
+        assert np.all(optimizer.robust_weights(simulated.graph, robust_result.rotations,
+                                               robust_result.translations) == 1.0)
+        plain = Optimizer(replace(options, robust_kernel="none")).optimize(
+            simulated.graph, robust_result.rotations, robust_result.translations)
+        assert abs(plain.final_chi2 - robust_result.final_chi2) <= 1e-9 * robust_result.final_chi2
+        np.testing.assert_allclose(plain.translations, robust_result.translations, rtol=0, atol=1e-7)
