@@ -105,6 +105,9 @@ def reconstruct_gaussian(points: np.ndarray, w_m: np.ndarray, w_c: np.ndarray) -
     g2o's ``reconstructGaussian``: the mean with ``w_m``, then the covariance of the
     deviations from that mean with ``w_c``.
     """
+    # Kept as einsum although a batched matmul is 4x faster here: its different rounding flips the epsilon
+    # floor of eigenvalues that equal epsilon exactly (sphere2500: translation variance 0.1 = the default
+    # epsilon, 93% of the edges change), and every chordal figure in docs/ was computed with this rounding
     mean = np.einsum("p,mpd->md", w_m, points)
     deviation = points - mean[:, None, :]
     cov = np.einsum("p,mpd,mpe->mde", w_c, deviation, deviation)
@@ -163,9 +166,27 @@ def condition_covariance(covariance: np.ndarray, epsilon: float) -> tuple[np.nda
     """
     if not epsilon > 0.0:
         raise PgoError(f"epsilon must be > 0, got {epsilon!r}")
-    U, s, _ = np.linalg.svd(np.asarray(covariance, dtype=float), hermitian=True)
+    # the SVD of a symmetric matrix from its eigendecomposition (what svd(hermitian=True) does), with the
+    # stack split over two threads: LAPACK's per-matrix calls release the GIL and dominate the projection
+    eigenvalues, U = _threaded_eigh(np.asarray(covariance, dtype=float))
+    s = np.abs(eigenvalues)
+    order = np.argsort(-s, axis=-1, kind="stable")
+    s = np.take_along_axis(s, order, axis=-1)
+    U = np.take_along_axis(U, order[..., None, :], axis=-1)
     s_hat = np.where(s < epsilon, s + epsilon, s)
     return U, s_hat
+
+
+def _threaded_eigh(stack: np.ndarray, min_chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """``np.linalg.eigh`` of a ``(M, D, D)`` stack, in two halves on two threads when ``M`` is large."""
+    m = stack.shape[0]
+    if stack.ndim != 3 or m < 2 * min_chunk:
+        return np.linalg.eigh(stack)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        halves = list(pool.map(np.linalg.eigh, (stack[: m // 2], stack[m // 2:])))
+    return np.concatenate([halves[0][0], halves[1][0]]), np.concatenate([halves[0][1], halves[1][1]])
 
 
 def project_information_12d(
@@ -174,7 +195,7 @@ def project_information_12d(
     """Chordal information ``Omega_bar = (U S_hat U^T)^-1`` ``(M,12,12)`` of standard ``(M,6,6)`` ones."""
     _, cov = covariance_12d(ZR, Zt, information_6d)
     U, s_hat = condition_covariance(cov, epsilon)
-    omega = np.einsum("mik,mk,mjk->mij", U, 1.0 / s_hat, U)
+    omega = (U / s_hat[..., None, :]) @ np.swapaxes(U, -1, -2)
     return 0.5 * (omega + np.swapaxes(omega, -1, -2))
 
 

@@ -54,14 +54,15 @@ def _have_cvxopt() -> bool:
 def _mkl_runtime() -> ctypes.CDLL | None:
     """MKL's single dynamic library ``mkl_rt``, or None.
 
-    ``PGO_MKL_RT`` names it explicitly; otherwise the library path, then the
-    ``lib`` directory of this Python's prefix (where the ``mkl`` wheel installs it).
+    ``PGO_MKL_RT`` names it explicitly; otherwise the ``lib`` directory of this Python's
+    prefix (where the ``mkl`` wheel installs it), then the library path (``find_library``
+    runs ``ldconfig``: slow, so last).
     """
     explicit = os.environ.get("PGO_MKL_RT")
-    candidates = [explicit] if explicit else []
-    if not explicit:
+    candidates = [explicit] if explicit else sorted(glob.glob(os.path.join(sys.prefix, "lib", "libmkl_rt.so*")))
+    if not candidates:
         found = ctypes.util.find_library("mkl_rt")
-        candidates += ([found] if found else []) + sorted(glob.glob(os.path.join(sys.prefix, "lib", "libmkl_rt.so*")))
+        candidates = [found] if found else []
     for path in candidates:
         try:
             library = ctypes.CDLL(path)

@@ -196,13 +196,14 @@ def project_to_so3(M: np.ndarray) -> np.ndarray:
 
 def compose(Ra, ta, Rb, tb):
     """``X_a X_b``."""
-    return Ra @ Rb, np.einsum("...ij,...j->...i", Ra, tb) + ta
+    # batched mat-vec as matmul: einsum with broadcast operands is several times slower
+    return Ra @ Rb, (Ra @ np.asarray(tb)[..., None])[..., 0] + ta
 
 
 def inverse(R, t):
     """``X^-1``."""
     Rt = np.swapaxes(R, -1, -2)
-    return Rt, -np.einsum("...ij,...j->...i", Rt, t)
+    return Rt, -(Rt @ np.asarray(t)[..., None])[..., 0]
 
 
 def relative(Ri, ti, Rj, tj):

@@ -87,6 +87,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="repeats on graphs of >= 50k vertices (default 1)")
     parser.add_argument("--large-timeout", type=float, default=400.0,
                         help="seconds allowed per worker on graphs of >= 50k vertices (default 400)")
+    parser.add_argument("--tts-repeats", type=int, default=3,
+                        help="repeats of each time-to-solution run, round-robin over the solvers (default 3)")
     parser.add_argument("--tts-iterations", type=int, default=30,
                         help="iteration cap of the time-to-solution runs (default 30)")
     parser.add_argument("--tts-tolerance", type=float, default=1e-3,
@@ -576,16 +578,19 @@ def _run_benchmark(args: argparse.Namespace) -> int:
             if dataset not in tts_datasets:
                 continue
             optimum = _standard_optimum_file(path, cache, dataset)
-            for solver, init in TTS_RUNS:
-                if not available[solver.split("-")[0]]:
-                    continue
-                spec = {"solver": solver, "path": path, "mode": "tts", "init": init,
-                        "iterations": args.tts_iterations}
-                if solver == "gtsam-gn":
-                    spec["check_poses"] = optimum
-                print(f"# {dataset}: {solver} from {init} time-to-solution ...", flush=True)
-                result, error = _spawn(spec, args.timeout)
-                measurements.append(Measurement(dataset, "tts", solver, init, result, error))
+            tts_repeats = 1 if args.quick else max(1, args.tts_repeats)
+            for repeat in range(tts_repeats):
+                for solver, init in TTS_RUNS:
+                    if not available[solver.split("-")[0]]:
+                        continue
+                    spec = {"solver": solver, "path": path, "mode": "tts", "init": init,
+                            "iterations": args.tts_iterations}
+                    if solver == "gtsam-gn" and repeat == 0:
+                        spec["check_poses"] = optimum
+                    print(f"# {dataset}: {solver} from {init} time-to-solution, repeat {repeat + 1}/{tts_repeats} ...",
+                          flush=True)
+                    result, error = _spawn(spec, args.timeout)
+                    measurements.append(Measurement(dataset, "tts", solver, init, result, error))
     tables = summarise(measurements, args.tts_tolerance)
     markdown = render_markdown(header, tables)
     print(markdown)
@@ -664,22 +669,41 @@ def summarise(measurements: list[Measurement], tolerance: float) -> dict:
         best = min(chi2s) if chi2s else None
         dataset_rows = {}
         for m in (m for m in measurements if m.dataset == dataset and m.mode == "tts"):
-            row = {"dataset": dataset, "solver": m.solver, "init": m.init, "error": m.error, "best_chi2": best}
-            if m.result is not None:
-                solved = [h for h in m.result["history"] if best is not None and h[1] <= best * (1 + tolerance)]
-                row.update({"tts_s": solved[0][0] if solved else None,
-                            "iterations_to_solution": (m.result["history"].index(solved[0]) + 1) if solved else None,
-                            "iterations_run": len(m.result["history"]),
-                            "final_chi2": m.result.get("final_chi2"), "init_s": m.result.get("init_seconds"),
-                            "wall_s": m.result["history"][-1][0] if m.result["history"] else None})
-                if "conversion_check" in m.result:
-                    c = m.result["conversion_check"]
-                    checks.append({"dataset": dataset, "gtsam_error": c["gtsam_error"], "half_chi2": c["half_chi2"],
-                                   "relative_difference": c["gtsam_error"] / c["half_chi2"] - 1.0})
-            dataset_rows[(m.solver, m.init)] = row
+            row = dataset_rows.setdefault((m.solver, m.init), {
+                "dataset": dataset, "solver": m.solver, "init": m.init, "error": None, "best_chi2": best,
+                "repeats": 0, "_tts": [], "_tts_without_init": []})
+            row["repeats"] += 1
+            if m.result is None:
+                row["error"] = m.error
+                continue
+            solved = [h for h in m.result["history"] if best is not None and h[1] <= best * (1 + tolerance)]
+            init_s = m.result.get("init_seconds") or 0.0
+            row["_tts"].append(solved[0][0] if solved else math.inf)
+            row["_tts_without_init"].append(solved[0][0] - init_s if solved else math.inf)
+            row.update({"iterations_to_solution": (m.result["history"].index(solved[0]) + 1) if solved else None,
+                        "iterations_run": len(m.result["history"]),
+                        "final_chi2": m.result.get("final_chi2"), "init_s": m.result.get("init_seconds"),
+                        "wall_s": m.result["history"][-1][0] if m.result["history"] else None})
+            if "conversion_check" in m.result:
+                c = m.result["conversion_check"]
+                checks.append({"dataset": dataset, "gtsam_error": c["gtsam_error"], "half_chi2": c["half_chi2"],
+                               "relative_difference": c["gtsam_error"] / c["half_chi2"] - 1.0})
+        for row in dataset_rows.values():
+            # median over the repeats; a repeat that never got within the tolerance counts as infinitely slow
+            times, without_init = row.pop("_tts"), row.pop("_tts_without_init")
+            finite = [x for x in times if math.isfinite(x)]
+            median = statistics.median(times) if times else math.inf
+            row["tts_s"] = median if math.isfinite(median) else None
+            row["tts_min_s"], row["tts_max_s"] = (min(finite), max(finite)) if finite else (None, None)
+            median_without = statistics.median(without_init) if without_init else math.inf
+            row["tts_without_init_s"] = median_without if math.isfinite(median_without) else None
         for row in dataset_rows.values():
             lm_same_init = dataset_rows.get(("gtsam-lm", row["init"]), {})
             row["x_gtsam-lm_same_init"] = _ratio(row.get("tts_s"), lm_same_init.get("tts_s"))
+            if row["init"] != "file" and not row["solver"].startswith("gtsam"):
+                # GTSAM LM is handed the estimate: the same comparison without our initialisation's time
+                row["x_gtsam-lm_same_init_without_init"] = _ratio(row.get("tts_without_init_s"),
+                                                                  lm_same_init.get("tts_s"))
             row["x_g2o-gn"] = _ratio(row.get("tts_s"), dataset_rows.get(("g2o-gn", "file"), {}).get("tts_s"))
             tts.append(row)
     synthetic = [r for r in periter if r["dataset"] in SYNTHETIC_SIZES and r.get("ms_per_iteration")]
@@ -763,21 +787,27 @@ def render_markdown(header: dict, tables: dict) -> str:
     if tables["tts"]:
         lines += [f"## Time to solution (standard chi2 within {100 * tables['tolerance']:g}% of the best any solver "
                   "reached)", "",
-                  "| dataset | solver | initial estimate | TTS s | × GTSAM LM (same init) | × g2o GN | iterations "
-                  "to solution / run | init s | final chi2 | best chi2 |",
-                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+                  "| dataset | solver | initial estimate | TTS s median [min–max] | × GTSAM LM (same init) | "
+                  "× GTSAM LM without our init | × g2o GN | iterations to solution / run | init s | final chi2 | "
+                  "best chi2 |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for r in tables["tts"]:
             if r.get("error"):
-                lines.append(f"| {r['dataset']} | {r['solver']} | {r['init']} | failed: {r['error']} |" + " |" * 6)
+                lines.append(f"| {r['dataset']} | {r['solver']} | {r['init']} | failed: {r['error']} |" + " |" * 7)
                 continue
+            spread = (f" [{_fmt(r.get('tts_min_s'), '.3f')}–{_fmt(r.get('tts_max_s'), '.3f')}]"
+                      if r.get("repeats", 1) > 1 and r.get("tts_min_s") is not None else "")
             lines.append(
-                f"| {r['dataset']} | {r['solver']} | {r['init']} | {_fmt(r.get('tts_s'), '.3f')} | "
-                f"{_fmt(r.get('x_gtsam-lm_same_init'), '.2f')} | {_fmt(r.get('x_g2o-gn'), '.2f')} | "
+                f"| {r['dataset']} | {r['solver']} | {r['init']} | {_fmt(r.get('tts_s'), '.3f')}{spread} | "
+                f"{_fmt(r.get('x_gtsam-lm_same_init'), '.2f')} | "
+                f"{_fmt(r.get('x_gtsam-lm_same_init_without_init'), '.2f')} | {_fmt(r.get('x_g2o-gn'), '.2f')} | "
                 f"{_fmt(r.get('iterations_to_solution'), 'd')} / {_fmt(r.get('iterations_run'), 'd')} | "
                 f"{_fmt(r.get('init_s'), '.3f')} | {_fmt(r.get('final_chi2'), '.6e')} | "
                 f"{_fmt(r['best_chi2'], '.6e')} |")
-        lines += ["", "— in the TTS column: never within the tolerance in the iterations run. Ours from the chordal "
-                  "initialisation includes the initialisation's time; GTSAM LM from the same estimate does not.", ""]
+        lines += ["", "— in the TTS column: never within the tolerance in the iterations run (the median counts such a "
+                  "repeat as infinitely slow). Ours from the chordal initialisation includes the initialisation's "
+                  "time; GTSAM LM from the same estimate does not (the column 'without our init' leaves it out of "
+                  "ours too). Repeats go round-robin over the solvers, each in a fresh process.", ""]
     if tables["conversion"]:
         lines += ["## GTSAM information conversion check (error at our standard optimum vs 0.5 chi2)", "",
                   "| dataset | GTSAM error | 0.5 chi2 (ours) | relative difference |", "| --- | --- | --- | --- |"]
