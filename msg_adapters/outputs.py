@@ -29,13 +29,16 @@ from visualization_msgs.msg import Marker, MarkerArray
 from pgo_chordal import se3
 from pgo_chordal.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY
 
+from .marker_cdr import ListMarker, marker_array_cdr
 from .poses import rt_to_pose_with_covariance
 from .stamps import ns_to_stamp, stamp_to_ns
 
 __all__ = [
     "MARKER_NAMESPACES",
     "diagnostics_message",
+    "graph_marker_lists",
     "graph_markers",
+    "graph_markers_cdr",
     "ns_to_stamp",
     "path_message",
     "pose_with_covariance_message",
@@ -114,39 +117,33 @@ def transform_stamped(stamp_ns: int, rotation, translation, parent_frame: str, c
     )
 
 
-def _marker(namespace: str, marker_type: int, points: np.ndarray, scale: float, header: Header) -> Marker:
-    """One list marker; with no points it is a DELETE, so a stale marker of that namespace disappears."""
-    r, g, b, a = MARKER_NAMESPACES[namespace]
-    marker = Marker(header=header, ns=namespace, id=0, type=marker_type,
-                    scale=Vector3(x=scale, y=scale, z=scale), color=ColorRGBA(r=r, g=g, b=b, a=a))
-    if len(points) == 0:
-        marker.action = Marker.DELETE
-    else:
-        marker.action = Marker.ADD
-        marker.points = _points(points)
+def _marker(spec: ListMarker, header: Header) -> Marker:
+    r, g, b, a = spec.rgba
+    marker = Marker(header=header, ns=spec.namespace, id=0, type=spec.marker_type, action=spec.action,
+                    scale=Vector3(x=spec.scale, y=spec.scale, z=spec.scale), color=ColorRGBA(r=r, g=g, b=b, a=a))
+    if len(spec.points):
+        marker.points = _points(spec.points)
     return marker
 
 
-def graph_markers(
+def graph_marker_lists(
     rotations,
     translations,
     edge_i,
     edge_j,
     edge_kinds,
-    frame_id: str,
-    stamp_ns: int,
     accepted=None,
     keyframe_diameter: float = 0.2,
     edge_width: float = 0.05,
-) -> MarkerArray:
-    """RViz/Foxglove markers of a pose graph, one marker per namespace of :data:`MARKER_NAMESPACES`.
+) -> list[ListMarker]:
+    """The list markers of a pose graph, one per namespace of :data:`MARKER_NAMESPACES`.
 
     ``keyframes`` is a SPHERE_LIST at the positions; ``keyframe_headings`` a LINE_LIST
     along each keyframe's x axis (length ``2 * keyframe_diameter``); each edge ``i -> j``
     is a segment ``t_i -- t_j`` in the LINE_LIST of its kind (``odometry_edges``,
     ``loop_closure_edges``, ``other_edges``), except edges whose ``accepted`` entry is
-    false (e.g. rejected as outliers), drawn in ``rejected_edges``. An empty marker is
-    sent as a DELETE of that namespace.
+    false (e.g. rejected as outliers), drawn in ``rejected_edges``. A marker without
+    points is a DELETE of its namespace, so a stale marker disappears.
     """
     R = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
     t = np.asarray(translations, dtype=float).reshape(-1, 3)
@@ -162,15 +159,32 @@ def graph_markers(
     odometry = keep & (kinds == EDGE_KIND_ODOMETRY)
     loop_closure = keep & (kinds == EDGE_KIND_LOOP_CLOSURE)
     other = keep & ~odometry & ~loop_closure
+    points = {
+        "keyframes": (Marker.SPHERE_LIST, t, keyframe_diameter),
+        "keyframe_headings": (Marker.LINE_LIST, headings, edge_width),
+        "odometry_edges": (Marker.LINE_LIST, segments[odometry].reshape(-1, 3), edge_width),
+        "loop_closure_edges": (Marker.LINE_LIST, segments[loop_closure].reshape(-1, 3), edge_width),
+        "other_edges": (Marker.LINE_LIST, segments[other].reshape(-1, 3), edge_width),
+        "rejected_edges": (Marker.LINE_LIST, segments[~keep].reshape(-1, 3), edge_width),
+    }
+    return [ListMarker(namespace, marker_type, Marker.ADD if len(xyz) else Marker.DELETE, scale,
+                       MARKER_NAMESPACES[namespace], xyz)
+            for namespace, (marker_type, xyz, scale) in points.items()]
+
+
+def graph_markers(rotations, translations, edge_i, edge_j, edge_kinds, frame_id: str, stamp_ns: int,
+                  accepted=None, keyframe_diameter: float = 0.2, edge_width: float = 0.05) -> MarkerArray:
+    """``MarkerArray`` of :func:`graph_marker_lists` (one header for all markers)."""
     header = _header(stamp_ns, frame_id)
-    return MarkerArray(markers=[
-        _marker("keyframes", Marker.SPHERE_LIST, t, keyframe_diameter, header),
-        _marker("keyframe_headings", Marker.LINE_LIST, headings, edge_width, header),
-        _marker("odometry_edges", Marker.LINE_LIST, segments[odometry].reshape(-1, 3), edge_width, header),
-        _marker("loop_closure_edges", Marker.LINE_LIST, segments[loop_closure].reshape(-1, 3), edge_width, header),
-        _marker("other_edges", Marker.LINE_LIST, segments[other].reshape(-1, 3), edge_width, header),
-        _marker("rejected_edges", Marker.LINE_LIST, segments[~keep].reshape(-1, 3), edge_width, header),
-    ])
+    return MarkerArray(markers=[_marker(spec, header) for spec in graph_marker_lists(
+        rotations, translations, edge_i, edge_j, edge_kinds, accepted, keyframe_diameter, edge_width)])
+
+
+def graph_markers_cdr(rotations, translations, edge_i, edge_j, edge_kinds, frame_id: str, stamp_ns: int,
+                      accepted=None, keyframe_diameter: float = 0.2, edge_width: float = 0.05) -> bytes:
+    """CDR bytes of the :func:`graph_markers` message, written from the arrays (:mod:`msg_adapters.marker_cdr`)."""
+    return marker_array_cdr(graph_marker_lists(rotations, translations, edge_i, edge_j, edge_kinds, accepted,
+                                               keyframe_diameter, edge_width), frame_id, stamp_ns)
 
 
 def diagnostics_message(

@@ -524,9 +524,12 @@ class PgoNode(Node):
         self._logs.write_serialized(self._path_pub.topic_name, "nav_msgs/msg/Path", path_data, self._log_stamp(stamp))
         self._publish_current_pose(snapshot)
         if self._markers_pub is not None:
-            self._publish(self._markers_pub, outputs.graph_markers(R, t, edge_i, edge_j, kinds, s.map_frame, stamp,
-                                                                     accepted=in_use),
-                          stamp)
+            # CDR from the arrays as for the path: one Point object per keyframe and edge end held this thread
+            # (and the GIL) for ~30 ms at 2000 keyframes
+            marker_data = outputs.graph_markers_cdr(R, t, edge_i, edge_j, kinds, s.map_frame, stamp, accepted=in_use)
+            self._markers_pub.publish(marker_data)
+            self._logs.write_serialized(self._markers_pub.topic_name, "visualization_msgs/msg/MarkerArray",
+                                        marker_data, self._log_stamp(stamp))
         self._logs.log_keyframes(stamp, R, t)
         return path_published
 
