@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------- machine / BLAS
 def blas_report() -> dict:
-    """Which BLAS kernels numpy and cvxopt's CHOLMOD run on, and the OpenBLAS variables in force."""
+    """Which BLAS kernels numpy and cvxopt's CHOLMOD run on, MKL's threads (PARDISO), and the variables in force."""
     report = {name: os.environ.get(name) for name in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE",
                                                        "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
     try:
@@ -127,6 +127,12 @@ def blas_report() -> dict:
         report["numpy"] = _openblas_of("numpy", "libscipy_openblas*", "scipy_openblas_get_corename64_",
                                        "scipy_openblas_get_num_threads64_")
     report["cvxopt"] = _openblas_of("cvxopt", "libopenblas*", "openblas_get_corename", "openblas_get_num_threads")
+    report["MKL_NUM_THREADS"] = os.environ.get("MKL_NUM_THREADS")
+    report["KMP_BLOCKTIME"] = os.environ.get("KMP_BLOCKTIME")
+    from ..linear_solver import _mkl_runtime
+
+    mkl = _mkl_runtime()
+    report["mkl"] = None if mkl is None else {"max_threads": int(mkl.MKL_Get_Max_Threads())}
     return report
 
 
@@ -156,7 +162,7 @@ def machine_report() -> dict:
     keep = ("Model name", "CPU(s)", "Thread(s) per core", "L2 cache", "L3 cache", "Hypervisor vendor")
     lines = [" ".join(line.split()) for line in lscpu.splitlines() if line.split(":")[0].strip() in keep]
     versions = {}
-    for name in ("numpy", "scipy", "cvxopt", "g2opy", "gtsam"):
+    for name in ("numpy", "scipy", "mkl", "cvxopt", "g2opy", "gtsam"):
         try:
             from importlib.metadata import version
 
@@ -775,11 +781,11 @@ def render_markdown(header: dict, tables: dict) -> str:
             f"{_fmt(r.get('rest_ms'))} | {_fmt(r['peak_rss_mib'], '.0f')} ({_fmt(r['solver_rss_mib'], '.0f')}) | "
             f"{_fmt(r.get('mem_x_gtsam-gn'), '.2f')} | {_fmt(r.get('mem_x_g2o-gn'), '.2f')} | "
             f"{_fmt(r.get('final_chi2'), '.6e')} |")
-    lines += ["", "Ours: lin+asm = residual Jacobians, J^T Omega J and the scatter into H; factorise = CHOLMOD "
-              "numeric factorisation (iteration 0 also does the symbolic one); rest = retraction and the chi2 "
-              "evaluations. g2o: lin+asm = residuals + linearise + quadratic form (its batch statistics), "
-              "factorise column = its whole linear solve. Memory: peak RSS of the worker process, in brackets "
-              "its growth after loading the graph; the ratios use the growth.", ""]
+    lines += ["", "Ours: lin+asm = residual Jacobians, J^T Omega J and the scatter into H; factorise = numeric "
+              "factorisation of the default backend (MKL PARDISO; iteration 0 also does the symbolic one); "
+              "rest = retraction and the chi2 evaluations. g2o: lin+asm = residuals + linearise + quadratic "
+              "form (its batch statistics), factorise column = its whole linear solve. Memory: peak RSS of the "
+              "worker process, in brackets its growth after loading the graph; the ratios use the growth.", ""]
     shares = [r for r in tables["periter"] if r["solver"].startswith("ours") and r.get("linearize_ms")]
     if shares:
         lines += ["Linearise+assemble share of our iteration: " + ", ".join(
