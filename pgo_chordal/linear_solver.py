@@ -88,9 +88,6 @@ class SparseSPDSolver:
         self.indptr = np.ascontiguousarray(indptr, dtype=np.int64)
         self.cols = np.repeat(np.arange(self.n), np.diff(self.indptr))
 
-    def analyse(self) -> None:
-        """The symbolic analysis (ordering, elimination tree) now; else the first :meth:`factorize` does it."""
-
     def factorize(self, values: np.ndarray) -> None:
         raise NotImplementedError
 
@@ -120,16 +117,13 @@ class CholmodSolver(SparseSPDSolver):
         self._symbolic = None
         self._factor = None
 
-    def analyse(self) -> None:
-        if self._symbolic is None:
-            self._cholmod.options["supernodal"] = 2
-            self._symbolic = self._cholmod.symbolic(self._A, uplo="L")
-
     def factorize(self, values: np.ndarray) -> None:
         A = self._A
         A.V = self._matrix(np.ascontiguousarray(values, dtype=float))
         cholmod = self._cholmod
-        self.analyse()
+        if self._symbolic is None:
+            cholmod.options["supernodal"] = 2
+            self._symbolic = cholmod.symbolic(A, uplo="L")
         try:
             cholmod.numeric(A, self._symbolic)
         except ArithmeticError as exc:
@@ -210,19 +204,15 @@ class PardisoSolver(SparseSPDSolver):
                       rhs.ctypes.data_as(_DOUBLE_P), out.ctypes.data_as(_DOUBLE_P), ctypes.byref(error))
         return int(error.value)
 
-    def analyse(self) -> None:
-        if not self._analysed:
-            # phase 11 reads the pattern only; the values array is the zero-filled one of the constructor
-            code = self._call(11, self._values, self._dummy, self._dummy)
-            if code != 0:
-                raise ArithmeticError(f"PARDISO analysis failed: {_PARDISO_ERRORS.get(code, code)}")
-            self._analysed = True
-
     def factorize(self, values: np.ndarray) -> None:
         # PARDISO keeps a pointer to the values between phases: hold them in our own array
         np.copyto(self._values, values, casting="same_kind")
         self._factorized = False
-        self.analyse()
+        if not self._analysed:
+            code = self._call(11, self._values, self._dummy, self._dummy)
+            if code != 0:
+                raise ArithmeticError(f"PARDISO analysis failed: {_PARDISO_ERRORS.get(code, code)}")
+            self._analysed = True
         code = self._call(22, self._values, self._dummy, self._dummy)
         if code != 0:
             raise NotPositiveDefiniteError(f"PARDISO: {_PARDISO_ERRORS.get(code, f'error {code}')}")

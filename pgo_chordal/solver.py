@@ -32,7 +32,6 @@ import ctypes.util
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -324,48 +323,9 @@ class Optimizer:
         self._linear_solver = None
         self._info12_key = None
         self._info12 = np.zeros((0, 12, 12))
-        self._preparation: Future | None = None
 
     # ----------------------------------------------------------------- caches
-    def prepare(self, graph: PoseGraph) -> None:
-        """Start building, in a background thread, what a run on ``graph`` needs besides the poses.
-
-        The normal-equation pattern and, for the chordal errors, the projected 12x12
-        information depend only on the graph's topology and measurements, so they can be
-        computed while the caller computes the initial estimate (numpy and LAPACK release
-        the GIL; on two cores most of the projection then overlaps the initialisation).
-        The next call that needs them waits for it. Until then the graph's topology and
-        measurements must not change (its poses may). A failure here is left to that call,
-        which repeats the work and reports it as it would without ``prepare`` (e.g. a
-        degenerate edge's projection: a ``fatal`` result).
-        """
-        self._wait_for_preparation()
-        needs_information = self.error_module is None and self.options.error in ("chordal", "chordal-then-standard")
-
-        def build() -> None:
-            try:
-                _, linear_solver = self._build_pattern(graph)
-                linear_solver.analyse()
-                if needs_information:
-                    self._build_information_12d(graph)
-            except Exception:  # redone, and reported, by the run that needs it
-                pass
-
-        executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="pgo-prepare")
-        self._preparation = executor.submit(build)
-        executor.shutdown(wait=False)  # the thread ends with its one task
-
-    def _wait_for_preparation(self) -> None:
-        preparation, self._preparation = self._preparation, None
-        if preparation is not None:
-            preparation.result()
-
     def information_12d(self, graph: PoseGraph) -> np.ndarray:
-        """The projected 12x12 information of every edge (cached; a grown graph projects only its new edges)."""
-        self._wait_for_preparation()
-        return self._build_information_12d(graph)
-
-    def _build_information_12d(self, graph: PoseGraph) -> np.ndarray:
         key = (id(graph), self.options.epsilon)
         if key != self._info12_key:
             self._info12_key, self._info12 = key, np.zeros((0, 12, 12))
@@ -377,10 +337,6 @@ class Optimizer:
         return self._info12[:m]
 
     def _pattern_for(self, graph: PoseGraph) -> tuple[NormalEquationsPattern, object]:
-        self._wait_for_preparation()
-        return self._build_pattern(graph)
-
-    def _build_pattern(self, graph: PoseGraph) -> tuple[NormalEquationsPattern, object]:
         gauge = graph.gauge_indices()
         key = (id(graph), graph.num_vertices, graph.num_edges, tuple(gauge.tolist()))
         if key != self._pattern_key:

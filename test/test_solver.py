@@ -274,27 +274,3 @@ def test_cli_bad_input_names_file_and_line(tmp_path, corruption):
     message = proc.stderr.strip().splitlines()
     assert len(message) == 1
     assert f"{bad}:{line_no}:" in message[0]
-
-
-@pytest.mark.parametrize("error", ["chordal", "chordal-then-standard", "standard"])
-def test_prepare_overlaps_the_initialisation_and_changes_nothing(error):
-    graph = load("smallGrid3D")
-    reference = Optimizer(SolverOptions(error=error, max_iterations=6)).optimize(graph, *chordal_initialization(graph))
-    opt = Optimizer(SolverOptions(error=error, max_iterations=6))
-    opt.prepare(graph)
-    R, t = chordal_initialization(graph)  # what the caller does meanwhile
-    result = opt.optimize(graph, R, t)
-    assert [it.chi2 for it in result.iterations] == [it.chi2 for it in reference.iterations]
-    np.testing.assert_array_equal(result.translations, reference.translations)
-    # what prepare built is what the run used: no second pattern, and the 12-D information only where needed
-    assert opt._pattern_key[0] == id(graph) and opt._linear_solver.name == result.backend
-    assert (opt._info12.shape[0] == graph.num_edges) == (error != "standard")
-
-
-def test_a_failure_while_preparing_is_reported_by_the_run():
-    graph = load("smallGrid3D").copy()
-    graph.information[3] = np.nan  # a degenerate edge: its 12-D projection fails
-    opt = Optimizer(SolverOptions(error="chordal", max_iterations=3))
-    opt.prepare(graph)
-    result = opt.optimize(graph)
-    assert result.status == "fatal" and "information projection failed" in result.message

@@ -58,14 +58,11 @@ QUICK_DATASETS = ("smallGrid3D",)
 
 # solver -> (library, what it runs)
 PERITER_SOLVERS = ("ours-chordal-gn", "ours-standard-gn", "g2o-gn", "gtsam-gn")
-OVERLAPPED_CHORDAL = "chordal, overlapped"
 TTS_RUNS = (  # (solver, initial estimate)
     ("ours-standard-gn", "file"),
     ("ours-standard-lm", "file"),
     ("ours-chordal-gn", "chordal"),
     ("ours-chordal-then-standard", "chordal"),
-    # the CLI's way: Optimizer.prepare overlaps pattern, analysis and 12-D information with the initialisation
-    ("ours-chordal-then-standard", OVERLAPPED_CHORDAL),
     ("g2o-gn", "file"),
     ("g2o-lm", "file"),
     ("gtsam-gn", "file"),
@@ -308,8 +305,7 @@ def _worker_ours(spec: dict) -> dict:
     kind = spec["solver"].removeprefix("ours-")
     algorithm = kind.rsplit("-", 1)[1] if kind.endswith(("-gn", "-lm")) else "gn"
     error = kind.removesuffix("-gn").removesuffix("-lm")
-    init = spec.get("init", "file")
-    R0, t0, init_seconds = _initial_estimate(graph, "file" if init == OVERLAPPED_CHORDAL else init)
+    R0, t0, init_seconds = _initial_estimate(graph, spec.get("init", "file"))
     if spec["mode"] == "periter":
         repeats, splits, final_chi2 = [], [], None
         for _ in range(spec["repeats"]):
@@ -333,19 +329,12 @@ def _worker_ours(spec: dict) -> dict:
                 "vertices": graph.num_vertices, "edges": graph.num_edges}
     options = SolverOptions(error=error, algorithm=algorithm, max_iterations=spec["iterations"])
     history = []
-    optimizer = Optimizer(options)
-    if init == OVERLAPPED_CHORDAL:
-        # the clock starts before prepare(): its work overlaps the initialisation, which is timed again here
-        start = time.perf_counter()
-        optimizer.prepare(graph)
-        R0, t0, init_seconds = _initial_estimate(graph, "chordal")
-    else:
-        start = time.perf_counter() - init_seconds
+    start = time.perf_counter()
 
     def record(it) -> None:
-        history.append((time.perf_counter() - start, it.chi2, it.error))
+        history.append((time.perf_counter() - start + init_seconds, it.chi2, it.error))
 
-    result = optimizer.optimize(graph, R0, t0, callback=record)
+    result = Optimizer(options).optimize(graph, R0, t0, callback=record)
     return {"history": history, "initial_chi2": result.initial_chi2, "final_chi2": result.final_chi2,
             "init_seconds": init_seconds, "status": result.status, "rss_before_mib": rss_before}
 
@@ -715,10 +704,9 @@ def summarise(measurements: list[Measurement], tolerance: float) -> dict:
             median_without = statistics.median(without_init) if without_init else math.inf
             row["tts_without_init_s"] = median_without if math.isfinite(median_without) else None
         for row in dataset_rows.values():
-            lm_same_init = dataset_rows.get(("gtsam-lm", "chordal" if row["init"] == OVERLAPPED_CHORDAL
-                                             else row["init"]), {})
+            lm_same_init = dataset_rows.get(("gtsam-lm", row["init"]), {})
             row["x_gtsam-lm_same_init"] = _ratio(row.get("tts_s"), lm_same_init.get("tts_s"))
-            if row["init"] == "chordal" and not row["solver"].startswith("gtsam"):
+            if row["init"] != "file" and not row["solver"].startswith("gtsam"):
                 # GTSAM LM is handed the estimate: the same comparison without our initialisation's time
                 row["x_gtsam-lm_same_init_without_init"] = _ratio(row.get("tts_without_init_s"),
                                                                   lm_same_init.get("tts_s"))

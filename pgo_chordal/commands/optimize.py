@@ -52,8 +52,6 @@ def run(args: argparse.Namespace) -> int:
     init = INITIALIZATIONS[args.init]
     if init is not None:
         t0 = time.perf_counter()
-        # pattern, symbolic analysis and 12-D information do not depend on the poses: built meanwhile
-        optimizer.prepare(graph)
         graph.set_poses(*init(graph))
         init_seconds = time.perf_counter() - t0
     if not args.json:
