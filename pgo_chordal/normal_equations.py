@@ -7,11 +7,12 @@ the lower triangle. :class:`NormalEquationsPattern` fixes, once per topology:
 * the lower-triangular CSC pattern of ``H`` handed to the sparse Cholesky;
 * for each edge, where its four 6x6 contributions land, with the transposition of
   an off-diagonal block folded into the positions;
-* from those, fixed sparse *scatter operators*: CSR matrices of 0/+-1 that map the
+* from those, fixed sparse *scatter operators*: sparse matrices of 0/+-1 that map the
   flattened per-edge blocks straight onto the CSC value array of ``H`` (and onto the
   gradient), summing the contributions of all edges that share an entry. One
   sparse mat-vec per block kind replaces a scatter-add and a gather, and only the
-  lower triangle of a diagonal block is ever read.
+  lower triangle of a diagonal block is ever read. They are stored by column (one
+  column per block entry, at most three rows each), which builds without a sort.
 
 Per iteration only values are computed: :meth:`assemble` takes the per-edge blocks;
 :meth:`assemble_symmetric_pair` the single block of an error with ``J_i = -J_j``
@@ -20,6 +21,8 @@ one mat-vec over ``A``.
 """
 
 from __future__ import annotations
+
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -101,29 +104,46 @@ class NormalEquationsPattern:
         csc_of_store[self.gather] = np.arange(self.gather.size)
         num_edges = edge_i.size
         edge_ids = np.arange(num_edges)
-        block_ii = self._scatter_operator(csc_of_store, self.scatter_ii, edge_ids[self.i_free], num_edges)
-        block_jj = self._scatter_operator(csc_of_store, self.scatter_jj, edge_ids[self.j_free], num_edges)
-        block_ij = self._scatter_operator(csc_of_store, self.scatter_ij, edge_ids[both], num_edges)
-        self._block_operators = (block_ii, block_jj, block_ij)
-        self._pair_operator = (block_ii + block_jj - block_ij).tocsr()
-        grad_i = self._gradient_operator(self.gradient_i, edge_ids[self.i_free], num_edges)
-        grad_j = self._gradient_operator(self.gradient_j, edge_ids[self.j_free], num_edges)
-        self._gradient_operators = (grad_i, grad_j)
-        self._pair_gradient_operator = (grad_j - grad_i).tocsr()
+        # per flattened block entry of every edge (36 M), the CSC position it lands on (-1: nowhere)
+        self._block_target = (self._block_targets(csc_of_store, self.scatter_ii, edge_ids[self.i_free], num_edges),
+                              self._block_targets(csc_of_store, self.scatter_jj, edge_ids[self.j_free], num_edges),
+                              self._block_targets(csc_of_store, self.scatter_ij, edge_ids[both], num_edges))
+        self._gradient_target = (self._gradient_targets(self.gradient_i, edge_ids[self.i_free], num_edges),
+                                 self._gradient_targets(self.gradient_j, edge_ids[self.j_free], num_edges))
 
-    def _scatter_operator(self, csc_of_store: np.ndarray, store_positions: np.ndarray, edges: np.ndarray,
-                          num_edges: int) -> sp.csr_matrix:
-        """``(nnz_lower, 36 M)`` 0/1 matrix: flattened blocks of all edges -> CSC values of ``H``."""
-        target = csc_of_store[store_positions]
-        source = (edges[:, None] * 36 + _ENTRIES).ravel()
-        keep = target >= 0
-        return sp.csr_matrix((np.ones(int(keep.sum())), (target[keep], source[keep])),
-                             shape=(self.nnz_lower, 36 * num_edges))
+    # the operators are built on first use: an error with J_i = -J_j needs only the pair ones
+    @cached_property
+    def _block_operators(self) -> tuple[sp.csc_matrix, sp.csc_matrix, sp.csc_matrix]:
+        return tuple(_column_operator(self.nnz_lower, [(t, 1.0)]) for t in self._block_target)
 
-    def _gradient_operator(self, gradient_positions: np.ndarray, edges: np.ndarray, num_edges: int) -> sp.csr_matrix:
-        """``(dim, 6 M)`` 0/1 matrix: per-edge 6-vectors of all edges -> the gradient over free unknowns."""
-        source = (edges[:, None] * 6 + np.arange(6)).ravel()
-        return sp.csr_matrix((np.ones(source.size), (gradient_positions, source)), shape=(self.dim, 6 * num_edges))
+    @cached_property
+    def _gradient_operators(self) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+        return tuple(_column_operator(self.dim, [(t, 1.0)]) for t in self._gradient_target)
+
+    @cached_property
+    def _pair_operator(self) -> sp.csc_matrix:
+        t_ii, t_jj, t_ij = self._block_target
+        return _column_operator(self.nnz_lower, [(t_ii, 1.0), (t_jj, 1.0), (t_ij, -1.0)])
+
+    @cached_property
+    def _pair_gradient_operator(self) -> sp.csc_matrix:
+        g_i, g_j = self._gradient_target
+        return _column_operator(self.dim, [(g_j, 1.0), (g_i, -1.0)])
+
+    @staticmethod
+    def _block_targets(csc_of_store: np.ndarray, store_positions: np.ndarray, edges: np.ndarray,
+                       num_edges: int) -> np.ndarray:
+        """``(36 M,)``: the CSC position of ``H`` each flattened block entry of every edge adds to (-1: none)."""
+        target = np.full(36 * num_edges, -1, dtype=np.int64)
+        target[(edges[:, None] * 36 + _ENTRIES).ravel()] = csc_of_store[store_positions]
+        return target
+
+    @staticmethod
+    def _gradient_targets(gradient_positions: np.ndarray, edges: np.ndarray, num_edges: int) -> np.ndarray:
+        """``(6 M,)``: the gradient entry each per-edge 6-vector entry adds to (-1: a gauge vertex's)."""
+        target = np.full(6 * num_edges, -1, dtype=np.int64)
+        target[(edges[:, None] * 6 + np.arange(6)).ravel()] = gradient_positions
+        return target
 
     @property
     def nnz_lower(self) -> int:
@@ -159,6 +179,20 @@ class NormalEquationsPattern:
         dx = np.zeros((self.num_vertices, 6))
         dx[self.free_vertices] = dx_free.reshape(-1, 6)
         return dx
+
+
+def _column_operator(num_rows: int, parts: list[tuple[np.ndarray, float]]) -> sp.csc_matrix:
+    """Sparse ``(num_rows, K)`` operator from per-column targets: column ``k`` adds ``sign * x[k]`` to
+    row ``targets[k]`` of every ``(targets, sign)`` part whose target is not -1.
+
+    Built column by column as CSC (each column holds at most one entry per part), so no sort
+    is needed; its mat-vec scatters each input entry to its few rows, as the assembly needs.
+    """
+    targets = np.stack([t for t, _ in parts], axis=1)
+    signs = np.broadcast_to(np.array([sign for _, sign in parts]), targets.shape)
+    valid = targets >= 0
+    indptr = np.concatenate([[0], np.cumsum(valid.sum(axis=1))])
+    return sp.csc_matrix((signs[valid], targets[valid], indptr), shape=(num_rows, targets.shape[0]))
 
 
 def _flat(blocks: np.ndarray) -> np.ndarray:
