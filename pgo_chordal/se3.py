@@ -196,14 +196,13 @@ def project_to_so3(M: np.ndarray) -> np.ndarray:
 
 def compose(Ra, ta, Rb, tb):
     """``X_a X_b``."""
-    # batched mat-vec as matmul: einsum with broadcast operands is several times slower
-    return Ra @ Rb, (Ra @ np.asarray(tb)[..., None])[..., 0] + ta
+    return Ra @ Rb, np.einsum("...ij,...j->...i", Ra, tb) + ta
 
 
 def inverse(R, t):
     """``X^-1``."""
     Rt = np.swapaxes(R, -1, -2)
-    return Rt, -(Rt @ np.asarray(t)[..., None])[..., 0]
+    return Rt, -np.einsum("...ij,...j->...i", Rt, t)
 
 
 def relative(Ri, ti, Rj, tj):
