@@ -7,10 +7,10 @@ fill-reducing ordering included) and then only refactorised with new values.
 Backends (``auto`` takes the first available, in this order):
 
 * ``pardiso`` -- Intel MKL PARDISO (the ``mkl`` wheel), called through ``ctypes``:
-  supernodal Cholesky (matrix type 2, real SPD) with MKL's AVX-512 kernels and, by
-  default, MKL's threads. Analysis (nested-dissection ordering, symbolic
-  factorisation) once per pattern, then numeric factorisations only. In
-  ``pgo-chordal bench`` it factorises 2-3.5x faster than CHOLMOD on the public datasets.
+  supernodal Cholesky (matrix type 2, real SPD) with MKL's AVX-512 kernels and MKL's
+  threads (``MKL_NUM_THREADS``; default: the physical cores). Analysis (minimum-degree
+  ordering, symbolic factorisation) once per pattern, then numeric factorisations only.
+  In ``pgo-chordal bench`` it factorises 2-3.5x faster than CHOLMOD on the public datasets.
 * ``cholmod`` -- supernodal CHOLMOD through ``cvxopt`` (used when installed): the
   symbolic factorisation (AMD ordering) is computed once and reused.
 * ``splu`` -- scipy's SuperLU, the fallback. The ``MMD_AT_PLUS_A`` column ordering of
@@ -156,22 +156,18 @@ class PardisoSolver(SparseSPDSolver):
     The lower-triangular CSC arrays are, read as CSR, the *upper* triangle PARDISO
     expects for a symmetric matrix, so they are passed as they are (zero-based,
     ``iparm[34] = 1``); only the value array changes between factorisations.
-    ``threads``: MKL threads for PARDISO (None: MKL's default, the physical cores).
     """
 
     name = "pardiso"
     _MTYPE_SPD = 2
 
-    def __init__(self, n: int, rows: np.ndarray, indptr: np.ndarray, threads: int | None = None) -> None:
+    def __init__(self, n: int, rows: np.ndarray, indptr: np.ndarray) -> None:
         super().__init__(n, rows, indptr)
         library = _mkl_runtime()
         if library is None:
             raise ImportError("backend 'pardiso' needs Intel MKL (pip install mkl)")
         self._pardiso = library.pardiso
         self._pardiso.restype = None
-        if threads is not None:
-            mkl_domain_pardiso = 4
-            library.MKL_Domain_Set_Num_Threads(ctypes.c_int(int(threads)), ctypes.c_int(mkl_domain_pardiso))
         self._ia = np.ascontiguousarray(self.indptr, dtype=np.int32)
         self._ja = np.ascontiguousarray(self.rows, dtype=np.int32)
         if self._ia[-1] != self.rows.size:
