@@ -844,6 +844,7 @@ class PoseGraphBackend:
             return robust
         gate = normalized_residual_gate(graph, robust.rotations, robust.translations, candidates,
                                         quantile=config.gate_quantile, max_ratio=config.gate_max_ratio)
+        self._optimizer.options = robust_options  # robust_weights reads the kernel from the options
         if not gate.rejected_indices.size and np.all(
                 self._optimizer.robust_weights(graph, robust.rotations, robust.translations) == 1.0):
             # every closure is inside the kernel's width at the robust optimum: there the robust cost is the

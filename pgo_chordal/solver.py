@@ -97,8 +97,8 @@ class SolverOptions:
     # chordal-then-standard: the chordal phase only has to bring the estimate into the standard
     # optimum's basin, so it stops at this relative change of the chordal chi2 (its own optimum
     # is not the target: DESIGN.md section 3); the standard phase then converges as usual. 1e-2: on
-    # sphere2500 / torus3D the standard phase needs as many iterations from there as from 1e-3's
-    # estimate (1 to within 0.1% of the optimum), one chordal iteration earlier (pgo-chordal bench)
+    # torus3D one chordal iteration fewer than 1e-3, and the standard phase still reaches 0.1% of
+    # the optimum in 1 iteration from there; sphere2500 unchanged (docs/performance.md)
     chordal_phase_tolerance: float = 1e-2
     lm_initial_lambda_factor: float = 1e-5
     lm_max_trials: int = 10
