@@ -35,7 +35,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["NotPositiveDefiniteError", "PardisoSolver", "SparseSPDSolver", "available_backends", "make_solver"]
+__all__ = ["NotPositiveDefiniteError", "PardisoSolver", "SparseSPDSolver", "available_backends", "make_solver",
+           "set_mkl_threads"]
 
 
 class NotPositiveDefiniteError(ArithmeticError):
@@ -71,6 +72,15 @@ def _mkl_runtime() -> ctypes.CDLL | None:
             continue
         return library
     return None
+
+
+def set_mkl_threads(threads: int) -> bool:
+    """Threads MKL (PARDISO) may use in this process, like ``MKL_NUM_THREADS``; False without MKL."""
+    library = _mkl_runtime()
+    if library is None:
+        return False
+    library.MKL_Set_Num_Threads(ctypes.c_int(int(threads)))
+    return True
 
 
 def available_backends() -> list[str]:

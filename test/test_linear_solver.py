@@ -90,3 +90,15 @@ def test_factor_nonzeros_cover_the_lower_triangle(backend, rng):
 def test_unknown_backend_is_named():
     with pytest.raises(ValueError, match="unknown linear solver backend 'umfpack'"):
         make_solver("umfpack", 1, np.zeros(1, dtype=np.int64), np.array([0, 1]))
+
+
+def test_set_mkl_threads_changes_what_mkl_reports():
+    from pgo_chordal.linear_solver import _mkl_runtime, set_mkl_threads
+
+    library = _mkl_runtime()
+    before = library.MKL_Get_Max_Threads()
+    try:
+        assert set_mkl_threads(1) and library.MKL_Get_Max_Threads() == 1
+    finally:
+        set_mkl_threads(before)
+    assert library.MKL_Get_Max_Threads() == before

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from ..errors import PgoError
+from ..linear_solver import set_mkl_threads
 from . import datasets
 from .runs import INITIALISATIONS, RunContext, RunSpec, execute_run
 from .variants import VARIANTS
@@ -203,10 +204,16 @@ def _submitted(specs: list[RunSpec], context: RunContext, scheduler: str | None,
         for spec in specs:
             yield spec, execute_run(spec, context)
         return
-    with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
+    with concurrent.futures.ProcessPoolExecutor(max_workers=workers, initializer=_one_mkl_thread) as pool:
         futures = {pool.submit(execute_run, spec, context): spec for spec in specs}
         for future in concurrent.futures.as_completed(futures):
             yield futures[future], future.result()
+
+
+def _one_mkl_thread() -> None:
+    # the pool's processes are the parallelism: with MKL's default (a thread per core) in every worker,
+    # their spinning OpenMP threads would share the cores with each other's numpy work
+    set_mkl_threads(1)
 
 
 def run_sweep(specs: list[RunSpec], out_dir: str | os.PathLike, context: RunContext | None = None,
