@@ -301,12 +301,35 @@ def wait_for_port(port: int, process: subprocess.Popen, timeout_s: float = 20.0)
     raise TimeoutError(f"rerun proxy did not listen on {port}")
 
 
+def stop_proxy(proxy: subprocess.Popen, log_path) -> None:
+    """Ctrl-C the rerun proxy (it finishes ``--save`` and exits); SIGTERM if it lingers.
+
+    Its shutdown took more than 20 s twice, in the full suite in a fresh venv (2 of 4 runs;
+    never when run alone, 30 tries, loaded or not; not a client left connected: it exits with
+    one). What the test checks is the file it saved, so a slow exit is not the failure;
+    a proxy that ignores SIGTERM too is, with its log attached.
+    """
+    for sig, timeout in ((signal.SIGINT, 30), (signal.SIGTERM, 10)):
+        proxy.send_signal(sig)
+        try:
+            proxy.wait(timeout=timeout)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+    proxy.kill()
+    proxy.wait()
+    log_tail = Path(log_path).read_text()[-2000:]
+    raise AssertionError(f"rerun proxy did not exit on SIGINT or SIGTERM; its log:\n{log_tail}")
+
+
 def test_streams_to_a_live_grpc_proxy(tmp_path):
     port = free_port()
     saved = tmp_path / "received.rrd"
     # A headless stand-in for the viewer: the CLI's gRPC proxy, saving what it receives.
+    # the proxy's log goes to a file: an unread pipe could fill and block it
+    proxy_log = (tmp_path / "proxy.log").open("w")
     proxy = subprocess.Popen([RERUN_CLI, "--serve-grpc", "--port", str(port), "--save", saved],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                             stdout=subprocess.DEVNULL, stderr=proxy_log, text=True)
     try:
         wait_for_port(port, proxy)
         with RerunRecorder(f"grpc://127.0.0.1:{port}") as recorder:
@@ -314,8 +337,8 @@ def test_streams_to_a_live_grpc_proxy(tmp_path):
             write_session(recorder)
             recorder.flush()
     finally:
-        proxy.send_signal(signal.SIGINT)
-        proxy.wait(timeout=20)
+        stop_proxy(proxy, tmp_path / "proxy.log")
+        proxy_log.close()
     by_entity = chunks_by_entity(saved)
     chi2_after = temporal_rows(by_entity[ENTITY["chi2_after"]], "Scalars:scalars")
     np.testing.assert_allclose([v[0] for *_, v in chi2_after], [math.log10(12.5), math.log10(0.5)], rtol=1e-12)
