@@ -27,7 +27,7 @@ from pgo_chordal.errors import PgoError
 from pgo_chordal.g2o_io import read_g2o
 from pgo_chordal.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY
 from pgo_chordal.metrics import absolute_trajectory_error
-from pgo_chordal.solver import OptimizationResult
+from pgo_chordal.solver import OptimizationResult, Optimizer
 
 NS = 1_000_000_000
 RATE_HZ = 20.0
@@ -1007,3 +1007,23 @@ def test_save_tum_and_g2o_round_trip(tmp_path):
 def test_invalid_config_is_refused(change):
     with pytest.raises(PgoError):
         PoseGraphBackend(BackendConfig(**change))
+
+
+@pytest.mark.parametrize("kernel", ["dcs", "cauchy"])
+def test_gated_run_skips_the_plain_rerun_only_where_the_kernel_is_flat(kernel):
+    """Nothing rejected and every kernel weight 1 at the robust optimum (DCS, correct closures): the job's result
+    is the robust run itself. Cauchy is nowhere flat, so its plain re-optimisation still follows."""
+    run = circle_run(120.0, sigma_t=0.002, sigma_r=0.001, seed=3)
+    backend = PoseGraphBackend(BackendConfig(robust_kernel=kernel))
+    assert drive_with_loop_closures(backend, run, optimise=False) > 0
+    job = backend.start_optimization(force=True)
+    robust_alone = Optimizer(backend.config.solver_options()).optimize(job.graph.copy(), job.rotations,
+                                                                        job.translations)
+    result = backend.run_job(job)
+    assert job.gate is not None and job.gate.rejected_indices.size == 0
+    robust_chi2 = [it.chi2 for it in robust_alone.iterations]
+    if kernel == "dcs":
+        assert [it.chi2 for it in result.iterations] == robust_chi2
+    else:
+        assert [it.chi2 for it in result.iterations][:len(robust_chi2)] == robust_chi2
+        assert len(result.iterations) > len(robust_chi2)
