@@ -28,8 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .path_cdr import CDR_LE_HEADER
-from .stamps import NS_PER_S
+from .path_cdr import CDR_LE_HEADER, _sec_nanosec
 
 __all__ = ["ListMarker", "marker_array_cdr"]
 
@@ -90,9 +89,8 @@ class _CdrWriter:
 
 def marker_array_cdr(markers: list[ListMarker], frame_id: str, stamp_ns: int) -> bytes:
     """CDR bytes of a ``MarkerArray`` of list markers sharing one header (marker ``id`` 0 each)."""
-    sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
-    if not -(2**31) <= sec < 2**31:
-        raise ValueError("stamp seconds do not fit builtin_interfaces/Time.sec (int32)")
+    secs, nanosecs = _sec_nanosec(np.array([int(stamp_ns)], dtype=np.int64))  # path_cdr's range check
+    sec, nanosec = int(secs[0]), int(nanosecs[0])
     out = _CdrWriter()
     out.pack(4, "I", len(markers))
     for marker in markers:

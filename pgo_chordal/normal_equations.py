@@ -105,11 +105,11 @@ class NormalEquationsPattern:
         num_edges = edge_i.size
         edge_ids = np.arange(num_edges)
         # per flattened block entry of every edge (36 M), the CSC position it lands on (-1: nowhere)
-        self._block_target = (self._block_targets(csc_of_store, self.scatter_ii, edge_ids[self.i_free], num_edges),
-                              self._block_targets(csc_of_store, self.scatter_jj, edge_ids[self.j_free], num_edges),
-                              self._block_targets(csc_of_store, self.scatter_ij, edge_ids[both], num_edges))
-        self._gradient_target = (self._gradient_targets(self.gradient_i, edge_ids[self.i_free], num_edges),
-                                 self._gradient_targets(self.gradient_j, edge_ids[self.j_free], num_edges))
+        self._block_target = (_edge_targets(csc_of_store[self.scatter_ii], edge_ids[self.i_free], num_edges, 36),
+                              _edge_targets(csc_of_store[self.scatter_jj], edge_ids[self.j_free], num_edges, 36),
+                              _edge_targets(csc_of_store[self.scatter_ij], edge_ids[both], num_edges, 36))
+        self._gradient_target = (_edge_targets(self.gradient_i, edge_ids[self.i_free], num_edges, 6),
+                                 _edge_targets(self.gradient_j, edge_ids[self.j_free], num_edges, 6))
 
     # the operators are built on first use: an error with J_i = -J_j needs only the pair ones
     @cached_property
@@ -129,21 +129,6 @@ class NormalEquationsPattern:
     def _pair_gradient_operator(self) -> sp.csc_matrix:
         g_i, g_j = self._gradient_target
         return _column_operator(self.dim, [(g_j, 1.0), (g_i, -1.0)])
-
-    @staticmethod
-    def _block_targets(csc_of_store: np.ndarray, store_positions: np.ndarray, edges: np.ndarray,
-                       num_edges: int) -> np.ndarray:
-        """``(36 M,)``: the CSC position of ``H`` each flattened block entry of every edge adds to (-1: none)."""
-        target = np.full(36 * num_edges, -1, dtype=np.int64)
-        target[(edges[:, None] * 36 + _ENTRIES).ravel()] = csc_of_store[store_positions]
-        return target
-
-    @staticmethod
-    def _gradient_targets(gradient_positions: np.ndarray, edges: np.ndarray, num_edges: int) -> np.ndarray:
-        """``(6 M,)``: the gradient entry each per-edge 6-vector entry adds to (-1: a gauge vertex's)."""
-        target = np.full(6 * num_edges, -1, dtype=np.int64)
-        target[(edges[:, None] * 6 + np.arange(6)).ravel()] = gradient_positions
-        return target
 
     @property
     def nnz_lower(self) -> int:
@@ -179,6 +164,15 @@ class NormalEquationsPattern:
         dx = np.zeros((self.num_vertices, 6))
         dx[self.free_vertices] = dx_free.reshape(-1, 6)
         return dx
+
+
+def _edge_targets(positions: np.ndarray, edges: np.ndarray, num_edges: int, width: int) -> np.ndarray:
+    """``(width M,)``: where entry ``k`` of each edge's flattened block (``width`` = 36) or 6-vector
+    (``width`` = 6) adds to, ``positions`` given for the listed ``edges`` in order; -1 elsewhere
+    (an upper-triangle entry of a diagonal block, a gauge vertex)."""
+    target = np.full(width * num_edges, -1, dtype=np.int64)
+    target[(edges[:, None] * width + np.arange(width)).ravel()] = positions
+    return target
 
 
 def _column_operator(num_rows: int, parts: list[tuple[np.ndarray, float]]) -> sp.csc_matrix:
