@@ -17,7 +17,8 @@ used by the g2o_chordal_plugin's ``_remapInformationMatrix``):
   12-D mean and covariance are reconstructed from the mapped points.
 * The 12-D covariance has (to first order) rank 6, so it is conditioned before being
   inverted: with ``Sigma_bar = U S U^T`` (SVD), every singular value below
-  ``epsilon`` gets ``epsilon`` added (``S_hat``) and
+  ``epsilon`` gets ``epsilon`` added (``S_hat``; "below" up to rounding: one equal to
+  ``epsilon`` to within ``1e-10`` of the largest is kept, as exact arithmetic would) and
   ``Omega_bar = (U S_hat U^T)^-1 = U S_hat^-1 U^T``.
 * 12-D -> 6-D (the inverse projection): the 12-D Gaussian ``N(flatten(Z),
   Omega_bar^-1)`` is sampled the same way (``n = 12``), each point is mapped back in
@@ -65,6 +66,9 @@ DEFAULT_EPSILON = 0.1
 """The reference implementation's default; the paper uses 1e-6 for strongly anisotropic noise."""
 
 
+_FLOOR_RELATIVE_TOLERANCE = 1e-10
+
+
 def unscented_weights(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Mean and covariance weights ``(w_m, w_c)``, each ``(2n+1,)``, centre point first.
 
@@ -105,12 +109,9 @@ def reconstruct_gaussian(points: np.ndarray, w_m: np.ndarray, w_c: np.ndarray) -
     g2o's ``reconstructGaussian``: the mean with ``w_m``, then the covariance of the
     deviations from that mean with ``w_c``.
     """
-    # Kept as einsum although a batched matmul is 4x faster here: its different rounding flips the epsilon
-    # floor of eigenvalues that equal epsilon exactly (sphere2500: translation variance 0.1 = the default
-    # epsilon, 93% of the edges change), and every chordal figure in docs/ was computed with this rounding
-    mean = np.einsum("p,mpd->md", w_m, points)
+    mean = np.matmul(w_m, points)
     deviation = points - mean[:, None, :]
-    cov = np.einsum("p,mpd,mpe->mde", w_c, deviation, deviation)
+    cov = np.swapaxes(deviation * w_c[:, None], -1, -2) @ deviation
     return mean, 0.5 * (cov + np.swapaxes(cov, -1, -2))
 
 
@@ -140,6 +141,56 @@ def _unscented_map(
     offsets = sigma_point_offsets(mean_covariance)
     w_m, w_c = unscented_weights(mean_covariance.shape[-1])
     return reconstruct_gaussian(mapping(offsets), w_m, w_c)
+
+
+# An orthonormal basis of the 12-D space, split by parity in delta: the odd ("first-order") coordinates
+# t and the skew part of R, then the even ones, diag(R) and the symmetric off-diagonal part. Row k of the
+# basis is COEF_A[k] e_{INDEX_A[k]} + COEF_B[k] e_{INDEX_B[k]} in flatten()'s coordinates (R[r, c] at 3c + r).
+_INDEX_A = np.array([9, 10, 11, 5, 6, 1, 0, 4, 8, 5, 6, 1])
+_INDEX_B = np.array([9, 10, 11, 7, 2, 3, 0, 4, 8, 7, 2, 3])
+_COEF_A = np.array([1.0, 1, 1, *[np.sqrt(0.5)] * 3, 1, 1, 1, *[np.sqrt(0.5)] * 3])
+_COEF_B = np.array([0.0, 0, 0, *[-np.sqrt(0.5)] * 3, 0, 0, 0, *[np.sqrt(0.5)] * 3])
+_PARITY_BASIS = np.zeros((12, 12))
+np.add.at(_PARITY_BASIS, (np.arange(12), _INDEX_A), _COEF_A)
+np.add.at(_PARITY_BASIS, (np.arange(12), _INDEX_B), _COEF_B)
+
+
+def _canonical_covariance_blocks(information_6d: np.ndarray) -> np.ndarray:
+    """The two diagonal blocks ``(M,2,6,6)`` of :func:`covariance_12d` at ``Z = I`` in the parity basis.
+
+    In that basis the covariance is block-diagonal in exact arithmetic: ``v2t_quat(delta)``'s
+    translation and the skew part of its rotation are odd functions of ``delta``, ``diag(R)`` and
+    the symmetric part even ones; the sigma points come in pairs ``+-L_k`` and the centre maps to the
+    identity, so every odd-even product cancels, the odd part's mean is 0, and the map is evaluated at
+    the ``+L_k`` only. ``diag(R) - 1`` is used for ``diag(R)`` (a shift: same covariance, fewer
+    digits lost to the leading 1).
+    """
+    offsets = sigma_point_offsets(_symmetric_inverse(information_6d))[:, 1::2, :]  # +L_k: (M, 6 points, 6)
+    _, w_c = unscented_weights(6)
+    q = se3.quat_from_vector(offsets[..., 3:])
+    q = q / np.sqrt(np.sum(q * q, axis=-1, keepdims=True))  # what quat_to_rotmat does
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    root8 = np.sqrt(8.0)
+    odd = np.concatenate([offsets[..., :3], root8 * w[..., None] * q[..., :3]], axis=-1)
+    even = np.stack([-2 * (y * y + z * z), -2 * (x * x + z * z), -2 * (x * x + y * y),
+                     root8 * y * z, root8 * x * z, root8 * x * y], axis=-1)
+    # the mean and covariance weights of the non-centre points are equal; the centre's odd and even parts are 0
+    mean_even = 2 * w_c[1] * even.sum(axis=1)
+    deviation = even - mean_even[:, None, :]
+    cov_odd = 2 * w_c[1] * (np.swapaxes(odd, -1, -2) @ odd)
+    cov_even = 2 * w_c[1] * (np.swapaxes(deviation, -1, -2) @ deviation) \
+        + w_c[0] * mean_even[:, :, None] * mean_even[:, None, :]
+    blocks = np.stack([cov_odd, cov_even], axis=1)
+    return 0.5 * (blocks + np.swapaxes(blocks, -1, -2))
+
+
+def _rotate_blocks(A: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``K A K^T`` for ``K = blockdiag(R, R, R, R)``: ``A (M,12,12)``, ``R (M,3,3)``."""
+    m = A.shape[0]
+    Rt = np.ascontiguousarray(np.swapaxes(R, -1, -2))
+    right = (A.reshape(m, 48, 3) @ Rt).reshape(m, 12, 12)  # A K^T, one 3-column block at a time
+    both = (np.swapaxes(right, -1, -2).reshape(m, 48, 3) @ Rt).reshape(m, 12, 12)  # (K (A K^T))^T
+    return 0.5 * (both + np.swapaxes(both, -1, -2))
 
 
 def covariance_12d(ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -173,8 +224,15 @@ def condition_covariance(covariance: np.ndarray, epsilon: float) -> tuple[np.nda
     order = np.argsort(-s, axis=-1, kind="stable")
     s = np.take_along_axis(s, order, axis=-1)
     U = np.take_along_axis(U, order[..., None, :], axis=-1)
-    s_hat = np.where(s < epsilon, s + epsilon, s)
-    return U, s_hat
+    return U, _floor_singular_values(s, epsilon)
+
+
+def _floor_singular_values(s: np.ndarray, epsilon: float) -> np.ndarray:
+    """``s + epsilon`` where ``s`` is below ``epsilon`` by more than rounding, else ``s``; ``s (M, D)``."""
+    # a value equal to epsilon in exact arithmetic (sphere2500's translation variance is exactly the default
+    # epsilon) would otherwise be floored or not at the whim of the last bit
+    tolerance = _FLOOR_RELATIVE_TOLERANCE * np.maximum(epsilon, s.max(axis=-1, keepdims=True))
+    return np.where(s < epsilon - tolerance, s + epsilon, s)
 
 
 def _threaded_eigh(stack: np.ndarray, min_chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:
@@ -192,11 +250,42 @@ def _threaded_eigh(stack: np.ndarray, min_chunk: int = 512) -> tuple[np.ndarray,
 def project_information_12d(
     ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray, epsilon: float = DEFAULT_EPSILON
 ) -> np.ndarray:
-    """Chordal information ``Omega_bar = (U S_hat U^T)^-1`` ``(M,12,12)`` of standard ``(M,6,6)`` ones."""
-    _, cov = covariance_12d(ZR, Zt, information_6d)
-    U, s_hat = condition_covariance(cov, epsilon)
-    omega = (U / s_hat[..., None, :]) @ np.swapaxes(U, -1, -2)
-    return 0.5 * (omega + np.swapaxes(omega, -1, -2))
+    """Chordal information ``Omega_bar = (U S_hat U^T)^-1`` ``(M,12,12)`` of standard ``(M,6,6)`` ones.
+
+    Computed in the measurement's own frame and rotated: ``flatten(Z D) = K flatten(D) + (0, t_Z)``
+    with ``K = blockdiag(R_Z x4)`` orthogonal, so the 12-D covariance is ``K Sigma_bar(I) K^T``, its
+    singular values are those of ``Sigma_bar(I)`` and ``Omega_bar(Z) = K Omega_bar(I) K^T`` exactly.
+    ``Sigma_bar(I)`` depends on the 6x6 information alone, so the unscented transform and the
+    decomposition run once per distinct information matrix (one for all of torus3D's edges).
+    """
+    ZR, Zt, information_6d = _check_batch(ZR, Zt, information_6d, 6)
+    if not epsilon > 0.0:
+        raise PgoError(f"epsilon must be > 0, got {epsilon!r}")
+    distinct, index = _distinct_rows(information_6d.reshape(-1, 36))
+    blocks = _canonical_covariance_blocks(distinct.reshape(-1, 6, 6))
+    eigenvalues, U = _threaded_eigh(blocks.reshape(-1, 6, 6))
+    s = np.abs(eigenvalues).reshape(-1, 12)  # the 12 singular values of each covariance
+    s_hat = _floor_singular_values(s, epsilon).reshape(-1, 2, 1, 6)
+    U = U.reshape(-1, 2, 6, 6)
+    omega_blocks = (U / s_hat) @ np.swapaxes(U, -1, -2)
+    omega_parity = np.zeros((len(distinct), 12, 12))
+    omega_parity[:, :6, :6], omega_parity[:, 6:, 6:] = omega_blocks[:, 0], omega_blocks[:, 1]
+    omega = _PARITY_BASIS.T @ omega_parity @ _PARITY_BASIS
+    return _rotate_blocks(omega[index], ZR)
+
+
+def _distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(distinct, index)`` with ``rows == distinct[index]``; ``np.unique(axis=0)`` but ~100x faster.
+
+    Rows are keyed by a fixed random projection; equal keys are then checked to be equal rows,
+    and any collision falls back to ``np.unique``.
+    """
+    weights = np.random.default_rng(20261214).standard_normal(rows.shape[1])
+    _, first, index = np.unique((rows * weights).sum(axis=1), return_index=True, return_inverse=True)
+    distinct = rows[first]
+    if not np.array_equal(distinct[index], rows):
+        distinct, index = np.unique(rows, axis=0, return_inverse=True)
+    return distinct, index.reshape(-1)
 
 
 def covariance_6d(ZR: np.ndarray, Zt: np.ndarray, information_12d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

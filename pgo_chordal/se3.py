@@ -240,13 +240,16 @@ def t2v_quat(R, t) -> np.ndarray:
 def v2t_quat(v: np.ndarray):
     """g2o ``fromVectorMQT``: ``q_w = sqrt(1 - |q_v|^2)``; a vector part of norm > 1 is normalised."""
     v = np.asarray(v, dtype=float)
-    qv = v[..., 3:6]
+    return quat_to_rotmat(quat_from_vector(v[..., 3:6])), v[..., :3].copy()
+
+
+def quat_from_vector(qv: np.ndarray) -> np.ndarray:
+    """The quaternion ``(x, y, z, w)`` of :func:`v2t_quat`'s vector part ``qv (..., 3)``."""
     n2 = np.sum(qv * qv, axis=-1, keepdims=True)
     inside = n2 <= 1.0
     qw = np.sqrt(np.where(inside, 1.0 - n2, 0.0))
     qv = np.where(inside, qv, qv / np.sqrt(np.where(inside, 1.0, n2)))
-    q = np.concatenate([qv, qw], axis=-1)
-    return quat_to_rotmat(q), v[..., :3].copy()
+    return np.concatenate([qv, qw], axis=-1)
 
 
 def ev2t(v: np.ndarray):

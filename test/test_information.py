@@ -158,6 +158,58 @@ def test_singular_values_below_epsilon_get_epsilon_added(rng):
     np.testing.assert_allclose(conditioned, cov + added, rtol=1e-6, atol=1e-9 * epsilon)
 
 
+def direct_information_12d(ZR, Zt, omega_6d, epsilon):
+    """The projection by its definition: 12-D covariance in each measurement's frame, conditioned, inverted."""
+    _, cov = information.covariance_12d(ZR, Zt, omega_6d)
+    U, s_hat = information.condition_covariance(cov, epsilon)
+    return np.einsum("mik,mk,mjk->mij", U, 1.0 / s_hat, U), np.einsum("mik,mk,mjk->mij", U, s_hat, U)
+
+
+def random_information_6d(rng, m: int) -> np.ndarray:
+    """Distinct, correlated 6x6 informations (rotation and translation coupled), std 0.01..0.5."""
+    A = rng.normal(size=(m, 6, 6)) * rng.uniform(0.01, 0.5, size=(m, 1, 1))
+    return np.linalg.inv(A @ np.swapaxes(A, 1, 2) / 6 + 1e-4 * np.eye(6))
+
+
+@pytest.mark.parametrize("epsilon", [1e-6, 1e-3, 5e-3])
+def test_projection_matches_its_definition_in_every_frame(epsilon, rng):
+    """The fast path (canonical frame, parity blocks, one decomposition per distinct matrix) against the
+    definition evaluated in each edge's own frame."""
+    ZR, Zt = random_measurements(rng, 40)
+    omega_6d = np.concatenate([random_information_6d(rng, 20), stacked(np.linalg.inv(
+        noise_covariance_6d(TABLE_I["3B"])), 20)])
+    expected_omega, expected_cov = direct_information_12d(ZR, Zt, omega_6d, epsilon)
+    omega_12d = information.project_information_12d(ZR, Zt, omega_6d, epsilon=epsilon)
+    assert np.max(relative_frobenius(omega_12d, expected_omega)) < 1e-8
+    assert np.max(relative_frobenius(np.linalg.inv(omega_12d), expected_cov)) < 1e-8
+
+
+def test_canonical_covariance_has_no_odd_even_coupling(rng):
+    """The structure the fast path relies on, checked on the definition's own 12-D covariance."""
+    omega_6d = random_information_6d(rng, 10)
+    _, cov = information.covariance_12d(*se3.identity(10), omega_6d)
+    basis = information._PARITY_BASIS
+    np.testing.assert_allclose(basis @ basis.T, np.eye(12), atol=1e-15)
+    in_basis = basis @ cov @ basis.T
+    scale = np.linalg.norm(cov, axis=(1, 2))[:, None, None]
+    assert np.max(np.abs(in_basis[:, :6, 6:]) / scale) < 1e-12
+    assert np.min(np.linalg.norm(in_basis[:, 6:, 6:], axis=(1, 2))) > 0  # both blocks are really there
+
+
+def test_a_singular_value_equal_to_epsilon_is_kept_in_every_frame(rng):
+    """sphere2500's case: translation variance exactly epsilon is not "below epsilon" in any frame
+    (the per-frame SVD of the definition decides it by rounding, at random)."""
+    ZR, Zt = random_measurements(rng, 200)
+    omega_6d = stacked(np.diag([10.0, 10.0, 10.0, 400.0, 400.0, 400.0]), 200)
+    conditioned = np.linalg.inv(information.project_information_12d(ZR, Zt, omega_6d, epsilon=0.1))
+    # the translation directions are eigenvectors (diagonal information): kept gives 0.1 I, floored 0.2 I
+    np.testing.assert_allclose(conditioned[:, 9:, 9:], stacked(0.1 * np.eye(3), 200), rtol=0, atol=1e-12)
+    # the rotation's (8 x 1/400 in the skew coordinates) and the curvature directions: floored, 0.1 + s
+    s = np.sort(np.linalg.eigvalsh(conditioned), axis=1)
+    np.testing.assert_allclose(s[:, -3:], 0.1 + 0.0197, rtol=1e-6)
+    assert np.all(s[:, :-3] >= 0.1 - 1e-12)
+
+
 def test_projection_is_deterministic(rng):
     ZR, Zt = random_measurements(rng, 8)
     omega_6d = stacked(np.linalg.inv(noise_covariance_6d(TABLE_I["3B"])), 8)
