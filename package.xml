@@ -11,6 +11,9 @@
   <maintainer email="pgo_chordal@example.com">pgo_chordal maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- pgo_chordal/_kernels.c, the solver's per-edge kernels (optional: numpy fallback without it) -->
+  <build_depend>python3-dev</build_depend>
+
   <exec_depend>rclpy</exec_depend>
   <exec_depend>nav_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>

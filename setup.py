@@ -12,7 +12,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from setuptools import find_packages, setup
+from setuptools import Extension, find_packages, setup
 
 PACKAGE = "pgo_chordal"
 HERE = Path(__file__).resolve().parent
@@ -61,7 +61,11 @@ setup(
         *tree_data_files("bags", f"share/{PACKAGE}/bags"),
     ],
     install_requires=["numpy", "scipy", "mcap", "mcap-ros2-support", "rerun-sdk", "pyyaml", "rosbags"],
-    zip_safe=True,
+    # the inner loop's per-edge kernels (pgo_chordal/kernels.py); optional: without a C compiler the
+    # package installs and runs on its numpy fallback
+    ext_modules=[Extension(f"{PACKAGE}._kernels", [f"{PACKAGE}/_kernels.c"], extra_compile_args=["-O3"],
+                           optional=True)],
+    zip_safe=False,
     entry_points={
         "console_scripts": [
             "pgo_node = pgo_chordal.node:main",

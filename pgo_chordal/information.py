@@ -271,7 +271,9 @@ def project_information_12d(
     omega_parity = np.zeros((len(distinct), 12, 12))
     omega_parity[:, :6, :6], omega_parity[:, 6:, 6:] = omega_blocks[:, 0], omega_blocks[:, 1]
     omega = _PARITY_BASIS.T @ omega_parity @ _PARITY_BASIS
-    return _rotate_blocks(omega[index], ZR)
+    from .kernels import rotate_information
+
+    return rotate_information(omega, index, ZR)
 
 
 def _distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

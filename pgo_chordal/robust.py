@@ -228,9 +228,7 @@ class RobustProblem:
     def state_standard_chi2(self, state) -> float:
         if self._edge_weights is None and (self.kernel == "none" or self.error != "standard"):
             return self._base.state_standard_chi2(state)
-        if state.standard is None:
-            self._base.state_standard_chi2(state)  # fills state.standard
-        e = state.standard[0]
+        e = self._base.standard_residuals(state)[0]
         information = self.graph.information
         if self._edge_weights is not None:
             information = information * self._edge_weights[:, None, None]

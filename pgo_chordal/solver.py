@@ -36,7 +36,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import chordal_error, standard_error
+from . import chordal_error, kernels, standard_error
 from .errors import PgoError, SolverError
 from .graph import PoseGraph
 from .information import project_information_12d
@@ -179,9 +179,7 @@ class OptimizationResult:
 
 
 def _chi2(e: np.ndarray, information: np.ndarray) -> float:
-    # e^T (Omega e) through batched mat-vecs: several times faster than a 3-operand einsum. No BLAS
-    # dot: OpenBLAS threads a long ddot, and its spinning threads then slow a loaded 2-core machine
-    return float(np.sum((information @ e[..., None])[..., 0] * e))
+    return kernels.quadratic_sum(e, information)
 
 
 @dataclass
@@ -195,9 +193,9 @@ class _State:
 
     R: np.ndarray
     t: np.ndarray
-    Ri: np.ndarray
-    Rj: np.ndarray
-    tj: np.ndarray
+    Ri: np.ndarray | None  # the per-edge gathers: only the generic path (_ModuleProblem) keeps them
+    Rj: np.ndarray | None
+    tj: np.ndarray | None
     RA: np.ndarray
     tA: np.ndarray
     e: np.ndarray
@@ -216,28 +214,33 @@ class _Problem:
         self._ZRt = np.ascontiguousarray(np.swapaxes(graph.measurement_rotations, -1, -2))
         self._Zt = graph.measurement_translations
         self._Z_flat = flatten(graph.measurement_rotations, graph.measurement_translations)
+        self._edge_i = np.ascontiguousarray(graph.edge_i, dtype=np.int64)
+        self._edge_j = np.ascontiguousarray(graph.edge_j, dtype=np.int64)
 
     def evaluate(self, R, t) -> _State:
         """Residuals and chi2 of the optimised error at ``(R, t)``."""
-        i, j = self.graph.edge_i, self.graph.edge_j
-        Ri, ti, Rj, tj = R[i], t[i], R[j], t[j]
-        # X_i^-1 X_j as se3.relative, with batched mat-vecs instead of einsum
-        Rit = np.swapaxes(Ri, -1, -2)
-        RA, tA = Rit @ Rj, (Rit @ (tj - ti)[..., None])[..., 0]
+        RA, tA = kernels.relative_poses(R, t, self._edge_i, self._edge_j)
         standard = None
         if self.error == "chordal":
             e = chordal_error.relative_residuals(RA, tA, self._Z_flat)
         else:
             standard = standard_error.relative_residuals(RA, tA, self._ZRt, self._Zt)
             e = standard[0]
-        return _State(R, t, Ri, Rj, tj, RA, tA, e, _chi2(e, self.information), standard)
+        return _State(R, t, None, None, None, RA, tA, e, _chi2(e, self.information), standard)
 
     def state_standard_chi2(self, state: _State) -> float:
         if self.error == "standard":
             return state.error_chi2
+        if state.standard is None:  # the residuals themselves are not needed: fused
+            return kernels.standard_chi2_of_relative(state.RA, state.tA, self.graph.measurement_rotations,
+                                                     self._Zt, self.graph.information)
+        return _chi2(state.standard[0], self.graph.information)
+
+    def standard_residuals(self, state: _State) -> tuple:
+        """``state.standard``, ``(e, R_E, q_E)`` of the standard error, computed on first use."""
         if state.standard is None:
             state.standard = standard_error.relative_residuals(state.RA, state.tA, self._ZRt, self._Zt)
-        return _chi2(state.standard[0], self.graph.information)
+        return state.standard
 
     def error_chi2(self, R, t) -> float:
         return self.evaluate(R, t).error_chi2
@@ -254,7 +257,7 @@ class _Problem:
         """``(H lower CSC values, gradient)`` linearised at an evaluated state."""
         Omega = self.information
         if self.error == "chordal":
-            A, g = chordal_error.normal_blocks(state.Ri, state.Rj, state.tj, state.e, Omega)
+            A, g = kernels.chordal_normal_blocks(state.R, state.t, self._edge_i, self._edge_j, state.e, Omega)
             return pattern.assemble_symmetric_pair(A, g)
         e, RE, q = state.standard
         Ji, Jj = standard_error.jacobians(state.tA, RE, q, self._ZRt)
@@ -266,6 +269,8 @@ class _Problem:
         return pattern.assemble(H_ii, H_jj, H_ij, g_i, g_j)
 
     def retract(self, R, t, dx):
+        if self.error == "chordal":
+            return kernels.chordal_retract(R, t, dx)
         return self.module.retract(R, t, dx)
 
 

@@ -1,0 +1,223 @@
+/* Per-edge kernels of the Gauss-Newton inner loop (loaded with ctypes by pgo_chordal/kernels.py).
+ *
+ * Each function is the fused form of a batched numpy expression in chordal_error.py / solver.py,
+ * which stays the reference and the fallback: kernels.py documents the correspondence and the tests
+ * (test_kernels.py) hold the two to rounding. Arrays are C-contiguous float64 / int64:
+ *   R (n,3,3), t (n,3) vertex poses; edge_i, edge_j (m,) vertex indices;
+ *   e (m,d) residuals, omega (m,d,d) information; A (m,6,6), g (m,6) outputs.
+ * No allocation, no global state: safe to call from several threads on disjoint outputs.
+ */
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+
+/* RA = R_i^T R_j, tA = R_i^T (t_j - t_i) per edge: se3.relative. */
+void pgo_relative_poses(int64_t m, const int64_t *edge_i, const int64_t *edge_j, const double *R,
+                        const double *t, double *RA, double *tA)
+{
+    for (int64_t k = 0; k < m; ++k) {
+        const double *Ri = R + 9 * edge_i[k], *Rj = R + 9 * edge_j[k];
+        const double *ti = t + 3 * edge_i[k], *tj = t + 3 * edge_j[k];
+        double *out = RA + 9 * k;
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c)
+                out[3 * r + c] = Ri[r] * Rj[c] + Ri[3 + r] * Rj[3 + c] + Ri[6 + r] * Rj[6 + c];
+        const double d0 = tj[0] - ti[0], d1 = tj[1] - ti[1], d2 = tj[2] - ti[2];
+        for (int r = 0; r < 3; ++r)
+            tA[3 * k + r] = Ri[r] * d0 + Ri[3 + r] * d1 + Ri[6 + r] * d2;
+    }
+}
+
+/* sum_k e_k^T omega_k e_k: solver._chi2. */
+double pgo_quadratic_sum(int64_t m, int64_t d, const double *e, const double *omega)
+{
+    double total = 0.0;
+    for (int64_t k = 0; k < m; ++k) {
+        const double *ek = e + d * k, *Ok = omega + d * d * k;
+        double edge = 0.0;
+        for (int64_t r = 0; r < d; ++r) {
+            double row = 0.0;
+            for (int64_t c = 0; c < d; ++c)
+                row += Ok[d * r + c] * ek[c];
+            edge += ek[r] * row;
+        }
+        total += edge;
+    }
+    return total;
+}
+
+/* sum_k e_k^T omega_k e_k of the standard error e = (t_E, q_E,xyz), E = Z^-1 A (standard_error.relative_residuals
+ * + solver._chi2), over the edges whose error rotation has trace > 0, where the quaternion is the w branch
+ * w = sqrt(1 + trace) / 2, v = vee(R - R^T) / (4 w), normalised (standard_error._error_quaternion). The other
+ * edges are flagged in slow[] and left out: the caller adds them from the general routine. */
+double pgo_standard_chi2(int64_t m, const double *RA, const double *tA, const double *ZR, const double *Zt,
+                         const double *omega, uint8_t *slow)
+{
+    double total = 0.0;
+    for (int64_t k = 0; k < m; ++k) {
+        const double *A = RA + 9 * k, *Z = ZR + 9 * k, *O = omega + 36 * k;
+        double E[3][3], e[6];
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c)
+                E[r][c] = Z[r] * A[c] + Z[3 + r] * A[3 + c] + Z[6 + r] * A[6 + c];
+        const double trace = E[0][0] + E[1][1] + E[2][2];
+        slow[k] = !(trace > 0.0);
+        if (slow[k])
+            continue;
+        const double d0 = tA[3 * k] - Zt[3 * k], d1 = tA[3 * k + 1] - Zt[3 * k + 1], d2 = tA[3 * k + 2] - Zt[3 * k + 2];
+        for (int r = 0; r < 3; ++r)
+            e[r] = Z[r] * d0 + Z[3 + r] * d1 + Z[6 + r] * d2;
+        const double w = 0.5 * sqrt(1.0 + trace), scale = 0.25 / w;
+        const double x = (E[2][1] - E[1][2]) * scale, y = (E[0][2] - E[2][0]) * scale, z = (E[1][0] - E[0][1]) * scale;
+        const double norm = sqrt(x * x + y * y + z * z + w * w);
+        e[3] = x / norm, e[4] = y / norm, e[5] = z / norm;
+        double edge = 0.0;
+        for (int r = 0; r < 6; ++r) {
+            double row = 0.0;
+            for (int c = 0; c < 6; ++c)
+                row += O[6 * r + c] * e[c];
+            edge += e[r] * row;
+        }
+        total += edge;
+    }
+    return total;
+}
+
+/* out_k = K_k omega0[index_k] K_k^T with K_k = blockdiag(R_k x4) (information._rotate_blocks): the 16 3x3
+ * blocks B of the canonical information become R B R^T; the upper triangle is mirrored (exactly symmetric). */
+void pgo_rotate_information(int64_t m, const int64_t *index, const double *omega0, const double *R, double *out)
+{
+    for (int64_t k = 0; k < m; ++k) {
+        const double *O = omega0 + 144 * index[k], *Rk = R + 9 * k;
+        double *X = out + 144 * k;
+        for (int a = 0; a < 4; ++a)
+            for (int b = a; b < 4; ++b) {
+                double T[3][3];  /* B R^T */
+                for (int r = 0; r < 3; ++r)
+                    for (int c = 0; c < 3; ++c)
+                        T[r][c] = O[12 * (3 * a + r) + 3 * b] * Rk[3 * c] + O[12 * (3 * a + r) + 3 * b + 1] * Rk[3 * c + 1]
+                                  + O[12 * (3 * a + r) + 3 * b + 2] * Rk[3 * c + 2];
+                for (int r = 0; r < 3; ++r)
+                    for (int c = 0; c < 3; ++c) {
+                        const double v = Rk[3 * r] * T[0][c] + Rk[3 * r + 1] * T[1][c] + Rk[3 * r + 2] * T[2][c];
+                        X[12 * (3 * a + r) + 3 * b + c] = v;
+                        X[12 * (3 * b + c) + 3 * a + r] = v;
+                    }
+            }
+    }
+}
+
+/* A = J^T Omega J and g = J^T Omega e per edge, J = J_j of the chordal error (chordal_error.jacobian_j):
+ * rows 3k..3k+2 (k = 0..2: column k of R_j; k = 3: t_j as c) hold -R_i^T [c]_x in the rotation columns
+ * 3..5, rows 9..11 hold R_i^T in the translation columns 0..2, every other entry is zero. */
+void pgo_chordal_normal_blocks(int64_t m, const int64_t *edge_i, const int64_t *edge_j, const double *R,
+                               const double *t, const double *e, const double *omega, double *A, double *g)
+{
+    for (int64_t k = 0; k < m; ++k) {
+        const double *Ri = R + 9 * edge_i[k], *Rj = R + 9 * edge_j[k], *tj = t + 3 * edge_j[k];
+        const double *O = omega + 144 * k, *ek = e + 12 * k;
+        double J[12][6] = {{0.0}};
+        double Rit[3][3];
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c)
+                Rit[r][c] = Ri[3 * c + r];
+        for (int b = 0; b < 4; ++b) {
+            const double c0 = b < 3 ? Rj[b] : tj[0], c1 = b < 3 ? Rj[3 + b] : tj[1],
+                         c2 = b < 3 ? Rj[6 + b] : tj[2];
+            const double S[3][3] = {{0.0, -c2, c1}, {c2, 0.0, -c0}, {-c1, c0, 0.0}};  /* [c]_x */
+            for (int r = 0; r < 3; ++r)
+                for (int s = 0; s < 3; ++s)
+                    J[3 * b + r][3 + s] = -(Rit[r][0] * S[0][s] + Rit[r][1] * S[1][s] + Rit[r][2] * S[2][s]);
+        }
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c)
+                J[9 + r][c] = Rit[r][c];
+        double OJ[12][6];
+        for (int r = 0; r < 12; ++r) {
+            const double *Or = O + 12 * r;
+            for (int c = 0; c < 3; ++c)
+                OJ[r][c] = Or[9] * J[9][c] + Or[10] * J[10][c] + Or[11] * J[11][c];
+            for (int c = 3; c < 6; ++c) {
+                double sum = 0.0;
+                for (int s = 0; s < 12; ++s)
+                    sum += Or[s] * J[s][c];
+                OJ[r][c] = sum;
+            }
+        }
+        double *Ak = A + 36 * k, *gk = g + 6 * k;
+        for (int c1 = 0; c1 < 6; ++c1) {
+            /* the translation columns of J are zero outside rows 9..11 */
+            const int first = c1 < 3 ? 9 : 0;
+            for (int c2 = c1; c2 < 6; ++c2) {
+                double sum = 0.0;
+                for (int r = first; r < 12; ++r)
+                    sum += J[r][c1] * OJ[r][c2];
+                Ak[6 * c1 + c2] = Ak[6 * c2 + c1] = sum;
+            }
+            double sum = 0.0;
+            for (int r = 0; r < 12; ++r)
+                sum += OJ[r][c1] * ek[r];
+            gk[c1] = sum;
+        }
+    }
+}
+
+/* X <- ev2t(dx) X with the rotation made orthonormal again (chordal_error.retract): R' = polar(dR R),
+ * t' = dR t + dt, dR = Rz(yaw) Ry(pitch) Rx(roll). The polar factor by Newton's iteration
+ * X <- (X + X^-T) / 2 (chordal_error.nearest_rotation), at most max_iterations steps, stopping once
+ * |X^T X - I| < 1e-12 entrywise. Returns the number of matrices flagged in bad[] (not converged, or
+ * det(dR R) <= 0): the caller projects those with an SVD. */
+int64_t pgo_chordal_retract(int64_t n, const double *R, const double *t, const double *dx, int64_t max_iterations,
+                            double *R_out, double *t_out, uint8_t *bad)
+{
+    int64_t flagged = 0;
+    for (int64_t k = 0; k < n; ++k) {
+        const double *v = dx + 6 * k, *Rk = R + 9 * k, *tk = t + 3 * k;
+        const double cr = cos(v[3]), sr = sin(v[3]), cp = cos(v[4]), sp = sin(v[4]), cy = cos(v[5]), sy = sin(v[5]);
+        const double dR[3][3] = {{cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr},
+                                 {sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr},
+                                 {-sp, cp * sr, cp * cr}};
+        double X[3][3];
+        for (int r = 0; r < 3; ++r) {
+            for (int c = 0; c < 3; ++c)
+                X[r][c] = dR[r][0] * Rk[c] + dR[r][1] * Rk[3 + c] + dR[r][2] * Rk[6 + c];
+            t_out[3 * k + r] = dR[r][0] * tk[0] + dR[r][1] * tk[1] + dR[r][2] * tk[2] + v[r];
+        }
+        double det_first = 0.0, gram_error = 1.0;
+        for (int64_t it = 0; it < max_iterations; ++it) {
+            /* det(X) X^-T: its columns are the cross products of X's columns */
+            double C[3][3];
+            for (int c = 0; c < 3; ++c) {
+                const int a = (c + 1) % 3, b = (c + 2) % 3;
+                C[0][c] = X[1][a] * X[2][b] - X[2][a] * X[1][b];
+                C[1][c] = X[2][a] * X[0][b] - X[0][a] * X[2][b];
+                C[2][c] = X[0][a] * X[1][b] - X[1][a] * X[0][b];
+            }
+            const double det = X[0][0] * C[0][0] + X[1][0] * C[1][0] + X[2][0] * C[2][0];
+            if (it == 0)
+                det_first = det;
+            for (int r = 0; r < 3; ++r)
+                for (int c = 0; c < 3; ++c)
+                    X[r][c] = 0.5 * (X[r][c] + C[r][c] / det);
+            gram_error = 0.0;
+            for (int r = 0; r < 3; ++r)
+                for (int c = 0; c < 3; ++c) {
+                    const double gram = X[0][r] * X[0][c] + X[1][r] * X[1][c] + X[2][r] * X[2][c] - (r == c);
+                    gram_error = fmax(gram_error, fabs(gram));
+                }
+            if (gram_error < 1e-12)
+                break;
+        }
+        bad[k] = !(gram_error < 1e-12) || !(det_first > 0.0);
+        flagged += bad[k];
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c)
+                R_out[9 * k + 3 * r + c] = X[r][c];
+    }
+    return flagged;
+}
+
+/* An importable (empty) module, so that setuptools builds this file as an ordinary extension. */
+static struct PyModuleDef kernels_module = {PyModuleDef_HEAD_INIT, "_kernels", NULL, -1, NULL};
+
+PyMODINIT_FUNC PyInit__kernels(void) { return PyModule_Create(&kernels_module); }

@@ -1,0 +1,168 @@
+"""Compiled per-edge kernels of the Gauss-Newton inner loop, with the numpy reference as fallback.
+
+``_kernels.c`` (built by ``setup.py`` as the extension ``pgo_chordal._kernels``, loaded here with
+:mod:`ctypes`) fuses six batched numpy expressions of the solver's hot path:
+
+* :func:`relative_poses`: ``X_i^-1 X_j`` per edge, gathered from the vertex arrays (``se3.relative``);
+* :func:`quadratic_sum`: ``sum_k e_k^T Omega_k e_k`` (the chi2);
+* :func:`chordal_normal_blocks`: ``A = J^T Omega J``, ``g = J^T Omega e`` of the chordal error
+  (:func:`pgo_chordal.chordal_error.normal_blocks`), without forming ``J`` in memory;
+* :func:`chordal_retract`: the chordal error's retraction with its re-orthonormalisation
+  (:func:`pgo_chordal.chordal_error.retract`);
+* :func:`standard_chi2_of_relative`: the standard chi2 from the relative poses (what a chordal
+  run reports every iteration);
+* :func:`rotate_information`: the 12x12 information in each measurement's frame
+  (``information._rotate_blocks``, set-up).
+
+Why: on a graph of a few thousand edges each numpy call costs little arithmetic but a pass over
+MB-sized temporaries (``Omega`` alone is 1.2 kB an edge); fused, an edge's data is read once. The
+numpy expressions stay the definition: every function here computes the same thing in numpy when
+the extension is not built or ``PGO_CHORDAL_KERNELS=numpy`` is set (``test_kernels.py`` holds the
+two to rounding). ``ACTIVE`` says which one runs.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.machinery
+import os
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["ACTIVE", "chordal_normal_blocks", "chordal_retract", "quadratic_sum", "relative_poses",
+           "rotate_information", "standard_chi2_of_relative"]
+
+
+def _load() -> ctypes.CDLL | None:
+    if os.environ.get("PGO_CHORDAL_KERNELS", "").lower() == "numpy":
+        return None
+    here = Path(__file__).resolve().parent
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        path = here / f"_kernels{suffix}"
+        if path.is_file():
+            break
+    else:
+        return None
+    lib = ctypes.CDLL(str(path))
+    i64, ptr = ctypes.c_int64, ctypes.c_void_p
+    lib.pgo_relative_poses.argtypes = [i64, ptr, ptr, ptr, ptr, ptr, ptr]
+    lib.pgo_relative_poses.restype = None
+    lib.pgo_quadratic_sum.argtypes = [i64, i64, ptr, ptr]
+    lib.pgo_quadratic_sum.restype = ctypes.c_double
+    lib.pgo_chordal_normal_blocks.argtypes = [i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr]
+    lib.pgo_chordal_normal_blocks.restype = None
+    lib.pgo_chordal_retract.argtypes = [i64, ptr, ptr, ptr, i64, ptr, ptr, ptr]
+    lib.pgo_chordal_retract.restype = i64
+    lib.pgo_standard_chi2.argtypes = [i64, ptr, ptr, ptr, ptr, ptr, ptr]
+    lib.pgo_standard_chi2.restype = ctypes.c_double
+    lib.pgo_rotate_information.argtypes = [i64, ptr, ptr, ptr, ptr]
+    lib.pgo_rotate_information.restype = None
+    return lib
+
+
+_LIB = _load()
+ACTIVE = "compiled" if _LIB is not None else "numpy"
+"""``"compiled"`` when ``_kernels.c`` is used, ``"numpy"`` when the fallback is."""
+
+
+def _f64(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _i64(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def relative_poses(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray,
+                   use_compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """``(R_i^T R_j (M,3,3), R_i^T (t_j - t_i) (M,3))`` of vertex poses ``R (N,3,3)``, ``t (N,3)``."""
+    m = len(edge_i)
+    if _LIB is None or not use_compiled:
+        Rit = np.swapaxes(R[edge_i], -1, -2)
+        return Rit @ R[edge_j], (Rit @ (t[edge_j] - t[edge_i])[..., None])[..., 0]
+    R, t, edge_i, edge_j = _f64(R), _f64(t), _i64(edge_i), _i64(edge_j)
+    RA, tA = np.empty((m, 3, 3)), np.empty((m, 3))
+    _LIB.pgo_relative_poses(m, edge_i.ctypes.data, edge_j.ctypes.data, R.ctypes.data, t.ctypes.data,
+                            RA.ctypes.data, tA.ctypes.data)
+    return RA, tA
+
+
+def quadratic_sum(e: np.ndarray, information: np.ndarray, use_compiled: bool = True) -> float:
+    """``sum_k e_k^T Omega_k e_k`` of ``e (M,D)``, ``information (M,D,D)``."""
+    if _LIB is None or not use_compiled:
+        # batched mat-vecs, no BLAS dot: OpenBLAS threads a long ddot, and its spinning threads then slow a
+        # loaded 2-core machine
+        return float(np.sum((information @ e[..., None])[..., 0] * e))
+    e, information = _f64(e), _f64(information)
+    return float(_LIB.pgo_quadratic_sum(e.shape[0], e.shape[1], e.ctypes.data, information.ctypes.data))
+
+
+def chordal_normal_blocks(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray, e: np.ndarray,
+                          information: np.ndarray, use_compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pgo_chordal.chordal_error.normal_blocks` at ``X_i = (R, t)[edge_i]``, ``X_j = (R, t)[edge_j]``.
+
+    ``A (M,6,6)`` is exactly symmetric here (its upper triangle mirrored), the numpy product only up to
+    rounding.
+    """
+    m = len(edge_i)
+    if _LIB is None or not use_compiled:
+        from .chordal_error import normal_blocks
+
+        return normal_blocks(R[edge_i], R[edge_j], t[edge_j], e, information)
+    R, t, edge_i, edge_j, e, information = _f64(R), _f64(t), _i64(edge_i), _i64(edge_j), _f64(e), _f64(information)
+    A, g = np.empty((m, 6, 6)), np.empty((m, 6))
+    _LIB.pgo_chordal_normal_blocks(m, edge_i.ctypes.data, edge_j.ctypes.data, R.ctypes.data, t.ctypes.data,
+                                   e.ctypes.data, information.ctypes.data, A.ctypes.data, g.ctypes.data)
+    return A, g
+
+
+def chordal_retract(R: np.ndarray, t: np.ndarray, dx: np.ndarray, max_iterations: int = 3,
+                    use_compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pgo_chordal.chordal_error.retract`; a matrix the Newton steps do not make orthonormal (or
+    with ``det <= 0``) is projected with the SVD, as there."""
+    from .chordal_error import retract
+    from .se3 import ev2t, project_to_so3
+
+    if _LIB is None or not use_compiled:
+        return retract(R, t, dx)
+    R, t, dx = _f64(R), _f64(t), _f64(dx)
+    n = R.shape[0]
+    R_out, t_out, bad = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty(n, dtype=np.uint8)
+    flagged = _LIB.pgo_chordal_retract(n, R.ctypes.data, t.ctypes.data, dx.ctypes.data, max_iterations,
+                                       R_out.ctypes.data, t_out.ctypes.data, bad.ctypes.data)
+    if flagged:
+        bad = bad.astype(bool)
+        R_out[bad] = project_to_so3(ev2t(dx[bad])[0] @ R[bad])
+    return R_out, t_out
+
+
+def standard_chi2_of_relative(RA: np.ndarray, tA: np.ndarray, ZR: np.ndarray, Zt: np.ndarray,
+                              information: np.ndarray, use_compiled: bool = True) -> float:
+    """The standard chi2 ``sum e^T Omega e``, ``e = standard_error.relative_residuals(RA, tA, ZR^T, Zt)[0]``."""
+    from .standard_error import relative_residuals
+
+    if _LIB is None or not use_compiled:
+        e = relative_residuals(RA, tA, np.swapaxes(ZR, -1, -2), Zt)[0]
+        return quadratic_sum(e, information, use_compiled=False)
+    RA, tA, ZR, Zt, information = _f64(RA), _f64(tA), _f64(ZR), _f64(Zt), _f64(information)
+    slow = np.empty(RA.shape[0], dtype=np.uint8)
+    total = _LIB.pgo_standard_chi2(RA.shape[0], RA.ctypes.data, tA.ctypes.data, ZR.ctypes.data, Zt.ctypes.data,
+                                   information.ctypes.data, slow.ctypes.data)
+    if slow.any():  # error rotations of 120 degrees or more: the general quaternion routine
+        k = slow.astype(bool)
+        e = relative_residuals(RA[k], tA[k], np.swapaxes(ZR[k], -1, -2), Zt[k])[0]
+        total += quadratic_sum(e, information[k], use_compiled=False)
+    return float(total)
+
+
+def rotate_information(omega0: np.ndarray, index: np.ndarray, R: np.ndarray, use_compiled: bool = True) -> np.ndarray:
+    """``K_k omega0[index_k] K_k^T``, ``K_k = blockdiag(R_k x4)``; ``omega0 (U,12,12)``, ``R (M,3,3)``."""
+    if _LIB is None or not use_compiled:
+        from .information import _rotate_blocks
+
+        return _rotate_blocks(omega0[index], R)
+    omega0, index, R = _f64(omega0), _i64(index), _f64(R)
+    out = np.empty((R.shape[0], 12, 12))
+    _LIB.pgo_rotate_information(R.shape[0], index.ctypes.data, omega0.ctypes.data, R.ctypes.data, out.ctypes.data)
+    return out

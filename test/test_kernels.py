@@ -1,0 +1,132 @@
+"""The compiled kernels (pgo_chordal/_kernels.c) against their numpy definitions (pgo_chordal.kernels), and the
+solver run on either: same results to rounding. The numpy side is itself checked against finite differences
+and g2o elsewhere (test_error_jacobians.py, test_chi2_vs_g2o.py)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import dataset_path
+
+from pgo_chordal import kernels, se3
+from pgo_chordal.chordal_error import relative_residuals
+from pgo_chordal.g2o_io import read_g2o
+from pgo_chordal.information import project_information_12d
+from pgo_chordal.solver import optimize
+
+
+def random_poses(rng, n: int) -> tuple[np.ndarray, np.ndarray]:
+    return se3.exp_so3(rng.normal(size=(n, 3)) * 1.5), rng.normal(size=(n, 3)) * 5.0
+
+
+def random_edges(rng, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    i = rng.integers(0, n, size=m)
+    return i, (i + rng.integers(1, n, size=m)) % n
+
+
+def relative_max(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300))
+
+
+def test_the_extension_is_built_and_used():
+    """CI must run the compiled path (a missing compiler would otherwise pass silently on the fallback)."""
+    if os.environ.get("PGO_CHORDAL_KERNELS", "").lower() == "numpy":
+        pytest.fail("PGO_CHORDAL_KERNELS=numpy is set: the compiled kernels are not under test")
+    assert kernels.ACTIVE == "compiled"
+
+
+def test_relative_poses(rng):
+    R, t = random_poses(rng, 50)
+    i, j = random_edges(rng, 50, 300)
+    RA, tA = kernels.relative_poses(R, t, i, j)
+    expected_R, expected_t = se3.relative(R[i], t[i], R[j], t[j])
+    assert relative_max(RA, expected_R) < 1e-14 and relative_max(tA, expected_t) < 1e-14
+    np.testing.assert_array_equal(np.concatenate(kernels.relative_poses(R, t, i[:0], j[:0]), axis=None), [])
+
+
+@pytest.mark.parametrize("d", [6, 12])
+def test_quadratic_sum(rng, d):
+    A = rng.normal(size=(400, d, d))
+    information = A @ np.swapaxes(A, 1, 2)
+    e = rng.normal(size=(400, d))
+    expected = float(np.einsum("mi,mij,mj->", e, information, e))
+    assert kernels.quadratic_sum(e, information) == pytest.approx(expected, rel=1e-13)
+    assert kernels.quadratic_sum(e, information, use_compiled=False) == pytest.approx(expected, rel=1e-13)
+    assert kernels.quadratic_sum(e[:0], information[:0]) == 0.0
+
+
+def test_chordal_normal_blocks_match_the_numpy_jacobian_product(rng):
+    R, t = random_poses(rng, 40)
+    i, j = random_edges(rng, 40, 250)
+    ZR, Zt = random_poses(rng, 250)
+    information = project_information_12d(ZR, Zt, np.broadcast_to(np.diag([4.0, 4, 4, 90, 90, 90]), (250, 6, 6)),
+                                          epsilon=1e-3)
+    RA, tA = se3.relative(R[i], t[i], R[j], t[j])
+    e = relative_residuals(RA, tA, se3.flatten(ZR, Zt))
+    A, g = kernels.chordal_normal_blocks(R, t, i, j, e, information)
+    A_ref, g_ref = kernels.chordal_normal_blocks(R, t, i, j, e, information, use_compiled=False)
+    assert relative_max(A, A_ref) < 1e-13 and relative_max(g, g_ref) < 1e-13
+    np.testing.assert_array_equal(A, np.swapaxes(A, 1, 2))
+
+
+def test_chordal_retract_matches_numpy_including_the_svd_fallback(rng):
+    R, t = random_poses(rng, 300)
+    dx = rng.normal(size=(300, 6)) * 0.4
+    R[5] *= 1.01  # not orthonormal: Newton converges within its steps
+    R[9] = -R[9]  # det < 0: SVD
+    R[11] = rng.normal(size=(3, 3)) * 10  # far from SO(3): SVD
+    R_new, t_new = kernels.chordal_retract(R, t, dx)
+    R_ref, t_ref = kernels.chordal_retract(R, t, dx, use_compiled=False)
+    assert relative_max(R_new, R_ref) < 1e-13 and relative_max(t_new, t_ref) < 1e-13
+    np.testing.assert_allclose(np.swapaxes(R_new, 1, 2) @ R_new, np.broadcast_to(np.eye(3), (300, 3, 3)), atol=1e-12)
+    assert np.all(np.linalg.det(R_new) > 0)
+
+
+def test_standard_chi2_of_relative_both_quaternion_branches(rng):
+    ZR, Zt = random_poses(rng, 500)  # rotations up to ~4 rad: both the w branch and the general routine
+    RA, tA = random_poses(rng, 500)
+    A = rng.normal(size=(500, 6, 6))
+    information = A @ np.swapaxes(A, 1, 2) + np.eye(6)
+    trace = np.trace(np.swapaxes(ZR, 1, 2) @ RA, axis1=1, axis2=2)
+    assert np.sum(trace > 0) > 50 and np.sum(trace <= 0) > 50
+    expected = kernels.standard_chi2_of_relative(RA, tA, ZR, Zt, information, use_compiled=False)
+    assert kernels.standard_chi2_of_relative(RA, tA, ZR, Zt, information) == pytest.approx(expected, rel=1e-13)
+
+
+def test_rotate_information_is_the_block_rotation(rng):
+    A = rng.normal(size=(3, 12, 12))
+    omega0 = A @ np.swapaxes(A, 1, 2)
+    index = rng.integers(0, 3, size=40)
+    R = se3.exp_so3(rng.normal(size=(40, 3)))
+    K = np.zeros((40, 12, 12))
+    for block in range(4):
+        K[:, 3 * block:3 * block + 3, 3 * block:3 * block + 3] = R
+    expected = K @ omega0[index] @ np.swapaxes(K, 1, 2)
+    for use_compiled in (True, False):
+        out = kernels.rotate_information(omega0, index, R, use_compiled=use_compiled)
+        assert relative_max(out, expected) < 1e-13
+        np.testing.assert_array_equal(out, np.swapaxes(out, 1, 2))
+
+
+@pytest.mark.parametrize("error", ["chordal", "standard"])
+def test_solver_gives_the_same_result_on_either_path(error):
+    """A whole run in a fresh process with PGO_CHORDAL_KERNELS=numpy against this one, on a real graph."""
+    path = dataset_path("smallGrid3D")
+    code = (
+        "import json, sys; from pgo_chordal.g2o_io import read_g2o; from pgo_chordal.solver import optimize; "
+        "from pgo_chordal import kernels; assert kernels.ACTIVE == 'numpy'; "
+        f"r = optimize(read_g2o(sys.argv[1]), error='{error}', max_iterations=8, relative_chi2_tolerance=0); "
+        "print(json.dumps([[i.chi2, i.error_chi2] for i in r.iterations] + [r.translations.tolist()]))"
+    )
+    out = subprocess.run([sys.executable, "-c", code, str(path)], env=dict(os.environ, PGO_CHORDAL_KERNELS="numpy"),
+                         capture_output=True, text=True, check=True).stdout
+    numpy_run = json.loads(out)
+    compiled = optimize(read_g2o(path), error=error, max_iterations=8, relative_chi2_tolerance=0)
+    history = np.array([[i.chi2, i.error_chi2] for i in compiled.iterations])
+    np.testing.assert_allclose(history, np.array(numpy_run[:-1]), rtol=1e-9)
+    np.testing.assert_allclose(compiled.translations, np.array(numpy_run[-1]), rtol=1e-9, atol=1e-9)
