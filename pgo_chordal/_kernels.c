@@ -217,6 +217,19 @@ int64_t pgo_chordal_retract(int64_t n, const double *R, const double *t, const d
     return flagged;
 }
 
+/* out[targets[k, p]] += signs[p] x[k] for every part p whose target is not -1 (normal_equations' scatter
+ * operators: the same sums, in the same order per output entry as the CSC mat-vec). targets is (n, parts). */
+void pgo_scatter_add(int64_t n, int64_t parts, const int64_t *targets, const double *signs, const double *x,
+                     double *out)
+{
+    for (int64_t k = 0; k < n; ++k) {
+        const int64_t *tk = targets + parts * k;
+        for (int64_t p = 0; p < parts; ++p)
+            if (tk[p] >= 0)
+                out[tk[p]] += signs[p] * x[k];
+    }
+}
+
 /* An importable (empty) module, so that setuptools builds this file as an ordinary extension. */
 static struct PyModuleDef kernels_module = {PyModuleDef_HEAD_INIT, "_kernels", NULL, -1, NULL};
 

@@ -1,7 +1,7 @@
 """Compiled per-edge kernels of the Gauss-Newton inner loop, with the numpy reference as fallback.
 
 ``_kernels.c`` (built by ``setup.py`` as the extension ``pgo_chordal._kernels``, loaded here with
-:mod:`ctypes`) fuses six batched numpy expressions of the solver's hot path:
+:mod:`ctypes`) fuses seven batched numpy expressions of the solver's hot path:
 
 * :func:`relative_poses`: ``X_i^-1 X_j`` per edge, gathered from the vertex arrays (``se3.relative``);
 * :func:`quadratic_sum`: ``sum_k e_k^T Omega_k e_k`` (the chi2);
@@ -12,7 +12,9 @@
 * :func:`standard_chi2_of_relative`: the standard chi2 from the relative poses (what a chordal
   run reports every iteration);
 * :func:`rotate_information`: the 12x12 information in each measurement's frame
-  (``information._rotate_blocks``, set-up).
+  (``information._rotate_blocks``, set-up);
+* :func:`scatter_add`: the assembly of per-edge blocks into ``H`` and the gradient (what
+  ``normal_equations``' sparse scatter operators do, without building them).
 
 Why: on a graph of a few thousand edges each numpy call costs little arithmetic but a pass over
 MB-sized temporaries (``Omega`` alone is 1.2 kB an edge); fused, an edge's data is read once. The
@@ -31,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["ACTIVE", "chordal_normal_blocks", "chordal_retract", "quadratic_sum", "relative_poses",
-           "rotate_information", "standard_chi2_of_relative"]
+           "rotate_information", "scatter_add", "standard_chi2_of_relative"]
 
 
 def _load() -> ctypes.CDLL | None:
@@ -58,6 +60,8 @@ def _load() -> ctypes.CDLL | None:
     lib.pgo_standard_chi2.restype = ctypes.c_double
     lib.pgo_rotate_information.argtypes = [i64, ptr, ptr, ptr, ptr]
     lib.pgo_rotate_information.restype = None
+    lib.pgo_scatter_add.argtypes = [i64, i64, ptr, ptr, ptr, ptr]
+    lib.pgo_scatter_add.restype = None
     return lib
 
 
@@ -166,3 +170,17 @@ def rotate_information(omega0: np.ndarray, index: np.ndarray, R: np.ndarray, use
     out = np.empty((R.shape[0], 12, 12))
     _LIB.pgo_rotate_information(R.shape[0], index.ctypes.data, omega0.ctypes.data, R.ctypes.data, out.ctypes.data)
     return out
+
+
+def scatter_add(targets: np.ndarray, signs: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
+    """``out[targets[k, p]] += signs[p] * x[k]`` where ``targets[k, p] >= 0``; compiled path only.
+
+    ``targets (K, P)`` int64, ``signs (P,)``, ``x (K,)``, ``out`` a contiguous float64 array.
+    """
+    if _LIB is None:
+        raise RuntimeError("scatter_add needs the compiled kernels (the numpy path uses sparse operators)")
+    targets, signs, x = _i64(targets), _f64(signs), _f64(x)
+    if not (out.flags.c_contiguous and out.dtype == np.float64):
+        raise ValueError("scatter_add: out must be a contiguous float64 array")
+    _LIB.pgo_scatter_add(targets.shape[0], targets.shape[1], targets.ctypes.data, signs.ctypes.data, x.ctypes.data,
+                         out.ctypes.data)

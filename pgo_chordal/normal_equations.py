@@ -12,7 +12,9 @@ the lower triangle. :class:`NormalEquationsPattern` fixes, once per topology:
   gradient), summing the contributions of all edges that share an entry. One
   sparse mat-vec per block kind replaces a scatter-add and a gather, and only the
   lower triangle of a diagonal block is ever read. They are stored by column (one
-  column per block entry, at most three rows each), which builds without a sort.
+  column per block entry, at most three rows each), which builds without a sort. With the
+  compiled kernels (:mod:`pgo_chordal.kernels`) the same per-entry targets drive a direct
+  scatter-add instead, and the operators are never built.
 
 Per iteration only values are computed: :meth:`assemble` takes the per-edge blocks;
 :meth:`assemble_symmetric_pair` the single block of an error with ``J_i = -J_j``
@@ -27,11 +29,16 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
+from . import kernels
+
 __all__ = ["NormalEquationsPattern"]
 
 _ENTRIES = np.arange(36)
 # entry (r, c) of a 6x6 block read as entry (c, r): adds a block's transpose in place
 _TRANSPOSED_ENTRIES = (np.arange(36) % 6) * 6 + np.arange(36) // 6
+_PLUS = np.ones(1)
+_PAIR_SIGNS = np.array([1.0, 1.0, -1.0])  # H_ii = H_jj = A, H_ij = -A
+_PAIR_GRADIENT_SIGNS = np.array([1.0, -1.0])  # b_j = g, b_i = -g
 
 
 class NormalEquationsPattern:
@@ -130,6 +137,15 @@ class NormalEquationsPattern:
         g_i, g_j = self._gradient_target
         return _column_operator(self.dim, [(g_j, 1.0), (g_i, -1.0)])
 
+    # the compiled scatter's view of the same: per entry the targets of H_ii, H_jj, H_ij (signs +, +, -) / g_j, g_i
+    @cached_property
+    def _pair_targets(self) -> np.ndarray:
+        return np.stack(self._block_target, axis=1)
+
+    @cached_property
+    def _pair_gradient_targets(self) -> np.ndarray:
+        return np.stack(self._gradient_target[::-1], axis=1)
+
     @property
     def nnz_lower(self) -> int:
         return int(self.rows.size)
@@ -141,6 +157,13 @@ class NormalEquationsPattern:
         ``H_ii``, ``H_jj``, ``H_ij``: ``(M, 6, 6)``; ``g_i``, ``g_j``: ``(M, 6)``, over *all*
         edges in graph order (the operators drop the parts that touch gauge vertices).
         """
+        if kernels.ACTIVE == "compiled":
+            values, gradient = np.zeros(self.nnz_lower), np.zeros(self.dim)
+            for target, block in zip(self._block_target, (H_ii, H_jj, H_ij)):
+                kernels.scatter_add(target[:, None], _PLUS, _flat(block), values)
+            for target, vector in zip(self._gradient_target, (g_i, g_j)):
+                kernels.scatter_add(target[:, None], _PLUS, _flat(vector), gradient)
+            return values, gradient
         op_ii, op_jj, op_ij = self._block_operators
         values = op_ii @ _flat(H_ii)
         values += op_jj @ _flat(H_jj)
@@ -157,6 +180,11 @@ class NormalEquationsPattern:
         mat-vec over ``A`` and one over ``g`` (``A`` must be symmetric: the off-diagonal
         block may be read transposed).
         """
+        if kernels.ACTIVE == "compiled":
+            values, gradient = np.zeros(self.nnz_lower), np.zeros(self.dim)
+            kernels.scatter_add(self._pair_targets, _PAIR_SIGNS, _flat(A), values)
+            kernels.scatter_add(self._pair_gradient_targets, _PAIR_GRADIENT_SIGNS, _flat(g), gradient)
+            return values, gradient
         return self._pair_operator @ _flat(A), self._pair_gradient_operator @ _flat(g)
 
     def expand_step(self, dx_free: np.ndarray) -> np.ndarray:

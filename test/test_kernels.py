@@ -130,3 +130,20 @@ def test_solver_gives_the_same_result_on_either_path(error):
     history = np.array([[i.chi2, i.error_chi2] for i in compiled.iterations])
     np.testing.assert_allclose(history, np.array(numpy_run[:-1]), rtol=1e-9)
     np.testing.assert_allclose(compiled.translations, np.array(numpy_run[-1]), rtol=1e-9, atol=1e-9)
+
+
+def test_compiled_scatter_assembles_what_the_sparse_operators_do(rng, monkeypatch):
+    from pgo_chordal.normal_equations import NormalEquationsPattern
+
+    n, m = 30, 120
+    i, j = random_edges(rng, n, m)
+    pattern = NormalEquationsPattern(n, i, j, np.array([0, 7]))  # two gauge vertices: some targets are -1
+    blocks = [rng.normal(size=(m, 6, 6)) for _ in range(3)]
+    A = blocks[0] + np.swapaxes(blocks[0], 1, 2)
+    g_i, g_j = rng.normal(size=(m, 6)), rng.normal(size=(m, 6))
+    compiled = pattern.assemble(*blocks, g_i, g_j), pattern.assemble_symmetric_pair(A, g_j)
+    monkeypatch.setattr(kernels, "ACTIVE", "numpy")
+    operators = pattern.assemble(*blocks, g_i, g_j), pattern.assemble_symmetric_pair(A, g_j)
+    for ours, reference in zip(compiled, operators):
+        for a, b in zip(ours, reference):
+            np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13)

@@ -399,7 +399,10 @@ def test_robust_weights_are_the_kernel_derivative_of_each_edges_chi2(kernel):
                                   graph.measurement_translations, graph.information,
                                   kinds=np.where(mask, EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY))
     s = standard_s(graph, R, t)
-    knee = float(np.median(s[mask]))  # half the robustified edges beyond the kernel's width
+    # half the robustified edges beyond the kernel's width; the knee halfway between two edges' s, so that no
+    # edge sits on it (the solver's s and this one agree to rounding, not to the bit)
+    ordered = np.sort(s[mask])
+    knee = float(ordered[ordered.size // 2 - 1: ordered.size // 2 + 1].mean())
     delta = knee if kernel == "dcs" else np.sqrt(knee)
     options = SolverOptions(error="standard", robust_kernel=kernel, robust_delta=delta)
     weights = Optimizer(options).robust_weights(graph, R, t)
