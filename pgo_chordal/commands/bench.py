@@ -166,8 +166,10 @@ def machine_report() -> dict:
             versions[name] = version(name)
         except Exception:  # a missing package is just not reported
             versions[name] = None
+    from ..kernels import ACTIVE as kernels
+
     return {"nproc": command("nproc"), "lscpu": lines, "python": platform.python_version(),
-            "load_average": os.getloadavg(), "versions": versions}
+            "load_average": os.getloadavg(), "versions": versions, "kernels": kernels}
 
 
 # --------------------------------------------------------------------------- synthetic graphs
@@ -749,7 +751,8 @@ def render_markdown(header: dict, tables: dict) -> str:
         f"Command: `{header['command']}` (started {header['started']}).", "",
         f"Machine: nproc={machine['nproc']}; " + "; ".join(machine["lscpu"]) + f"; Python {machine['python']}; "
         f"load average at start {', '.join(f'{x:.2f}' for x in machine['load_average'])}.",
-        "Versions: " + ", ".join(f"{k} {v}" for k, v in machine["versions"].items()) + ".",
+        "Versions: " + ", ".join(f"{k} {v}" for k, v in machine["versions"].items())
+        + f"; our per-edge kernels: {machine.get('kernels', 'numpy')} (pgo_chordal/kernels.py).",
         f"BLAS: `{json.dumps(header['blas'])}`.", "",
         "The machine is shared and noisy: compare the ratios within this run, not absolute times.", "",
         "## ms per GN iteration (median over repeats [min–max]); ratios to GTSAM GN and g2o GN", "",
