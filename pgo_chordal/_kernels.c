@@ -217,6 +217,69 @@ int64_t pgo_chordal_retract(int64_t n, const double *R, const double *t, const d
     return flagged;
 }
 
+/* H_ii = J_i^T Omega J_i, H_jj = J_j^T Omega J_j, H_ij = J_i^T Omega J_j, g_i = J_i^T Omega e, g_j = J_j^T Omega e
+ * per edge for the standard error (solver._Problem.linear_system_at), with standard_error.jacobians:
+ * J_j = [[R_E, 0], [0, w I + [v]_x]], J_i = [[-R_Z^T, 2 R_Z^T [t_A]_x], [0, ([v]_x - w I) R_Z^T]],
+ * q_E = (v, w). Inputs per edge: t_A (3), R_E (3x3), q_E (4), R_Z (3x3), Omega (6x6), e (6). */
+void pgo_standard_normal_blocks(int64_t m, const double *tA, const double *RE, const double *q, const double *ZR,
+                                const double *omega, const double *e, double *H_ii, double *H_jj, double *H_ij,
+                                double *g_i, double *g_j)
+{
+    for (int64_t k = 0; k < m; ++k) {
+        const double *t = tA + 3 * k, *E = RE + 9 * k, *qk = q + 4 * k, *Z = ZR + 9 * k, *O = omega + 36 * k;
+        const double *ek = e + 6 * k;
+        const double v0 = qk[0], v1 = qk[1], v2 = qk[2], w = qk[3];
+        const double V[3][3] = {{0.0, -v2, v1}, {v2, 0.0, -v0}, {-v1, v0, 0.0}};
+        const double Tx[3][3] = {{0.0, -t[2], t[1]}, {t[2], 0.0, -t[0]}, {-t[1], t[0], 0.0}};
+        double Zt[3][3];
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c)
+                Zt[r][c] = Z[3 * c + r];
+        double Ji[6][6] = {{0.0}}, Jj[6][6] = {{0.0}};
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c) {
+                Jj[r][c] = E[3 * r + c];
+                Jj[3 + r][3 + c] = w * (r == c) + V[r][c];
+                Ji[r][c] = -Zt[r][c];
+                double zt = 0.0, vz = 0.0;
+                for (int u = 0; u < 3; ++u) {
+                    zt += Zt[r][u] * Tx[u][c];
+                    vz += (V[r][u] - w * (r == u)) * Zt[u][c];
+                }
+                Ji[r][3 + c] = 2.0 * zt;
+                Ji[3 + r][3 + c] = vz;
+            }
+        double OJi[6][6], OJj[6][6];
+        for (int r = 0; r < 6; ++r)
+            for (int c = 0; c < 6; ++c) {
+                double si = 0.0, sj = 0.0;
+                for (int u = 0; u < 6; ++u) {
+                    si += O[6 * r + u] * Ji[u][c];
+                    sj += O[6 * r + u] * Jj[u][c];
+                }
+                OJi[r][c] = si, OJj[r][c] = sj;
+            }
+        double *Hii = H_ii + 36 * k, *Hjj = H_jj + 36 * k, *Hij = H_ij + 36 * k;
+        for (int a = 0; a < 6; ++a) {
+            for (int b = 0; b < 6; ++b) {
+                double sii = 0.0, sjj = 0.0, sij = 0.0;
+                for (int u = 0; u < 6; ++u) {
+                    sii += Ji[u][a] * OJi[u][b];
+                    sjj += Jj[u][a] * OJj[u][b];
+                    sij += Ji[u][a] * OJj[u][b];
+                }
+                Hii[6 * a + b] = sii, Hjj[6 * a + b] = sjj, Hij[6 * a + b] = sij;
+            }
+            double gi = 0.0, gj = 0.0;
+            for (int u = 0; u < 6; ++u) {
+                gi += ek[u] * OJi[u][a];
+                gj += ek[u] * OJj[u][a];
+            }
+            g_i[6 * k + a] = gi, g_j[6 * k + a] = gj;
+        }
+    }
+}
+
 /* out[targets[k, p]] += signs[p] x[k] for every part p whose target is not -1 (normal_equations' scatter
  * operators: the same sums, in the same order per output entry as the CSC mat-vec). targets is (n, parts). */
 void pgo_scatter_add(int64_t n, int64_t parts, const int64_t *targets, const double *signs, const double *x,

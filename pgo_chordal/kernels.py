@@ -1,7 +1,7 @@
 """Compiled per-edge kernels of the Gauss-Newton inner loop, with the numpy reference as fallback.
 
 ``_kernels.c`` (built by ``setup.py`` as the extension ``pgo_chordal._kernels``, loaded here with
-:mod:`ctypes`) fuses seven batched numpy expressions of the solver's hot path:
+:mod:`ctypes`) fuses eight batched numpy expressions of the solver's hot path:
 
 * :func:`relative_poses`: ``X_i^-1 X_j`` per edge, gathered from the vertex arrays (``se3.relative``);
 * :func:`quadratic_sum`: ``sum_k e_k^T Omega_k e_k`` (the chi2);
@@ -13,6 +13,8 @@
   run reports every iteration);
 * :func:`rotate_information`: the 12x12 information in each measurement's frame
   (``information._rotate_blocks``, set-up);
+* :func:`standard_normal_blocks`: the five per-edge blocks of the standard error
+  (``solver._Problem.linear_system_at`` with :func:`pgo_chordal.standard_error.jacobians`);
 * :func:`scatter_add`: the assembly of per-edge blocks into ``H`` and the gradient (what
   ``normal_equations``' sparse scatter operators do, without building them).
 
@@ -33,7 +35,8 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["ACTIVE", "chordal_normal_blocks", "chordal_retract", "quadratic_sum", "relative_poses",
-           "rotate_information", "scatter_add", "standard_chi2_of_relative"]
+           "rotate_information", "scatter_add", "standard_chi2_of_relative",
+           "standard_normal_blocks"]
 
 
 def _load() -> ctypes.CDLL | None:
@@ -62,6 +65,8 @@ def _load() -> ctypes.CDLL | None:
     lib.pgo_rotate_information.restype = None
     lib.pgo_scatter_add.argtypes = [i64, i64, ptr, ptr, ptr, ptr]
     lib.pgo_scatter_add.restype = None
+    lib.pgo_standard_normal_blocks.argtypes = [i64] + [ptr] * 11
+    lib.pgo_standard_normal_blocks.restype = None
     return lib
 
 
@@ -184,3 +189,21 @@ def scatter_add(targets: np.ndarray, signs: np.ndarray, x: np.ndarray, out: np.n
         raise ValueError("scatter_add: out must be a contiguous float64 array")
     _LIB.pgo_scatter_add(targets.shape[0], targets.shape[1], targets.ctypes.data, signs.ctypes.data, x.ctypes.data,
                          out.ctypes.data)
+
+
+def standard_normal_blocks(tA: np.ndarray, RE: np.ndarray, q: np.ndarray, ZR: np.ndarray, information: np.ndarray,
+                           e: np.ndarray, use_compiled: bool = True) -> tuple[np.ndarray, ...]:
+    """``(H_ii, H_jj, H_ij (M,6,6), g_i, g_j (M,6))`` of the standard error at ``t_A``, ``R_E``, ``q_E``."""
+    if _LIB is None or not use_compiled:
+        from .standard_error import jacobians
+
+        Ji, Jj = jacobians(tA, RE, q, np.swapaxes(ZR, -1, -2))
+        OJi, OJj = information @ Ji, information @ Jj
+        Jit, Jjt = np.swapaxes(Ji, 1, 2), np.swapaxes(Jj, 1, 2)
+        return (Jit @ OJi, Jjt @ OJj, Jit @ OJj, (e[:, None, :] @ OJi)[:, 0], (e[:, None, :] @ OJj)[:, 0])
+    tA, RE, q, ZR, information, e = _f64(tA), _f64(RE), _f64(q), _f64(ZR), _f64(information), _f64(e)
+    m = tA.shape[0]
+    out = [np.empty((m, 6, 6)) for _ in range(3)] + [np.empty((m, 6)) for _ in range(2)]
+    _LIB.pgo_standard_normal_blocks(m, tA.ctypes.data, RE.ctypes.data, q.ctypes.data, ZR.ctypes.data,
+                                    information.ctypes.data, e.ctypes.data, *(a.ctypes.data for a in out))
+    return tuple(out)

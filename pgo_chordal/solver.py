@@ -260,13 +260,8 @@ class _Problem:
             A, g = kernels.chordal_normal_blocks(state.R, state.t, self._edge_i, self._edge_j, state.e, Omega)
             return pattern.assemble_symmetric_pair(A, g)
         e, RE, q = state.standard
-        Ji, Jj = standard_error.jacobians(state.tA, RE, q, self._ZRt)
-        OJi, OJj = Omega @ Ji, Omega @ Jj
-        Jit, Jjt = np.swapaxes(Ji, 1, 2), np.swapaxes(Jj, 1, 2)
-        H_ii, H_jj, H_ij = Jit @ OJi, Jjt @ OJj, Jit @ OJj
-        g_i = (e[:, None, :] @ OJi)[:, 0]
-        g_j = (e[:, None, :] @ OJj)[:, 0]
-        return pattern.assemble(H_ii, H_jj, H_ij, g_i, g_j)
+        return pattern.assemble(*kernels.standard_normal_blocks(state.tA, RE, q, self.graph.measurement_rotations,
+                                                                Omega, e))
 
     def retract(self, R, t, dx):
         if self.error == "chordal":

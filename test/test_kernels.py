@@ -147,3 +147,17 @@ def test_compiled_scatter_assembles_what_the_sparse_operators_do(rng, monkeypatc
     for ours, reference in zip(compiled, operators):
         for a, b in zip(ours, reference):
             np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13)
+
+
+def test_standard_normal_blocks_match_the_numpy_jacobian_products(rng):
+    from pgo_chordal.standard_error import relative_residuals as standard_residuals
+
+    ZR, Zt = random_poses(rng, 300)
+    RA, tA = random_poses(rng, 300)  # both quaternion branches
+    A = rng.normal(size=(300, 6, 6))
+    information = A @ np.swapaxes(A, 1, 2) + np.eye(6)
+    e, RE, q = standard_residuals(RA, tA, np.swapaxes(ZR, 1, 2), Zt)
+    ours = kernels.standard_normal_blocks(tA, RE, q, ZR, information, e)
+    reference = kernels.standard_normal_blocks(tA, RE, q, ZR, information, e, use_compiled=False)
+    for a, b in zip(ours, reference):
+        assert relative_max(a, b) < 1e-13

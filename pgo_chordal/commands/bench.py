@@ -14,8 +14,9 @@ after the other, so peak memory is the child's own ``ru_maxrss`` and nothing is 
   lowest value any solver reached on that dataset. Chi2 of g2o comes from its batch
   statistics; GTSAM's estimate is scored with our standard chi2 outside the timed region.
   ``chordal-then-standard`` starts from the chordal initialisation, whose time is reported
-  separately and included in its figure; GTSAM LM is also run from that same estimate (it
-  gets the estimate for free).
+  separately and included in its figure; GTSAM LM is also run from that same estimate, computed
+  and timed the same way in its own worker, so both figures include it. The ratio "after the
+  initialisation" leaves it out of both.
 
 GTSAM's factor graph is built from our :class:`PoseGraph`: ``BetweenFactorPose3`` with the
 6x6 information re-ordered from g2o's ``(t, q_v)`` to GTSAM's tangent ``(omega, rho)`` with
@@ -100,6 +101,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-g2o", action="store_true", help="skip g2o")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds allowed per worker (default 1800)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
+    parser.add_argument("--rerender", metavar="BENCH_JSON",
+                        help="write bench.md/.csv again from a bench.json (its measurements, this version's "
+                             "time-to-solution ratios) into --out, without running anything")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -107,7 +111,29 @@ def run(args: argparse.Namespace) -> int:
         result = _run_worker(json.loads(args.worker))
         print("BENCH-RESULT " + json.dumps(result))
         return 0
+    if args.rerender:
+        return _rerender(Path(args.rerender), Path(args.out))
     return _run_benchmark(args)
+
+
+def _rerender(source: Path, out: Path) -> int:
+    saved = json.loads(source.read_text())
+    header, tables = saved["header"], saved["tables"]
+    for dataset in dict.fromkeys(r["dataset"] for r in tables["tts"]):
+        tts_ratios([r for r in tables["tts"] if r["dataset"] == dataset])
+    header["rerendered"] = f"{source} re-rendered on {time.strftime('%Y-%m-%d %H:%M:%S')}"
+    out.mkdir(parents=True, exist_ok=True)
+    _write_outputs(out, header, tables)
+    return 0
+
+
+def _write_outputs(out: Path, header: dict, tables: dict) -> None:
+    markdown = render_markdown(header, tables)
+    print(markdown)
+    (out / "bench.md").write_text(markdown)
+    (out / "bench.json").write_text(json.dumps({"header": header, "tables": tables}, indent=1, default=str))
+    write_csv(out / "bench.csv", tables)
+    print(f"# wrote {out / 'bench.md'}, {out / 'bench.csv'}, {out / 'bench.json'}")
 
 
 # --------------------------------------------------------------------------- machine / BLAS
@@ -599,13 +625,7 @@ def _run_benchmark(args: argparse.Namespace) -> int:
                           flush=True)
                     result, error = _spawn(spec, args.timeout)
                     measurements.append(Measurement(dataset, "tts", solver, init, result, error))
-    tables = summarise(measurements, args.tts_tolerance)
-    markdown = render_markdown(header, tables)
-    print(markdown)
-    (out / "bench.md").write_text(markdown)
-    (out / "bench.json").write_text(json.dumps({"header": header, "tables": tables}, indent=1, default=str))
-    write_csv(out / "bench.csv", tables)
-    print(f"# wrote {out / 'bench.md'}, {out / 'bench.csv'}, {out / 'bench.json'}")
+    _write_outputs(out, header, summarise(measurements, args.tts_tolerance))
     return 0
 
 
@@ -705,15 +725,7 @@ def summarise(measurements: list[Measurement], tolerance: float) -> dict:
             row["tts_min_s"], row["tts_max_s"] = (min(finite), max(finite)) if finite else (None, None)
             median_without = statistics.median(without_init) if without_init else math.inf
             row["tts_without_init_s"] = median_without if math.isfinite(median_without) else None
-        for row in dataset_rows.values():
-            lm_same_init = dataset_rows.get(("gtsam-lm", row["init"]), {})
-            row["x_gtsam-lm_same_init"] = _ratio(row.get("tts_s"), lm_same_init.get("tts_s"))
-            if row["init"] != "file" and not row["solver"].startswith("gtsam"):
-                # GTSAM LM is handed the estimate: the same comparison without our initialisation's time
-                row["x_gtsam-lm_same_init_without_init"] = _ratio(row.get("tts_without_init_s"),
-                                                                  lm_same_init.get("tts_s"))
-            row["x_g2o-gn"] = _ratio(row.get("tts_s"), dataset_rows.get(("g2o-gn", "file"), {}).get("tts_s"))
-            tts.append(row)
+        tts += tts_ratios(list(dataset_rows.values()))
     synthetic = [r for r in periter if r["dataset"] in SYNTHETIC_SIZES and r.get("ms_per_iteration")]
     for solver in ("ours-chordal-gn", "ours-standard-gn", "g2o-gn", "gtsam-gn"):
         pts = sorted((SYNTHETIC_SIZES[r["dataset"]], r["ms_per_iteration"], r["dataset"]) for r in synthetic
@@ -728,6 +740,20 @@ def summarise(measurements: list[Measurement], tolerance: float) -> dict:
         row["slope_vs_edges_x_fill"] = _slope(work, [p[1] for p in pts])
         scaling.append(row)
     return {"periter": periter, "tts": tts, "conversion": checks, "scaling": scaling, "tolerance": tolerance}
+
+
+def tts_ratios(rows: list[dict]) -> list[dict]:
+    """Adds the time-to-solution ratios to one dataset's rows (keyed by solver and initial estimate)."""
+    by_key = {(r["solver"], r["init"]): r for r in rows}
+    for row in rows:
+        lm_same_init = by_key.get(("gtsam-lm", row["init"]), {})
+        row["x_gtsam-lm_same_init"] = _ratio(row.get("tts_s"), lm_same_init.get("tts_s"))
+        if row["init"] != "file" and not row["solver"].startswith("gtsam"):
+            # the same comparison from the moment the estimate exists: the initialisation left out of both
+            row["x_gtsam-lm_same_init_without_init"] = _ratio(row.get("tts_without_init_s"),
+                                                              lm_same_init.get("tts_without_init_s"))
+        row["x_g2o-gn"] = _ratio(row.get("tts_s"), by_key.get(("g2o-gn", "file"), {}).get("tts_s"))
+    return rows
 
 
 def _slope(x: list[float], y: list[float]) -> float | None:
@@ -748,7 +774,8 @@ def render_markdown(header: dict, tables: dict) -> str:
     machine = header["machine"]
     lines = [
         "# pgo-chordal bench", "",
-        f"Command: `{header['command']}` (started {header['started']}).", "",
+        f"Command: `{header['command']}` (started {header['started']})"
+        + (f"; {header['rerendered']}" if header.get("rerendered") else "") + ".", "",
         f"Machine: nproc={machine['nproc']}; " + "; ".join(machine["lscpu"]) + f"; Python {machine['python']}; "
         f"load average at start {', '.join(f'{x:.2f}' for x in machine['load_average'])}.",
         "Versions: " + ", ".join(f"{k} {v}" for k, v in machine["versions"].items())
@@ -797,7 +824,7 @@ def render_markdown(header: dict, tables: dict) -> str:
         lines += [f"## Time to solution (standard chi2 within {100 * tables['tolerance']:g}% of the best any solver "
                   "reached)", "",
                   "| dataset | solver | initial estimate | TTS s median [min–max] | × GTSAM LM (same init) | "
-                  "× GTSAM LM without our init | × g2o GN | iterations to solution / run | init s | final chi2 | "
+                  "× GTSAM LM after the init | × g2o GN | iterations to solution / run | init s | final chi2 | "
                   "best chi2 |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for r in tables["tts"]:
@@ -814,9 +841,9 @@ def render_markdown(header: dict, tables: dict) -> str:
                 f"{_fmt(r.get('init_s'), '.3f')} | {_fmt(r.get('final_chi2'), '.6e')} | "
                 f"{_fmt(r['best_chi2'], '.6e')} |")
         lines += ["", "— in the TTS column: never within the tolerance in the iterations run (the median counts such a "
-                  "repeat as infinitely slow). Ours from the chordal initialisation includes the initialisation's "
-                  "time; GTSAM LM from the same estimate does not (the column 'without our init' leaves it out of "
-                  "ours too). Repeats go round-robin over the solvers, each in a fresh process.", ""]
+                  "repeat as infinitely slow). Runs from the chordal initialisation (ours and GTSAM LM) include "
+                  "the initialisation's time ('init s', computed in each worker); the column 'after the init' "
+                  "leaves it out of both. Repeats go round-robin over the solvers, each in a fresh process.", ""]
     if tables["conversion"]:
         lines += ["## GTSAM information conversion check (error at our standard optimum vs 0.5 chi2)", "",
                   "| dataset | GTSAM error | 0.5 chi2 (ours) | relative difference |", "| --- | --- | --- | --- |"]
