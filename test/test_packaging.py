@@ -70,11 +70,15 @@ def test_colcon_installs_the_python_packages_and_the_cli_runs_from_them(colcon_i
     assert (site / "msg_adapters" / "covariance.py").is_file()
     assert not (site / "test").exists()
     env = isolated_env(tmp_path) | {"PYTHONPATH": str(site)}
-    where = subprocess.run([sys.executable, "-c", "import pgo_chordal, msg_adapters; "
-                            "print(pgo_chordal.__file__); print(msg_adapters.__file__)"],
+    env.pop("PGO_CHORDAL_KERNELS", None)
+    where = subprocess.run([sys.executable, "-c", "import pgo_chordal, msg_adapters; from pgo_chordal import kernels; "
+                            "print(pgo_chordal.__file__); print(msg_adapters.__file__); print(kernels.ACTIVE)"],
                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
     assert where.returncode == 0, where.stderr
-    assert all(Path(line).is_relative_to(site) for line in where.stdout.split())
+    *paths, kernels_active = where.stdout.split()
+    assert all(Path(line).is_relative_to(site) for line in paths)
+    # the C extension is built and installed beside the modules (the numpy fallback would also run, slower)
+    assert kernels_active == "compiled" and next((site / "pgo_chordal").glob("_kernels*.so"), None) is not None
     cli = subprocess.run([str(colcon_install / PACKAGE / "lib" / PACKAGE / "pgo-chordal"), "--help"],
                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
     assert cli.returncode == 0, cli.stderr
