@@ -8,7 +8,8 @@ Conventions:
   (``X <- X v2t(dx)``); ``chordal``: paper eq. 13 with the 12x12 information
   projected by the unscented transform (:mod:`pgo_chordal.information`), Euler
   increments on the left (``X <- ev2t(dx) X``); ``chordal-then-standard``: the chordal
-  run (stopped at a relative chi2 change of ``chordal_phase_tolerance``), then up to
+  run (stopped at a relative chi2 change of ``chordal_phase_tolerance``, or as soon as the
+  step's quadratic model predicted the new chi2 to within that tolerance), then up to
   ``finish_iterations`` standard iterations from its result.
 * Every iteration records the **standard chi2** (for chordal runs: the paper's
   "chordal reprojected chi2") besides the optimised error's own chi2.
@@ -96,9 +97,10 @@ class SolverOptions:
     finish_iterations: int = 5
     # chordal-then-standard: the chordal phase only has to bring the estimate into the standard
     # optimum's basin, so it stops at this relative change of the chordal chi2 (its own optimum
-    # is not the target: DESIGN.md section 3); the standard phase then converges as usual. 1e-2: on
-    # torus3D one chordal iteration fewer than 1e-3, and the standard phase still reaches 0.1% of
-    # the optimum in 1 iteration from there; sphere2500 unchanged (docs/performance.md)
+    # is not the target: DESIGN.md section 3), or once the step's quadratic model predicted the
+    # chi2 it reached to within it (the step landed where the model's minimum is, and the model was
+    # right: the next step would confirm the change only); the standard phase then converges as
+    # usual. 1e-2: docs/performance.md (round 3) for the iterations it takes on each dataset
     chordal_phase_tolerance: float = 1e-2
     lm_initial_lambda_factor: float = 1e-5
     lm_max_trials: int = 10
@@ -376,8 +378,9 @@ class Optimizer:
         R = np.array(graph.rotations if rotations is None else rotations, dtype=float)
         t = np.array(graph.translations if translations is None else translations, dtype=float)
         if opts.error == "chordal-then-standard":
+            phase_tolerance = max(opts.chordal_phase_tolerance, opts.relative_chi2_tolerance)
             first = self._run("chordal", graph, R, t, opts.max_iterations, callback,
-                              relative_tolerance=max(opts.chordal_phase_tolerance, opts.relative_chi2_tolerance))
+                              relative_tolerance=phase_tolerance, model_tolerance=phase_tolerance)
             if first.status == STATUS_FATAL:
                 first.error = opts.error
                 return first
@@ -390,7 +393,8 @@ class Optimizer:
         return self._run(opts.error, graph, R, t, opts.max_iterations, callback)
 
     def _run(self, error: str, graph: PoseGraph, R: np.ndarray, t: np.ndarray, max_iterations: int,
-             callback, offset: int = 0, relative_tolerance: float | None = None) -> OptimizationResult:
+             callback, offset: int = 0, relative_tolerance: float | None = None,
+             model_tolerance: float | None = None) -> OptimizationResult:
         opts = self.options
         if relative_tolerance is None:
             relative_tolerance = opts.relative_chi2_tolerance
@@ -439,6 +443,8 @@ class Optimizer:
                     solve_s, factorize_s = time.perf_counter() - tb, tb - ta
                 except NotPositiveDefiniteError as exc:
                     return self._fatal(result, f"iteration {offset + iteration}: {exc}")
+                # the quadratic model's value at the step (H dx = -b: chi2 + 2 b.dx + dx.H dx = chi2 + b.dx)
+                model_chi2 = error_chi2 + float(np.sum(gradient * dx))
                 with np.errstate(all="ignore"):
                     new_state = problem.evaluate(*problem.retract(R, t, pattern.expand_step(dx)))
                     new_error_chi2 = new_state.error_chi2
@@ -468,6 +474,8 @@ class Optimizer:
                     # g2o's gain ratio: actual / predicted decrease of the optimised chi2
                     predicted = float(np.sum(dx * (lm_lambda * dx - gradient)))
                     rho = (error_chi2 - new_error_chi2) / predicted if predicted > 0 else -1.0
+                    # (H + lambda I) dx = -b: the undamped model's value is chi2 + b.dx - lambda |dx|^2
+                    model_chi2 = error_chi2 + float(np.sum(gradient * dx)) - lm_lambda * float(np.sum(dx * dx))
                     if np.isfinite(new_error_chi2) and rho > 0:
                         lm_lambda *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                         lm_nu = 2.0
@@ -498,6 +506,9 @@ class Optimizer:
             error_chi2 = new_error_chi2
             if relative_change < relative_tolerance:
                 result.status, result.message = STATUS_CONVERGED, "relative chi2 change below tolerance"
+                return result
+            if model_tolerance is not None and abs(new_error_chi2 - model_chi2) < model_tolerance * new_error_chi2:
+                result.status, result.message = STATUS_CONVERGED, "the step's model predicted the chi2 to tolerance"
                 return result
             if step_norm < opts.step_tolerance:
                 result.status, result.message = STATUS_CONVERGED, "step norm below tolerance"

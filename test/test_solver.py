@@ -181,6 +181,23 @@ def test_chordal_then_standard_reaches_standard_optimum():
     assert [it.error for it in result.iterations][-1] == "standard"
 
 
+def test_chordal_phase_stops_when_its_step_model_was_right():
+    """sphere2500 from the chordal initialisation: the first GN step overshoots (model 470, actual 5646), so the
+    phase goes on; the second lands within 1% of its model's prediction and ends the phase one iteration before
+    the relative-change rule would, and the pipeline still ends at the standard optimum."""
+    graph = load("sphere2500")
+    R, t = chordal_initialization(graph)
+    pipeline = Optimizer(SolverOptions(error="chordal-then-standard")).optimize(graph, R, t)
+    chordal_phase = [it for it in pipeline.iterations if it.error == "chordal"]
+    change_rule_only = Optimizer(SolverOptions(error="chordal", relative_chi2_tolerance=1e-2)).optimize(graph, R, t)
+    assert len(chordal_phase) == 2 and change_rule_only.num_iterations == 3
+    # the same first iterations: the phase is the chordal run cut short
+    np.testing.assert_allclose([it.error_chi2 for it in chordal_phase],
+                               [it.error_chi2 for it in change_rule_only.iterations[:2]], rtol=1e-12)
+    standard_only = Optimizer(SolverOptions(error="standard")).optimize(graph, R, t)
+    assert pipeline.final_chi2 == pytest.approx(standard_only.final_chi2, rel=1e-7)
+
+
 # ---------------------------------------------------------------- failures are a status
 @pytest.mark.parametrize("error", ["standard", "chordal"])
 def test_non_finite_measurement_is_fatal_not_an_exception(error, rng):
