@@ -83,6 +83,19 @@ def _i64(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.int64)
 
 
+def _shapes(name: str, **arrays: tuple[np.ndarray, tuple]) -> None:
+    """Raise ValueError unless every array has its shape (``-1``: any): C reads past a wrong one, numpy would raise."""
+    for label, (array, shape) in arrays.items():
+        if array.ndim != len(shape) or any(want not in (-1, got) for want, got in zip(shape, array.shape)):
+            raise ValueError(f"kernels.{name}: {label} has shape {array.shape}, expected {shape}")
+
+
+def _indices(name: str, n: int, *indices: np.ndarray) -> None:
+    for index in indices:
+        if index.size and (int(index.min()) < 0 or int(index.max()) >= n):
+            raise ValueError(f"kernels.{name}: an index is outside [0, {n})")
+
+
 def relative_poses(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray,
                    use_compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """``(R_i^T R_j (M,3,3), R_i^T (t_j - t_i) (M,3))`` of vertex poses ``R (N,3,3)``, ``t (N,3)``."""
@@ -91,6 +104,8 @@ def relative_poses(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.
         Rit = np.swapaxes(R[edge_i], -1, -2)
         return Rit @ R[edge_j], (Rit @ (t[edge_j] - t[edge_i])[..., None])[..., 0]
     R, t, edge_i, edge_j = _f64(R), _f64(t), _i64(edge_i), _i64(edge_j)
+    _shapes("relative_poses", R=(R, (-1, 3, 3)), t=(t, (R.shape[0], 3)), edge_j=(edge_j, (m,)))
+    _indices("relative_poses", R.shape[0], edge_i, edge_j)
     RA, tA = np.empty((m, 3, 3)), np.empty((m, 3))
     _LIB.pgo_relative_poses(m, edge_i.ctypes.data, edge_j.ctypes.data, R.ctypes.data, t.ctypes.data,
                             RA.ctypes.data, tA.ctypes.data)
@@ -104,6 +119,7 @@ def quadratic_sum(e: np.ndarray, information: np.ndarray, use_compiled: bool = T
         # loaded 2-core machine
         return float(np.sum((information @ e[..., None])[..., 0] * e))
     e, information = _f64(e), _f64(information)
+    _shapes("quadratic_sum", e=(e, (-1, -1)), information=(information, (e.shape[0], e.shape[1], e.shape[1])))
     return float(_LIB.pgo_quadratic_sum(e.shape[0], e.shape[1], e.ctypes.data, information.ctypes.data))
 
 
@@ -120,6 +136,9 @@ def chordal_normal_blocks(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge
 
         return normal_blocks(R[edge_i], R[edge_j], t[edge_j], e, information)
     R, t, edge_i, edge_j, e, information = _f64(R), _f64(t), _i64(edge_i), _i64(edge_j), _f64(e), _f64(information)
+    _shapes("chordal_normal_blocks", R=(R, (-1, 3, 3)), t=(t, (R.shape[0], 3)), edge_j=(edge_j, (m,)),
+            e=(e, (m, 12)), information=(information, (m, 12, 12)))
+    _indices("chordal_normal_blocks", R.shape[0], edge_i, edge_j)
     A, g = np.empty((m, 6, 6)), np.empty((m, 6))
     _LIB.pgo_chordal_normal_blocks(m, edge_i.ctypes.data, edge_j.ctypes.data, R.ctypes.data, t.ctypes.data,
                                    e.ctypes.data, information.ctypes.data, A.ctypes.data, g.ctypes.data)
@@ -137,6 +156,7 @@ def chordal_retract(R: np.ndarray, t: np.ndarray, dx: np.ndarray, max_iterations
         return retract(R, t, dx)
     R, t, dx = _f64(R), _f64(t), _f64(dx)
     n = R.shape[0]
+    _shapes("chordal_retract", R=(R, (-1, 3, 3)), t=(t, (n, 3)), dx=(dx, (n, 6)))
     R_out, t_out, bad = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty(n, dtype=np.uint8)
     flagged = _LIB.pgo_chordal_retract(n, R.ctypes.data, t.ctypes.data, dx.ctypes.data, max_iterations,
                                        R_out.ctypes.data, t_out.ctypes.data, bad.ctypes.data)
@@ -155,6 +175,9 @@ def standard_chi2_of_relative(RA: np.ndarray, tA: np.ndarray, ZR: np.ndarray, Zt
         e = relative_residuals(RA, tA, np.swapaxes(ZR, -1, -2), Zt)[0]
         return quadratic_sum(e, information, use_compiled=False)
     RA, tA, ZR, Zt, information = _f64(RA), _f64(tA), _f64(ZR), _f64(Zt), _f64(information)
+    m = RA.shape[0]
+    _shapes("standard_chi2_of_relative", RA=(RA, (-1, 3, 3)), tA=(tA, (m, 3)), ZR=(ZR, (m, 3, 3)), Zt=(Zt, (m, 3)),
+            information=(information, (m, 6, 6)))
     slow = np.empty(RA.shape[0], dtype=np.uint8)
     total = _LIB.pgo_standard_chi2(RA.shape[0], RA.ctypes.data, tA.ctypes.data, ZR.ctypes.data, Zt.ctypes.data,
                                    information.ctypes.data, slow.ctypes.data)
@@ -172,6 +195,8 @@ def rotate_information(omega0: np.ndarray, index: np.ndarray, R: np.ndarray, use
 
         return _rotate_blocks(omega0[index], R)
     omega0, index, R = _f64(omega0), _i64(index), _f64(R)
+    _shapes("rotate_information", omega0=(omega0, (-1, 12, 12)), index=(index, (-1,)), R=(R, (index.shape[0], 3, 3)))
+    _indices("rotate_information", omega0.shape[0], index)
     out = np.empty((R.shape[0], 12, 12))
     _LIB.pgo_rotate_information(R.shape[0], index.ctypes.data, omega0.ctypes.data, R.ctypes.data, out.ctypes.data)
     return out
@@ -185,6 +210,9 @@ def scatter_add(targets: np.ndarray, signs: np.ndarray, x: np.ndarray, out: np.n
     if _LIB is None:
         raise RuntimeError("scatter_add needs the compiled kernels (the numpy path uses sparse operators)")
     targets, signs, x = _i64(targets), _f64(signs), _f64(x)
+    _shapes("scatter_add", targets=(targets, (x.shape[0], signs.shape[0])), x=(x, (-1,)))
+    if targets.size and int(targets.max()) >= out.size:
+        raise ValueError(f"kernels.scatter_add: a target is outside [0, {out.size})")
     if not (out.flags.c_contiguous and out.dtype == np.float64):
         raise ValueError("scatter_add: out must be a contiguous float64 array")
     _LIB.pgo_scatter_add(targets.shape[0], targets.shape[1], targets.ctypes.data, signs.ctypes.data, x.ctypes.data,
@@ -203,6 +231,8 @@ def standard_normal_blocks(tA: np.ndarray, RE: np.ndarray, q: np.ndarray, ZR: np
         return (Jit @ OJi, Jjt @ OJj, Jit @ OJj, (e[:, None, :] @ OJi)[:, 0], (e[:, None, :] @ OJj)[:, 0])
     tA, RE, q, ZR, information, e = _f64(tA), _f64(RE), _f64(q), _f64(ZR), _f64(information), _f64(e)
     m = tA.shape[0]
+    _shapes("standard_normal_blocks", tA=(tA, (-1, 3)), RE=(RE, (m, 3, 3)), q=(q, (m, 4)), ZR=(ZR, (m, 3, 3)),
+            information=(information, (m, 6, 6)), e=(e, (m, 6)))
     out = [np.empty((m, 6, 6)) for _ in range(3)] + [np.empty((m, 6)) for _ in range(2)]
     _LIB.pgo_standard_normal_blocks(m, tA.ctypes.data, RE.ctypes.data, q.ctypes.data, ZR.ctypes.data,
                                     information.ctypes.data, e.ctypes.data, *(a.ctypes.data for a in out))

@@ -161,3 +161,16 @@ def test_standard_normal_blocks_match_the_numpy_jacobian_products(rng):
     reference = kernels.standard_normal_blocks(tA, RE, q, ZR, information, e, use_compiled=False)
     for a, b in zip(ours, reference):
         assert relative_max(a, b) < 1e-13
+
+
+def test_wrong_shapes_and_indices_raise_instead_of_reading_past_the_arrays(rng):
+    R, t = random_poses(rng, 10)
+    i, j = random_edges(rng, 10, 20)
+    with pytest.raises(ValueError, match="outside"):
+        kernels.relative_poses(R, t, i, np.where(j == j[0], 10, j))
+    with pytest.raises(ValueError, match="information has shape"):
+        kernels.chordal_normal_blocks(R, t, i, j, np.zeros((20, 12)), np.zeros((19, 12, 12)))
+    with pytest.raises(ValueError, match="dx has shape"):
+        kernels.chordal_retract(R, t, np.zeros((10, 3)))
+    with pytest.raises(ValueError, match="outside"):
+        kernels.scatter_add(np.array([[0], [5]]), np.ones(1), np.ones(2), np.zeros(5))
