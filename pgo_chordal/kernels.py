@@ -205,14 +205,15 @@ def rotate_information(omega0: np.ndarray, index: np.ndarray, R: np.ndarray, use
 def scatter_add(targets: np.ndarray, signs: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
     """``out[targets[k, p]] += signs[p] * x[k]`` where ``targets[k, p] >= 0``; compiled path only.
 
-    ``targets (K, P)`` int64, ``signs (P,)``, ``x (K,)``, ``out`` a contiguous float64 array.
+    ``targets (K, P)`` int64 below ``out.size`` (not checked), ``signs (P,)``, ``x (K,)``, ``out`` a
+    contiguous float64 array.
     """
     if _LIB is None:
         raise RuntimeError("scatter_add needs the compiled kernels (the numpy path uses sparse operators)")
     targets, signs, x = _i64(targets), _f64(signs), _f64(x)
+    # the targets come from NormalEquationsPattern, in range by construction: not scanned on every call (they
+    # are 3 x 36 entries an edge, and this runs twice an iteration)
     _shapes("scatter_add", targets=(targets, (x.shape[0], signs.shape[0])), x=(x, (-1,)))
-    if targets.size and int(targets.max()) >= out.size:
-        raise ValueError(f"kernels.scatter_add: a target is outside [0, {out.size})")
     if not (out.flags.c_contiguous and out.dtype == np.float64):
         raise ValueError("scatter_add: out must be a contiguous float64 array")
     _LIB.pgo_scatter_add(targets.shape[0], targets.shape[1], targets.ctypes.data, signs.ctypes.data, x.ctypes.data,

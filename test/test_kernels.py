@@ -172,5 +172,5 @@ def test_wrong_shapes_and_indices_raise_instead_of_reading_past_the_arrays(rng):
         kernels.chordal_normal_blocks(R, t, i, j, np.zeros((20, 12)), np.zeros((19, 12, 12)))
     with pytest.raises(ValueError, match="dx has shape"):
         kernels.chordal_retract(R, t, np.zeros((10, 3)))
-    with pytest.raises(ValueError, match="outside"):
-        kernels.scatter_add(np.array([[0], [5]]), np.ones(1), np.ones(2), np.zeros(5))
+    with pytest.raises(ValueError, match="targets has shape"):
+        kernels.scatter_add(np.array([[0], [4], [1]]), np.ones(1), np.ones(2), np.zeros(5))
