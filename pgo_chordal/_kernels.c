@@ -28,21 +28,25 @@ void pgo_relative_poses(int64_t m, const int64_t *edge_i, const int64_t *edge_j,
     }
 }
 
+/* e^T O e of one d-vector and one row-major d x d matrix. */
+static inline double quadratic_form(int64_t d, const double *O, const double *e)
+{
+    double value = 0.0;
+    for (int64_t r = 0; r < d; ++r) {
+        double row = 0.0;
+        for (int64_t c = 0; c < d; ++c)
+            row += O[d * r + c] * e[c];
+        value += e[r] * row;
+    }
+    return value;
+}
+
 /* sum_k e_k^T omega_k e_k: solver._chi2. */
 double pgo_quadratic_sum(int64_t m, int64_t d, const double *e, const double *omega)
 {
     double total = 0.0;
-    for (int64_t k = 0; k < m; ++k) {
-        const double *ek = e + d * k, *Ok = omega + d * d * k;
-        double edge = 0.0;
-        for (int64_t r = 0; r < d; ++r) {
-            double row = 0.0;
-            for (int64_t c = 0; c < d; ++c)
-                row += Ok[d * r + c] * ek[c];
-            edge += ek[r] * row;
-        }
-        total += edge;
-    }
+    for (int64_t k = 0; k < m; ++k)
+        total += quadratic_form(d, omega + d * d * k, e + d * k);
     return total;
 }
 
@@ -71,14 +75,7 @@ double pgo_standard_chi2(int64_t m, const double *RA, const double *tA, const do
         const double x = (E[2][1] - E[1][2]) * scale, y = (E[0][2] - E[2][0]) * scale, z = (E[1][0] - E[0][1]) * scale;
         const double norm = sqrt(x * x + y * y + z * z + w * w);
         e[3] = x / norm, e[4] = y / norm, e[5] = z / norm;
-        double edge = 0.0;
-        for (int r = 0; r < 6; ++r) {
-            double row = 0.0;
-            for (int c = 0; c < 6; ++c)
-                row += O[6 * r + c] * e[c];
-            edge += e[r] * row;
-        }
-        total += edge;
+        total += quadratic_form(6, O, e);
     }
     return total;
 }

@@ -45,6 +45,7 @@ import numpy as np
 
 from . import se3
 from .errors import PgoError
+from .kernels import rotate_information
 
 __all__ = [
     "UNSCENTED_ALPHA",
@@ -215,8 +216,7 @@ def condition_covariance(covariance: np.ndarray, epsilon: float) -> tuple[np.nda
     ``U (M,D,D)``, ``S_hat (M,D)`` (descending order of the original singular values).
     The conditioned covariance is ``U diag(S_hat) U^T``.
     """
-    if not epsilon > 0.0:
-        raise PgoError(f"epsilon must be > 0, got {epsilon!r}")
+    _check_epsilon(epsilon)
     # the SVD of a symmetric matrix from its eigendecomposition (what svd(hermitian=True) does), with the
     # stack split over two threads: LAPACK's per-matrix calls release the GIL and dominate the projection
     eigenvalues, U = _threaded_eigh(np.asarray(covariance, dtype=float))
@@ -225,6 +225,11 @@ def condition_covariance(covariance: np.ndarray, epsilon: float) -> tuple[np.nda
     s = np.take_along_axis(s, order, axis=-1)
     U = np.take_along_axis(U, order[..., None, :], axis=-1)
     return U, _floor_singular_values(s, epsilon)
+
+
+def _check_epsilon(epsilon: float) -> None:
+    if not epsilon > 0.0:
+        raise PgoError(f"epsilon must be > 0, got {epsilon!r}")
 
 
 def _floor_singular_values(s: np.ndarray, epsilon: float) -> np.ndarray:
@@ -259,8 +264,7 @@ def project_information_12d(
     decomposition run once per distinct information matrix (one for all of torus3D's edges).
     """
     ZR, Zt, information_6d = _check_batch(ZR, Zt, information_6d, 6)
-    if not epsilon > 0.0:
-        raise PgoError(f"epsilon must be > 0, got {epsilon!r}")
+    _check_epsilon(epsilon)
     distinct, index = _distinct_rows(information_6d.reshape(-1, 36))
     blocks = _canonical_covariance_blocks(distinct.reshape(-1, 6, 6))
     eigenvalues, U = _threaded_eigh(blocks.reshape(-1, 6, 6))
@@ -271,8 +275,6 @@ def project_information_12d(
     omega_parity = np.zeros((len(distinct), 12, 12))
     omega_parity[:, :6, :6], omega_parity[:, 6:, 6:] = omega_blocks[:, 0], omega_blocks[:, 1]
     omega = _PARITY_BASIS.T @ omega_parity @ _PARITY_BASIS
-    from .kernels import rotate_information
-
     return rotate_information(omega, index, ZR)
 
 
