@@ -80,28 +80,257 @@ double pgo_standard_chi2(int64_t m, const double *RA, const double *tA, const do
     return total;
 }
 
-/* out_k = K_k omega0[index_k] K_k^T with K_k = blockdiag(R_k x4) (information._rotate_blocks): the 16 3x3
- * blocks B of the canonical information become R B R^T; the upper triangle is mirrored (exactly symmetric). */
+/* X = K O K^T with K = blockdiag(R x4) (information._rotate_blocks): the 16 3x3 blocks B of the canonical
+ * information O become R B R^T; the upper triangle is mirrored (exactly symmetric). */
+static void rotate_one(const double *O, const double *Rk, double *X)
+{
+    for (int a = 0; a < 4; ++a)
+        for (int b = a; b < 4; ++b) {
+            double T[3][3];  /* B R^T */
+            for (int r = 0; r < 3; ++r)
+                for (int c = 0; c < 3; ++c)
+                    T[r][c] = O[12 * (3 * a + r) + 3 * b] * Rk[3 * c] + O[12 * (3 * a + r) + 3 * b + 1] * Rk[3 * c + 1]
+                              + O[12 * (3 * a + r) + 3 * b + 2] * Rk[3 * c + 2];
+            for (int r = 0; r < 3; ++r)
+                for (int c = 0; c < 3; ++c) {
+                    const double v = Rk[3 * r] * T[0][c] + Rk[3 * r + 1] * T[1][c] + Rk[3 * r + 2] * T[2][c];
+                    X[12 * (3 * a + r) + 3 * b + c] = v;
+                    X[12 * (3 * b + c) + 3 * a + r] = v;
+                }
+        }
+}
+
+/* out_k = K_k omega0[index_k] K_k^T per edge. */
 void pgo_rotate_information(int64_t m, const int64_t *index, const double *omega0, const double *R, double *out)
 {
-    for (int64_t k = 0; k < m; ++k) {
-        const double *O = omega0 + 144 * index[k], *Rk = R + 9 * k;
-        double *X = out + 144 * k;
-        for (int a = 0; a < 4; ++a)
-            for (int b = a; b < 4; ++b) {
-                double T[3][3];  /* B R^T */
-                for (int r = 0; r < 3; ++r)
-                    for (int c = 0; c < 3; ++c)
-                        T[r][c] = O[12 * (3 * a + r) + 3 * b] * Rk[3 * c] + O[12 * (3 * a + r) + 3 * b + 1] * Rk[3 * c + 1]
-                                  + O[12 * (3 * a + r) + 3 * b + 2] * Rk[3 * c + 2];
-                for (int r = 0; r < 3; ++r)
-                    for (int c = 0; c < 3; ++c) {
-                        const double v = Rk[3 * r] * T[0][c] + Rk[3 * r + 1] * T[1][c] + Rk[3 * r + 2] * T[2][c];
-                        X[12 * (3 * a + r) + 3 * b + c] = v;
-                        X[12 * (3 * b + c) + 3 * a + r] = v;
+    for (int64_t k = 0; k < m; ++k)
+        rotate_one(omega0 + 144 * index[k], R + 9 * k, out + 144 * k);
+}
+
+/* Lower Cholesky factor of a symmetric 6x6 matrix (read from its lower triangle); 0 if not positive definite. */
+static int cholesky6(const double A[6][6], double L[6][6])
+{
+    for (int r = 0; r < 6; ++r)
+        for (int c = 0; c < 6; ++c) {
+            if (c > r) {
+                L[r][c] = 0.0;
+                continue;
+            }
+            double v = A[r][c];
+            for (int k = 0; k < c; ++k)
+                v -= L[r][k] * L[c][k];
+            if (r == c) {
+                if (!(v > 0.0))
+                    return 0;
+                L[r][r] = sqrt(v);
+            } else {
+                L[r][c] = v / L[c][c];
+            }
+        }
+    return 1;
+}
+
+/* A^-1 = G^-T G^-1 of a symmetric positive definite 6x6 matrix A = G G^T; 0 if it is not one. */
+static int spd_inverse6(const double A[6][6], double inverse[6][6])
+{
+    double G[6][6], Ginv[6][6] = {{0.0}};
+    if (!cholesky6(A, G))
+        return 0;
+    for (int c = 0; c < 6; ++c) {  /* forward substitution, column c of G^-1 */
+        Ginv[c][c] = 1.0 / G[c][c];
+        for (int r = c + 1; r < 6; ++r) {
+            double v = 0.0;
+            for (int k = c; k < r; ++k)
+                v -= G[r][k] * Ginv[k][c];
+            Ginv[r][c] = v / G[r][r];
+        }
+    }
+    for (int r = 0; r < 6; ++r)
+        for (int c = 0; c <= r; ++c) {
+            double v = 0.0;
+            for (int k = r; k < 6; ++k)
+                v += Ginv[k][r] * Ginv[k][c];
+            inverse[r][c] = inverse[c][r] = v;
+        }
+    return 1;
+}
+
+/* Eigen-decomposition A = V diag(w) V^T of a symmetric 6x6 matrix by cyclic Jacobi rotations (A is
+ * overwritten). Jacobi rather than LAPACK's tridiagonal QR: no call overhead for a 6x6, and small
+ * eigenvalues come out to high relative accuracy, which the epsilon floor compares. */
+static void jacobi6(double A[6][6], double w[6], double V[6][6])
+{
+    for (int r = 0; r < 6; ++r)
+        for (int c = 0; c < 6; ++c)
+            V[r][c] = r == c ? 1.0 : 0.0;
+    for (int sweep = 0; sweep < 60; ++sweep) {
+        int rotated = 0;
+        for (int p = 0; p < 5; ++p)
+            for (int q = p + 1; q < 6; ++q) {
+                const double apq = A[p][q];
+                /* negligible next to both diagonal entries: a rotation would not change them in floating point */
+                if (fabs(apq) <= 1e-18 * (fabs(A[p][p]) + fabs(A[q][q])) || apq == 0.0) {
+                    A[p][q] = A[q][p] = 0.0;
+                    continue;
+                }
+                rotated = 1;
+                const double theta = (A[q][q] - A[p][p]) / (2.0 * apq);
+                const double t = fabs(theta) > 1e150 ? 0.5 / theta
+                                 : (theta >= 0.0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1.0));
+                const double c = 1.0 / sqrt(t * t + 1.0), s = t * c;
+                A[p][p] -= t * apq;
+                A[q][q] += t * apq;
+                A[p][q] = A[q][p] = 0.0;
+                for (int r = 0; r < 6; ++r) {
+                    if (r != p && r != q) {
+                        const double arp = A[r][p], arq = A[r][q];
+                        A[r][p] = A[p][r] = c * arp - s * arq;
+                        A[r][q] = A[q][r] = s * arp + c * arq;
                     }
+                    const double vrp = V[r][p], vrq = V[r][q];
+                    V[r][p] = c * vrp - s * vrq;
+                    V[r][q] = s * vrp + c * vrq;
+                }
+            }
+        if (!rotated)
+            break;
+    }
+    for (int r = 0; r < 6; ++r)
+        w[r] = A[r][r];
+}
+
+/* The parity basis of information.py (_INDEX_A/_INDEX_B/_COEF_A/_COEF_B): row k of the basis is
+ * COEF_A[k] e_INDEX_A[k] + COEF_B[k] e_INDEX_B[k] in flatten()'s coordinates. */
+#define SQRT_HALF 0.70710678118654752440
+static const int PARITY_INDEX_A[12] = {9, 10, 11, 5, 6, 1, 0, 4, 8, 5, 6, 1};
+static const int PARITY_INDEX_B[12] = {9, 10, 11, 7, 2, 3, 0, 4, 8, 7, 2, 3};
+static const double PARITY_COEF_A[12] = {1, 1, 1, SQRT_HALF, SQRT_HALF, SQRT_HALF, 1, 1, 1, SQRT_HALF, SQRT_HALF,
+                                         SQRT_HALF};
+static const double PARITY_COEF_B[12] = {0, 0, 0, -SQRT_HALF, -SQRT_HALF, -SQRT_HALF, 0, 0, 0, SQRT_HALF, SQRT_HALF,
+                                         SQRT_HALF};
+
+/* Omega_bar(I) (12x12, row-major) of one standard 6x6 information: information._canonical_covariance_blocks,
+ * the floor of _floor_singular_values on the 12 singular values of both blocks, the inverse of each block and
+ * the change back from the parity basis (information.project_information_12d). scale = n + lambda, wc0 / wc1
+ * the covariance weights of the centre / other sigma points. 0 if a covariance is not positive definite. */
+static int canonical_information_one(const double *information, double epsilon, double tolerance, double scale,
+                                     double wc0, double wc1, double *omega0)
+{
+    double Om[6][6], Sigma[6][6], L[6][6];
+    for (int r = 0; r < 6; ++r)
+        for (int c = 0; c < 6; ++c)
+            Om[r][c] = 0.5 * (information[6 * r + c] + information[6 * c + r]);
+    if (!spd_inverse6(Om, Sigma))
+        return 0;
+    for (int r = 0; r < 6; ++r)
+        for (int c = 0; c < 6; ++c)
+            Sigma[r][c] *= scale;
+    if (!cholesky6(Sigma, L))
+        return 0;
+    double odd[6][6], even[6][6], mean_even[6] = {0.0};
+    const double root8 = sqrt(8.0);
+    for (int k = 0; k < 6; ++k) {  /* sigma point +L_k: column k of L */
+        const double v0 = L[3][k], v1 = L[4][k], v2 = L[5][k];
+        const double n2 = v0 * v0 + v1 * v1 + v2 * v2;
+        double x, y, z, w;
+        if (n2 <= 1.0) {  /* se3.quat_from_vector */
+            x = v0, y = v1, z = v2, w = sqrt(1.0 - n2);
+        } else {
+            const double n = sqrt(n2);
+            x = v0 / n, y = v1 / n, z = v2 / n, w = 0.0;
+        }
+        const double norm = sqrt(x * x + y * y + z * z + w * w);  /* what quat_to_rotmat does */
+        x /= norm, y /= norm, z /= norm, w /= norm;
+        odd[k][0] = L[0][k], odd[k][1] = L[1][k], odd[k][2] = L[2][k];
+        odd[k][3] = root8 * w * x, odd[k][4] = root8 * w * y, odd[k][5] = root8 * w * z;
+        even[k][0] = -2.0 * (y * y + z * z), even[k][1] = -2.0 * (x * x + z * z), even[k][2] = -2.0 * (x * x + y * y);
+        even[k][3] = root8 * y * z, even[k][4] = root8 * x * z, even[k][5] = root8 * x * y;
+        for (int d = 0; d < 6; ++d)
+            mean_even[d] += 2.0 * wc1 * even[k][d];
+    }
+    double block[2][6][6];
+    for (int r = 0; r < 6; ++r)
+        for (int c = 0; c <= r; ++c) {
+            double so = 0.0, se = 0.0;
+            for (int k = 0; k < 6; ++k) {
+                so += odd[k][r] * odd[k][c];
+                se += (even[k][r] - mean_even[r]) * (even[k][c] - mean_even[c]);
+            }
+            block[0][r][c] = block[0][c][r] = 2.0 * wc1 * so;
+            block[1][r][c] = block[1][c][r] = 2.0 * wc1 * se + wc0 * mean_even[r] * mean_even[c];
+        }
+    double s[2][6], V[2][6][6], largest = epsilon;
+    for (int b = 0; b < 2; ++b) {
+        jacobi6(block[b], s[b], V[b]);
+        for (int k = 0; k < 6; ++k) {
+            s[b][k] = fabs(s[b][k]);
+            if (s[b][k] > largest)
+                largest = s[b][k];
+        }
+    }
+    const double threshold = epsilon - tolerance * largest;
+    double parity[12][12] = {{0.0}};
+    for (int b = 0; b < 2; ++b) {
+        double inverse_s[6];
+        for (int k = 0; k < 6; ++k)
+            inverse_s[k] = 1.0 / (s[b][k] < threshold ? s[b][k] + epsilon : s[b][k]);
+        for (int r = 0; r < 6; ++r)
+            for (int c = 0; c <= r; ++c) {
+                double v = 0.0;
+                for (int k = 0; k < 6; ++k)
+                    v += V[b][r][k] * inverse_s[k] * V[b][c][k];
+                parity[6 * b + r][6 * b + c] = parity[6 * b + c][6 * b + r] = v;
             }
     }
+    for (int i = 0; i < 144; ++i)
+        omega0[i] = 0.0;
+    for (int k = 0; k < 12; ++k)  /* omega0 = P^T parity P */
+        for (int l = 0; l < 12; ++l) {
+            const double v = parity[k][l];
+            if (v == 0.0)
+                continue;
+            const int ka = PARITY_INDEX_A[k], kb = PARITY_INDEX_B[k], la = PARITY_INDEX_A[l], lb = PARITY_INDEX_B[l];
+            const double cka = PARITY_COEF_A[k], ckb = PARITY_COEF_B[k], cla = PARITY_COEF_A[l], clb = PARITY_COEF_B[l];
+            omega0[12 * ka + la] += cka * v * cla;
+            if (clb != 0.0)
+                omega0[12 * ka + lb] += cka * v * clb;
+            if (ckb != 0.0) {
+                omega0[12 * kb + la] += ckb * v * cla;
+                if (clb != 0.0)
+                    omega0[12 * kb + lb] += ckb * v * clb;
+            }
+        }
+    return 1;
+}
+
+/* Omega_bar(I) of u information matrices (u,6,6) into omega0 (u,12,12); failed[k] = 1 where a covariance is not
+ * positive definite (the caller then takes the numpy path, which names the error). Returns the failures. */
+int64_t pgo_canonical_information(int64_t u, const double *information, double epsilon, double tolerance,
+                                  double scale, double wc0, double wc1, double *omega0, uint8_t *failed)
+{
+    int64_t failures = 0;
+    for (int64_t k = 0; k < u; ++k) {
+        failed[k] = !canonical_information_one(information + 36 * k, epsilon, tolerance, scale, wc0, wc1,
+                                               omega0 + 144 * k);
+        failures += failed[k];
+    }
+    return failures;
+}
+
+/* out_k = K_k Omega_bar(I; information_k) K_k^T per edge, without the (m,12,12) canonical stack in between
+ * (for graphs whose edges have distinct information matrices). Returns the failures, as above. */
+int64_t pgo_project_information(int64_t m, const double *information, const double *R, double epsilon,
+                                double tolerance, double scale, double wc0, double wc1, double *out, uint8_t *failed)
+{
+    int64_t failures = 0;
+    for (int64_t k = 0; k < m; ++k) {
+        double omega0[144];
+        failed[k] = !canonical_information_one(information + 36 * k, epsilon, tolerance, scale, wc0, wc1, omega0);
+        failures += failed[k];
+        if (!failed[k])
+            rotate_one(omega0, R + 9 * k, out + 144 * k);
+    }
+    return failures;
 }
 
 /* A = J^T Omega J and g = J^T Omega e per edge, J = J_j of the chordal error (chordal_error.jacobian_j):

@@ -45,12 +45,13 @@ import numpy as np
 
 from . import se3
 from .errors import PgoError
-from .kernels import rotate_information
+from .kernels import project_information
 
 __all__ = [
     "UNSCENTED_ALPHA",
     "UNSCENTED_BETA",
     "DEFAULT_EPSILON",
+    "canonical_information_12d",
     "condition_covariance",
     "covariance_12d",
     "covariance_6d",
@@ -266,16 +267,21 @@ def project_information_12d(
     ZR, Zt, information_6d = _check_batch(ZR, Zt, information_6d, 6)
     _check_epsilon(epsilon)
     distinct, index = _distinct_rows(information_6d.reshape(-1, 36))
-    blocks = _canonical_covariance_blocks(distinct.reshape(-1, 6, 6))
+    return project_information(distinct.reshape(-1, 6, 6), index, ZR, epsilon)
+
+
+def canonical_information_12d(information_6d: np.ndarray, epsilon: float) -> np.ndarray:
+    """``Omega_bar(I)`` ``(U,12,12)`` of ``(U,6,6)`` standard informations: the chordal information of a
+    measurement ``Z = I`` (numpy; :func:`pgo_chordal.kernels.project_information` computes the same per edge)."""
+    blocks = _canonical_covariance_blocks(information_6d)
     eigenvalues, U = _threaded_eigh(blocks.reshape(-1, 6, 6))
     s = np.abs(eigenvalues).reshape(-1, 12)  # the 12 singular values of each covariance
     s_hat = _floor_singular_values(s, epsilon).reshape(-1, 2, 1, 6)
     U = U.reshape(-1, 2, 6, 6)
     omega_blocks = (U / s_hat) @ np.swapaxes(U, -1, -2)
-    omega_parity = np.zeros((len(distinct), 12, 12))
+    omega_parity = np.zeros((len(information_6d), 12, 12))
     omega_parity[:, :6, :6], omega_parity[:, 6:, 6:] = omega_blocks[:, 0], omega_blocks[:, 1]
-    omega = _PARITY_BASIS.T @ omega_parity @ _PARITY_BASIS
-    return rotate_information(omega, index, ZR)
+    return _PARITY_BASIS.T @ omega_parity @ _PARITY_BASIS
 
 
 def _distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ACTIVE", "chordal_normal_blocks", "chordal_retract", "quadratic_sum", "relative_poses",
-           "rotate_information", "scatter_add", "standard_chi2_of_relative",
+__all__ = ["ACTIVE", "chordal_normal_blocks", "chordal_retract", "project_information", "quadratic_sum",
+           "relative_poses", "rotate_information", "scatter_add", "standard_chi2_of_relative",
            "standard_normal_blocks"]
 
 
@@ -63,6 +63,11 @@ def _load() -> ctypes.CDLL | None:
     lib.pgo_standard_chi2.restype = ctypes.c_double
     lib.pgo_rotate_information.argtypes = [i64, ptr, ptr, ptr, ptr]
     lib.pgo_rotate_information.restype = None
+    dbl = ctypes.c_double
+    lib.pgo_canonical_information.argtypes = [i64, ptr, dbl, dbl, dbl, dbl, dbl, ptr, ptr]
+    lib.pgo_canonical_information.restype = i64
+    lib.pgo_project_information.argtypes = [i64, ptr, ptr, dbl, dbl, dbl, dbl, dbl, ptr, ptr]
+    lib.pgo_project_information.restype = i64
     lib.pgo_scatter_add.argtypes = [i64, i64, ptr, ptr, ptr, ptr]
     lib.pgo_scatter_add.restype = None
     lib.pgo_standard_normal_blocks.argtypes = [i64] + [ptr] * 11
@@ -200,6 +205,46 @@ def rotate_information(omega0: np.ndarray, index: np.ndarray, R: np.ndarray, use
     out = np.empty((R.shape[0], 12, 12))
     _LIB.pgo_rotate_information(R.shape[0], index.ctypes.data, omega0.ctypes.data, R.ctypes.data, out.ctypes.data)
     return out
+
+
+def project_information(distinct: np.ndarray, index: np.ndarray, R: np.ndarray, epsilon: float,
+                        use_compiled: bool = True) -> np.ndarray:
+    """``K_k Omega_bar(I; distinct[index_k]) K_k^T`` ``(M,12,12)``: the 12x12 information of every edge.
+
+    ``distinct (U,6,6)`` standard informations, ``index (M,)`` into them, ``R (M,3,3)`` the measurements'
+    rotations (``K_k = blockdiag(R_k x4)``). numpy: :func:`pgo_chordal.information.canonical_information_12d`
+    once per distinct information, then the rotation. Compiled: the same per information, with the two
+    6x6 eigendecompositions by Jacobi rotations; when most edges have their own information it runs per
+    edge, so no ``(M,12,12)`` canonical stack is allocated (page faults are the set-up's main cost). A
+    covariance the C code finds not positive definite sends the call down the numpy path, which names it.
+    """
+    from . import information as info
+
+    if _LIB is not None and use_compiled:
+        distinct, index, R = _f64(distinct), _i64(index), _f64(R)
+        m = index.shape[0]
+        _shapes("project_information", distinct=(distinct, (-1, 6, 6)), R=(R, (m, 3, 3)))
+        _indices("project_information", distinct.shape[0], index)
+        n = 6
+        lam = info.UNSCENTED_ALPHA**2 * n
+        _, w_c = info.unscented_weights(n)
+        constants = (float(epsilon), info._FLOOR_RELATIVE_TOLERANCE, n + lam, float(w_c[0]), float(w_c[1]))
+        out = np.empty((m, 12, 12))
+        if 2 * distinct.shape[0] > m:
+            per_edge = np.ascontiguousarray(distinct[index])
+            failed = np.empty(m, dtype=np.uint8)
+            failures = _LIB.pgo_project_information(m, per_edge.ctypes.data, R.ctypes.data, *constants,
+                                                    out.ctypes.data, failed.ctypes.data)
+        else:
+            omega0 = np.empty((distinct.shape[0], 12, 12))
+            failed = np.empty(distinct.shape[0], dtype=np.uint8)
+            failures = _LIB.pgo_canonical_information(distinct.shape[0], distinct.ctypes.data, *constants,
+                                                      omega0.ctypes.data, failed.ctypes.data)
+            if not failures:
+                _LIB.pgo_rotate_information(m, index.ctypes.data, omega0.ctypes.data, R.ctypes.data, out.ctypes.data)
+        if not failures:
+            return out
+    return rotate_information(info.canonical_information_12d(distinct, epsilon), index, R, use_compiled=False)
 
 
 def scatter_add(targets: np.ndarray, signs: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:

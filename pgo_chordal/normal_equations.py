@@ -57,10 +57,7 @@ class NormalEquationsPattern:
         free_index = np.full(num_vertices, -1, dtype=np.int64)
         free_index[self.free_vertices] = np.arange(self.num_free)
         a, b = free_index[edge_i], free_index[edge_j]
-        self.i_free = a >= 0
-        self.j_free = b >= 0
-        both = self.i_free & self.j_free
-        self.both_free = both
+        both = (a >= 0) & (b >= 0)
 
         # off-diagonal blocks: (row block, col block) with row > col, one per distinct vertex pair
         hi, lo = np.maximum(a[both], b[both]), np.minimum(a[both], b[both])
@@ -68,55 +65,44 @@ class NormalEquationsPattern:
         unique_keys, off_slot = np.unique(pair_key, return_inverse=True)
         off_rows, off_cols = unique_keys // max(self.num_free, 1), unique_keys % max(self.num_free, 1)
         n_diag = self.num_free
-        n_blocks = n_diag + unique_keys.size
-        self.block_store_size = 36 * n_blocks
 
-        # scatter positions into the block store (block id * 36 + entry)
-        self.scatter_ii = (a[self.i_free][:, None] * 36 + _ENTRIES).ravel()
-        self.scatter_jj = (b[self.j_free][:, None] * 36 + _ENTRIES).ravel()
-        # H_ij (rows of i, cols of j) lands in block (max, min): as is when i is the row block, transposed otherwise
-        i_is_row = (a[both] > b[both])[:, None]
-        entries = np.where(i_is_row, _ENTRIES, _TRANSPOSED_ENTRIES)
-        self.scatter_ij = ((n_diag + off_slot)[:, None] * 36 + entries).ravel()
-
-        # gradient positions (free vertex * 6 + k)
-        self.gradient_i = (a[self.i_free][:, None] * 6 + np.arange(6)).ravel()
-        self.gradient_j = (b[self.j_free][:, None] * 6 + np.arange(6)).ravel()
-
-        # lower-triangular CSC of H and the gather from the block store
+        # lower-triangular CSC of H, laid out block by block (no sort of the scalar entries): scalar column
+        # 6c + c6 holds rows c6..5 of the diagonal block c, then all 6 rows of each off-diagonal block of block
+        # column c in increasing block row
+        num_off = unique_keys.size
+        by_column = np.lexsort((off_rows, off_cols))
+        per_column = np.bincount(off_cols, minlength=n_diag)
+        first_in_column = np.cumsum(per_column) - per_column
+        rank = np.empty(num_off, dtype=np.int64)
+        rank[by_column] = np.arange(num_off) - first_in_column[off_cols[by_column]]
+        lengths = (6 - np.arange(6))[None, :] + 6 * per_column[:, None]  # (block column, c6)
+        self.indptr = np.concatenate([[0], np.cumsum(lengths.ravel())])
+        column_start = self.indptr[:-1].reshape(n_diag, 6)
         r6, c6 = np.divmod(_ENTRIES, 6)
-        lower_diag = r6 >= c6
-        diag_blocks = np.arange(n_diag)
-        rows = np.concatenate([
-            (diag_blocks[:, None] * 6 + r6[lower_diag]).ravel(),
-            (off_rows[:, None] * 6 + r6).ravel(),
-        ])
-        cols = np.concatenate([
-            (diag_blocks[:, None] * 6 + c6[lower_diag]).ravel(),
-            (off_cols[:, None] * 6 + c6).ravel(),
-        ])
-        store = np.concatenate([
-            (diag_blocks[:, None] * 36 + _ENTRIES[lower_diag]).ravel(),
-            ((n_diag + np.arange(unique_keys.size))[:, None] * 36 + _ENTRIES).ravel(),
-        ])
-        order = np.lexsort((rows, cols))
-        self.rows = rows[order]
-        self.cols = cols[order]
-        self.gather = store[order]
-        self.indptr = np.searchsorted(self.cols, np.arange(self.dim + 1))
-        self.diagonal_positions = np.flatnonzero(self.rows == self.cols)
+        lower = r6 >= c6
+        diag_position = column_start[:, c6[lower]] + (r6 - c6)[lower]  # (diagonal block, lower entry)
+        off_position = column_start[off_cols][:, c6] + (6 - c6) + 6 * rank[:, None] + r6  # (off block, entry)
+        diag_blocks = np.arange(n_diag)[:, None]
+        nnz = int(self.indptr[-1])
+        self.rows, self.cols = np.empty(nnz, dtype=np.int64), np.empty(nnz, dtype=np.int64)
+        self.rows[diag_position], self.rows[off_position] = diag_blocks * 6 + r6[lower], off_rows[:, None] * 6 + r6
+        self.cols[diag_position], self.cols[off_position] = diag_blocks * 6 + c6[lower], off_cols[:, None] * 6 + c6
+        self.diagonal_positions = column_start.ravel()  # (c6, c6) of the diagonal block comes first in its column
 
-        # block-store entry -> CSC position (-1: upper triangle of a diagonal block, never stored)
-        csc_of_store = np.full(self.block_store_size, -1, dtype=np.int64)
-        csc_of_store[self.gather] = np.arange(self.gather.size)
-        num_edges = edge_i.size
-        edge_ids = np.arange(num_edges)
-        # per flattened block entry of every edge (36 M), the CSC position it lands on (-1: nowhere)
-        self._block_target = (_edge_targets(csc_of_store[self.scatter_ii], edge_ids[self.i_free], num_edges, 36),
-                              _edge_targets(csc_of_store[self.scatter_jj], edge_ids[self.j_free], num_edges, 36),
-                              _edge_targets(csc_of_store[self.scatter_ij], edge_ids[both], num_edges, 36))
-        self._gradient_target = (_edge_targets(self.gradient_i, edge_ids[self.i_free], num_edges, 6),
-                                 _edge_targets(self.gradient_j, edge_ids[self.j_free], num_edges, 6))
+        # per flattened block entry of every edge (36 M), the CSC position it lands on (-1: nowhere), gathered per
+        # edge from per-block tables whose last row (index -1: a gauge vertex, an edge without H_ij) is all -1
+        diag_table = np.full((n_diag + 1, 36), -1, dtype=np.int64)
+        diag_table[:n_diag, lower] = diag_position
+        # H_ij (rows of i, cols of j) lands in block (max, min): as is when i is the row block, transposed otherwise
+        off_tables = np.full((2, num_off + 1, 36), -1, dtype=np.int64)
+        off_tables[0, :num_off], off_tables[1, :num_off] = off_position, off_position[:, _TRANSPOSED_ENTRIES]
+        slot = np.full(edge_i.size, num_off, dtype=np.int64)
+        slot[both] = off_slot + (num_off + 1) * (a[both] <= b[both])
+        self._block_target = tuple(table[index].reshape(-1) for table, index in
+                                   ((diag_table, a), (diag_table, b), (off_tables.reshape(-1, 36), slot)))
+        gradient_table = np.full((n_diag + 1, 6), -1, dtype=np.int64)
+        gradient_table[:n_diag] = np.arange(6 * n_diag).reshape(-1, 6)
+        self._gradient_target = (gradient_table[a].reshape(-1), gradient_table[b].reshape(-1))
 
     # the operators are built on first use: an error with J_i = -J_j needs only the pair ones
     @cached_property
@@ -192,15 +178,6 @@ class NormalEquationsPattern:
         dx = np.zeros((self.num_vertices, 6))
         dx[self.free_vertices] = dx_free.reshape(-1, 6)
         return dx
-
-
-def _edge_targets(positions: np.ndarray, edges: np.ndarray, num_edges: int, width: int) -> np.ndarray:
-    """``(width M,)``: where entry ``k`` of each edge's flattened block (``width`` = 36) or 6-vector
-    (``width`` = 6) adds to, ``positions`` given for the listed ``edges`` in order; -1 elsewhere
-    (an upper-triangle entry of a diagonal block, a gauge vertex)."""
-    target = np.full(width * num_edges, -1, dtype=np.int64)
-    target[(edges[:, None] * width + np.arange(width)).ravel()] = positions
-    return target
 
 
 def _column_operator(num_rows: int, parts: list[tuple[np.ndarray, float]]) -> sp.csc_matrix:

@@ -113,6 +113,28 @@ def test_rotate_information_is_the_block_rotation(rng):
         np.testing.assert_array_equal(out, np.swapaxes(out, 1, 2))
 
 
+@pytest.mark.parametrize("epsilon", [1e-6, 1e-2, 0.1])
+@pytest.mark.parametrize("shared", [False, True], ids=["per-edge", "per-distinct"])
+def test_project_information_is_the_numpy_projection(rng, epsilon, shared):
+    """Jacobi eigendecompositions in C against numpy's LAPACK path, on both of its branches (most edges with
+    their own information: fused per edge; few distinct: once per information, then rotated), with
+    correlated informations and one whose translation variance equals epsilon (the floor's edge)."""
+    A = rng.normal(size=(30, 6, 6)) * rng.uniform(0.01, 0.5, size=(30, 1, 1))
+    distinct = np.concatenate([np.linalg.inv(A @ np.swapaxes(A, 1, 2) / 6 + 1e-4 * np.eye(6)),
+                               np.diag([1 / epsilon] * 3 + [400.0] * 3)[None]])
+    index = rng.integers(0, 31, size=200) if shared else rng.permutation(31)
+    R = se3.exp_so3(rng.normal(size=(index.size, 3)))
+    got = kernels.project_information(distinct, index, R, epsilon)
+    expected = kernels.project_information(distinct, index, R, epsilon, use_compiled=False)
+    assert relative_max(got, expected) < 1e-9
+    np.testing.assert_array_equal(got, np.swapaxes(got, 1, 2))
+    # the edge on the floor's edge keeps its translation variance epsilon (floored it would read 2 epsilon)
+    on_edge = np.flatnonzero(index == 30)
+    translation = np.linalg.inv(got[on_edge])[:, 9:, 9:]
+    np.testing.assert_allclose(translation, np.broadcast_to(epsilon * np.eye(3), translation.shape),
+                               rtol=0, atol=1e-9 * epsilon)
+
+
 @pytest.mark.parametrize("error", ["chordal", "standard"])
 def test_solver_gives_the_same_result_on_either_path(error):
     """A whole run in a fresh process with PGO_CHORDAL_KERNELS=numpy against this one, on a real graph."""

@@ -123,6 +123,36 @@ def test_hessian_equals_dense_jacobian_product(error, rng):
     np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-10 * np.abs(expected).max())
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_pattern_is_the_canonical_lower_csc_of_the_block_structure(seed):
+    """The block-by-block CSC layout is what a sort of the scalar entries gives: canonical lower CSC
+    (rows strictly increasing in each column) of exactly the lower triangle of H's block pattern,
+    with parallel and reversed edges sharing one block and gauge vertices left out."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 25))
+    edge_i = rng.integers(0, n, 60)
+    edge_j = (edge_i + rng.integers(1, n, 60)) % n
+    edge_i, edge_j = np.concatenate([edge_i, edge_j[:5]]), np.concatenate([edge_j, edge_i[:5]])  # reversed copies
+    gauge = rng.choice(n, size=int(rng.integers(0, 3)), replace=False)
+    pattern = NormalEquationsPattern(n, edge_i, edge_j, gauge)
+    free_index = np.full(n, -1)
+    free_index[pattern.free_vertices] = np.arange(pattern.num_free)
+    blocks = np.eye(pattern.num_free, dtype=bool)
+    a, b = free_index[edge_i], free_index[edge_j]
+    both = (a >= 0) & (b >= 0)
+    blocks[a[both], b[both]] = blocks[b[both], a[both]] = True
+    expected = np.tril(np.kron(blocks, np.ones((6, 6), dtype=bool)))
+    got = np.zeros_like(expected)
+    got[pattern.rows, pattern.cols] = True
+    assert pattern.rows.size == expected.sum()
+    np.testing.assert_array_equal(got, expected)
+    np.testing.assert_array_equal(pattern.cols, np.repeat(np.arange(pattern.dim), np.diff(pattern.indptr)))
+    in_column = np.diff(pattern.rows)[np.diff(pattern.cols) == 0]
+    assert (in_column > 0).all()
+    np.testing.assert_array_equal(pattern.rows[pattern.diagonal_positions], np.arange(pattern.dim))
+    np.testing.assert_array_equal(pattern.cols[pattern.diagonal_positions], np.arange(pattern.dim))
+
+
 # ---------------------------------------------------------------- standard vs g2o
 @pytest.mark.parametrize("name", FOUR)
 def test_standard_gn_reaches_g2o_reference(name):
