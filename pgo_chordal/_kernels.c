@@ -508,14 +508,43 @@ void pgo_standard_normal_blocks(int64_t m, const double *tA, const double *RE, c
 
 /* out[targets[k, p]] += signs[p] x[k] for every part p whose target is not -1 (normal_equations' scatter
  * operators: the same sums, in the same order per output entry as the CSC mat-vec). targets is (n, parts). */
-void pgo_scatter_add(int64_t n, int64_t parts, const int64_t *targets, const double *signs, const double *x,
-                     double *out)
+/* The assembly of per-edge blocks into H's lower CSC values and the gradient (normal_equations.assemble): per edge
+ * its free vertex indices a, b (-1: gauge), its off-diagonal block o (-1: none) and whether H_ij lands in it
+ * transposed; diag_start / off_start (per block, 6) where each block column starts in values. A diagonal block's
+ * entry (r >= c, c) is at diag_start[c] + r - c, an off-diagonal block's (r, c) at off_start[c] + r. signs: of
+ * H_ii, H_jj, H_ij, g_i, g_j. Edges are added in order, as the sparse operators of the numpy path sum them. */
+void pgo_assemble_blocks(int64_t m, const int64_t *a, const int64_t *b, const int64_t *off, const uint8_t *transposed,
+                         const int64_t *diag_start, const int64_t *off_start, const double *Hii, const double *Hjj,
+                         const double *Hij, const double *gi, const double *gj, const double *signs, double *values,
+                         double *gradient)
 {
-    for (int64_t k = 0; k < n; ++k) {
-        const int64_t *tk = targets + parts * k;
-        for (int64_t p = 0; p < parts; ++p)
-            if (tk[p] >= 0)
-                out[tk[p]] += signs[p] * x[k];
+    for (int64_t k = 0; k < m; ++k) {
+        const int64_t vertex[2] = {a[k], b[k]};
+        const double *diagonal[2] = {Hii + 36 * k, Hjj + 36 * k}, *vector[2] = {gi + 6 * k, gj + 6 * k};
+        for (int side = 0; side < 2; ++side) {
+            if (vertex[side] < 0)
+                continue;
+            const int64_t *start = diag_start + 6 * vertex[side];
+            const double *H = diagonal[side], sign = signs[side];
+            for (int c = 0; c < 6; ++c)
+                for (int r = c; r < 6; ++r)
+                    values[start[c] + r - c] += sign * H[6 * r + c];
+            for (int r = 0; r < 6; ++r)
+                gradient[6 * vertex[side] + r] += signs[3 + side] * vector[side][r];
+        }
+        if (off[k] < 0)
+            continue;
+        const int64_t *start = off_start + 6 * off[k];
+        const double *H = Hij + 36 * k, sign = signs[2];
+        if (transposed[k]) {
+            for (int r = 0; r < 6; ++r)
+                for (int c = 0; c < 6; ++c)
+                    values[start[r] + c] += sign * H[6 * r + c];
+        } else {
+            for (int c = 0; c < 6; ++c)
+                for (int r = 0; r < 6; ++r)
+                    values[start[c] + r] += sign * H[6 * r + c];
+        }
     }
 }
 

@@ -1,7 +1,7 @@
 """Compiled per-edge kernels of the Gauss-Newton inner loop, with the numpy reference as fallback.
 
 ``_kernels.c`` (built by ``setup.py`` as the extension ``pgo_chordal._kernels``, loaded here with
-:mod:`ctypes`) fuses eight batched numpy expressions of the solver's hot path:
+:mod:`ctypes`) fuses nine batched numpy expressions of the solver's hot path and set-up:
 
 * :func:`relative_poses`: ``X_i^-1 X_j`` per edge, gathered from the vertex arrays (``se3.relative``);
 * :func:`quadratic_sum`: ``sum_k e_k^T Omega_k e_k`` (the chi2);
@@ -15,8 +15,9 @@
   (``information._rotate_blocks``, set-up);
 * :func:`standard_normal_blocks`: the five per-edge blocks of the standard error
   (``solver._Problem.linear_system_at`` with :func:`pgo_chordal.standard_error.jacobians`);
-* :func:`scatter_add`: the assembly of per-edge blocks into ``H`` and the gradient (what
-  ``normal_equations``' sparse scatter operators do, without building them).
+* :func:`assemble_blocks`: the assembly of per-edge blocks into ``H`` and the gradient (what
+  ``normal_equations``' sparse scatter operators do, without building them);
+* :func:`project_information`: the 12x12 information of every edge (``information.py``, set-up).
 
 Why: on a graph of a few thousand edges each numpy call costs little arithmetic but a pass over
 MB-sized temporaries (``Omega`` alone is 1.2 kB an edge); fused, an edge's data is read once. The
@@ -34,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ACTIVE", "chordal_normal_blocks", "chordal_retract", "project_information", "quadratic_sum",
-           "relative_poses", "rotate_information", "scatter_add", "standard_chi2_of_relative",
+__all__ = ["ACTIVE", "assemble_blocks", "chordal_normal_blocks", "chordal_retract", "project_information",
+           "quadratic_sum", "relative_poses", "rotate_information", "standard_chi2_of_relative",
            "standard_normal_blocks"]
 
 
@@ -68,8 +69,8 @@ def _load() -> ctypes.CDLL | None:
     lib.pgo_canonical_information.restype = i64
     lib.pgo_project_information.argtypes = [i64, ptr, ptr, dbl, dbl, dbl, dbl, dbl, ptr, ptr]
     lib.pgo_project_information.restype = i64
-    lib.pgo_scatter_add.argtypes = [i64, i64, ptr, ptr, ptr, ptr]
-    lib.pgo_scatter_add.restype = None
+    lib.pgo_assemble_blocks.argtypes = [i64] + [ptr] * 14
+    lib.pgo_assemble_blocks.restype = None
     lib.pgo_standard_normal_blocks.argtypes = [i64] + [ptr] * 11
     lib.pgo_standard_normal_blocks.restype = None
     return lib
@@ -247,22 +248,30 @@ def project_information(distinct: np.ndarray, index: np.ndarray, R: np.ndarray, 
     return rotate_information(info.canonical_information_12d(distinct, epsilon), index, R, use_compiled=False)
 
 
-def scatter_add(targets: np.ndarray, signs: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
-    """``out[targets[k, p]] += signs[p] * x[k]`` where ``targets[k, p] >= 0``; compiled path only.
+def assemble_blocks(a: np.ndarray, b: np.ndarray, off: np.ndarray, transposed: np.ndarray, diag_start: np.ndarray,
+                    off_start: np.ndarray, H_ii: np.ndarray, H_jj: np.ndarray, H_ij: np.ndarray, g_i: np.ndarray,
+                    g_j: np.ndarray, signs: np.ndarray, values: np.ndarray, gradient: np.ndarray) -> None:
+    """Add the per-edge blocks into ``H``'s lower CSC ``values`` and the ``gradient``; compiled path only.
 
-    ``targets (K, P)`` int64 below ``out.size`` (not checked), ``signs (P,)``, ``x (K,)``, ``out`` a
-    contiguous float64 array.
+    What :class:`pgo_chordal.normal_equations.NormalEquationsPattern`'s sparse operators do on the numpy path,
+    from its per-edge block indices ``a``, ``b``, ``off``, ``transposed`` and per-block column starts (its
+    ``_edge_*``, ``_diag_start``, ``_off_start``: in range by construction, not scanned on every call) instead
+    of 108 per-entry targets an edge. ``signs``: of ``H_ii, H_jj, H_ij, g_i, g_j``.
     """
     if _LIB is None:
-        raise RuntimeError("scatter_add needs the compiled kernels (the numpy path uses sparse operators)")
-    targets, signs, x = _i64(targets), _f64(signs), _f64(x)
-    # the targets come from NormalEquationsPattern, in range by construction: not scanned on every call (they
-    # are 3 x 36 entries an edge, and this runs twice an iteration)
-    _shapes("scatter_add", targets=(targets, (x.shape[0], signs.shape[0])), x=(x, (-1,)))
-    if not (out.flags.c_contiguous and out.dtype == np.float64):
-        raise ValueError("scatter_add: out must be a contiguous float64 array")
-    _LIB.pgo_scatter_add(targets.shape[0], targets.shape[1], targets.ctypes.data, signs.ctypes.data, x.ctypes.data,
-                         out.ctypes.data)
+        raise RuntimeError("assemble_blocks needs the compiled kernels (the numpy path uses sparse operators)")
+    m = a.shape[0]
+    H_ii, H_jj, H_ij, g_i, g_j, signs = _f64(H_ii), _f64(H_jj), _f64(H_ij), _f64(g_i), _f64(g_j), _f64(signs)
+    a, b, off, diag_start, off_start = _i64(a), _i64(b), _i64(off), _i64(diag_start), _i64(off_start)
+    transposed = np.ascontiguousarray(transposed, dtype=np.uint8)
+    _shapes("assemble_blocks", b=(b, (m,)), off=(off, (m,)), transposed=(transposed, (m,)),
+            diag_start=(diag_start, (-1, 6)), off_start=(off_start, (-1, 6)), H_ii=(H_ii, (m, 6, 6)),
+            H_jj=(H_jj, (m, 6, 6)), H_ij=(H_ij, (m, 6, 6)), g_i=(g_i, (m, 6)), g_j=(g_j, (m, 6)), signs=(signs, (5,)))
+    for label, out in (("values", values), ("gradient", gradient)):
+        if not (out.flags.c_contiguous and out.dtype == np.float64):
+            raise ValueError(f"assemble_blocks: {label} must be a contiguous float64 array")
+    _LIB.pgo_assemble_blocks(m, *(x.ctypes.data for x in (a, b, off, transposed, diag_start, off_start, H_ii, H_jj,
+                                                           H_ij, g_i, g_j, signs, values, gradient)))
 
 
 def standard_normal_blocks(tA: np.ndarray, RE: np.ndarray, q: np.ndarray, ZR: np.ndarray, information: np.ndarray,

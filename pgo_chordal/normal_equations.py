@@ -36,9 +36,9 @@ __all__ = ["NormalEquationsPattern"]
 _ENTRIES = np.arange(36)
 # entry (r, c) of a 6x6 block read as entry (c, r): adds a block's transpose in place
 _TRANSPOSED_ENTRIES = (np.arange(36) % 6) * 6 + np.arange(36) // 6
-_PLUS = np.ones(1)
-_PAIR_SIGNS = np.array([1.0, 1.0, -1.0])  # H_ii = H_jj = A, H_ij = -A
-_PAIR_GRADIENT_SIGNS = np.array([1.0, -1.0])  # b_j = g, b_i = -g
+# signs of (H_ii, H_jj, H_ij, g_i, g_j) in the compiled assembly
+_PLUS_SIGNS = np.ones(5)
+_PAIR_SIGNS = np.array([1.0, 1.0, -1.0, -1.0, 1.0])  # H_ii = H_jj = A, H_ij = -A, b_i = -g, b_j = g
 
 
 class NormalEquationsPattern:
@@ -77,32 +77,49 @@ class NormalEquationsPattern:
         rank[by_column] = np.arange(num_off) - first_in_column[off_cols[by_column]]
         lengths = (6 - np.arange(6))[None, :] + 6 * per_column[:, None]  # (block column, c6)
         self.indptr = np.concatenate([[0], np.cumsum(lengths.ravel())])
-        column_start = self.indptr[:-1].reshape(n_diag, 6)
+        # where column c6 of each block starts in the value array: a diagonal block's entry (r6 >= c6, c6) is at
+        # diag_start[c6] + r6 - c6, an off-diagonal block's (r6, c6) at off_start[c6] + r6
+        self._diag_start = np.ascontiguousarray(self.indptr[:-1].reshape(n_diag, 6))
+        self._off_start = self._diag_start[off_cols] + (6 - np.arange(6)) + 6 * rank[:, None]
         r6, c6 = np.divmod(_ENTRIES, 6)
         lower = r6 >= c6
-        diag_position = column_start[:, c6[lower]] + (r6 - c6)[lower]  # (diagonal block, lower entry)
-        off_position = column_start[off_cols][:, c6] + (6 - c6) + 6 * rank[:, None] + r6  # (off block, entry)
+        diag_position = self._diag_start[:, c6[lower]] + (r6 - c6)[lower]  # (diagonal block, lower entry)
+        off_position = self._off_start[:, c6] + r6  # (off block, entry)
         diag_blocks = np.arange(n_diag)[:, None]
         nnz = int(self.indptr[-1])
         self.rows, self.cols = np.empty(nnz, dtype=np.int64), np.empty(nnz, dtype=np.int64)
         self.rows[diag_position], self.rows[off_position] = diag_blocks * 6 + r6[lower], off_rows[:, None] * 6 + r6
         self.cols[diag_position], self.cols[off_position] = diag_blocks * 6 + c6[lower], off_cols[:, None] * 6 + c6
-        self.diagonal_positions = column_start.ravel()  # (c6, c6) of the diagonal block comes first in its column
+        self.diagonal_positions = self._diag_start.ravel()  # (c6, c6) of a diagonal block comes first in its column
 
-        # per flattened block entry of every edge (36 M), the CSC position it lands on (-1: nowhere), gathered per
-        # edge from per-block tables whose last row (index -1: a gauge vertex, an edge without H_ij) is all -1
+        # per edge: the free index of i and j (-1: gauge), its off-diagonal block (-1: none) and whether H_ij (rows of
+        # i, cols of j) lands in it transposed (block (max, min): as is when i is the row block)
+        self._edge_a, self._edge_b = a, b
+        self._edge_off = np.full(edge_i.size, -1, dtype=np.int64)
+        self._edge_off[both] = off_slot
+        self._edge_transposed = (both & (a <= b)).astype(np.uint8)
+        self._diag_position, self._off_position = diag_position, off_position
+
+    # per flattened block entry of every edge (36 M), the CSC position it lands on (-1: nowhere), for the sparse
+    # operators of the numpy path; gathered from per-block tables whose last row (index -1) is all -1
+    @cached_property
+    def _block_target(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n_diag, num_off = self.num_free, self._off_start.shape[0]
+        lower = np.divmod(_ENTRIES, 6)[0] >= np.divmod(_ENTRIES, 6)[1]
         diag_table = np.full((n_diag + 1, 36), -1, dtype=np.int64)
-        diag_table[:n_diag, lower] = diag_position
-        # H_ij (rows of i, cols of j) lands in block (max, min): as is when i is the row block, transposed otherwise
+        diag_table[:n_diag, lower] = self._diag_position
         off_tables = np.full((2, num_off + 1, 36), -1, dtype=np.int64)
-        off_tables[0, :num_off], off_tables[1, :num_off] = off_position, off_position[:, _TRANSPOSED_ENTRIES]
-        slot = np.full(edge_i.size, num_off, dtype=np.int64)
-        slot[both] = off_slot + (num_off + 1) * (a[both] <= b[both])
-        self._block_target = tuple(table[index].reshape(-1) for table, index in
-                                   ((diag_table, a), (diag_table, b), (off_tables.reshape(-1, 36), slot)))
-        gradient_table = np.full((n_diag + 1, 6), -1, dtype=np.int64)
-        gradient_table[:n_diag] = np.arange(6 * n_diag).reshape(-1, 6)
-        self._gradient_target = (gradient_table[a].reshape(-1), gradient_table[b].reshape(-1))
+        off_tables[0, :num_off], off_tables[1, :num_off] = self._off_position, self._off_position[:, _TRANSPOSED_ENTRIES]
+        slot = np.where(self._edge_off >= 0, self._edge_off + (num_off + 1) * self._edge_transposed.astype(np.int64),
+                        num_off)
+        return tuple(table[index].reshape(-1) for table, index in
+                     ((diag_table, self._edge_a), (diag_table, self._edge_b), (off_tables.reshape(-1, 36), slot)))
+
+    @cached_property
+    def _gradient_target(self) -> tuple[np.ndarray, np.ndarray]:
+        gradient_table = np.full((self.num_free + 1, 6), -1, dtype=np.int64)
+        gradient_table[:self.num_free] = np.arange(self.dim).reshape(-1, 6)
+        return gradient_table[self._edge_a].reshape(-1), gradient_table[self._edge_b].reshape(-1)
 
     # the operators are built on first use: an error with J_i = -J_j needs only the pair ones
     @cached_property
@@ -123,15 +140,6 @@ class NormalEquationsPattern:
         g_i, g_j = self._gradient_target
         return _column_operator(self.dim, [(g_j, 1.0), (g_i, -1.0)])
 
-    # the compiled scatter's view of the same: per entry the targets of H_ii, H_jj, H_ij (signs +, +, -) / g_j, g_i
-    @cached_property
-    def _pair_targets(self) -> np.ndarray:
-        return np.stack(self._block_target, axis=1)
-
-    @cached_property
-    def _pair_gradient_targets(self) -> np.ndarray:
-        return np.stack(self._gradient_target[::-1], axis=1)
-
     @property
     def nnz_lower(self) -> int:
         return int(self.rows.size)
@@ -144,12 +152,7 @@ class NormalEquationsPattern:
         edges in graph order (the operators drop the parts that touch gauge vertices).
         """
         if kernels.ACTIVE == "compiled":
-            values, gradient = np.zeros(self.nnz_lower), np.zeros(self.dim)
-            for target, block in zip(self._block_target, (H_ii, H_jj, H_ij)):
-                kernels.scatter_add(target[:, None], _PLUS, _flat(block), values)
-            for target, vector in zip(self._gradient_target, (g_i, g_j)):
-                kernels.scatter_add(target[:, None], _PLUS, _flat(vector), gradient)
-            return values, gradient
+            return self._assemble_compiled(H_ii, H_jj, H_ij, g_i, g_j, _PLUS_SIGNS)
         op_ii, op_jj, op_ij = self._block_operators
         values = op_ii @ _flat(H_ii)
         values += op_jj @ _flat(H_jj)
@@ -167,11 +170,14 @@ class NormalEquationsPattern:
         block may be read transposed).
         """
         if kernels.ACTIVE == "compiled":
-            values, gradient = np.zeros(self.nnz_lower), np.zeros(self.dim)
-            kernels.scatter_add(self._pair_targets, _PAIR_SIGNS, _flat(A), values)
-            kernels.scatter_add(self._pair_gradient_targets, _PAIR_GRADIENT_SIGNS, _flat(g), gradient)
-            return values, gradient
+            return self._assemble_compiled(A, A, A, g, g, _PAIR_SIGNS)
         return self._pair_operator @ _flat(A), self._pair_gradient_operator @ _flat(g)
+
+    def _assemble_compiled(self, H_ii, H_jj, H_ij, g_i, g_j, signs) -> tuple[np.ndarray, np.ndarray]:
+        values, gradient = np.zeros(self.nnz_lower), np.zeros(self.dim)
+        kernels.assemble_blocks(self._edge_a, self._edge_b, self._edge_off, self._edge_transposed, self._diag_start,
+                                self._off_start, H_ii, H_jj, H_ij, g_i, g_j, signs, values, gradient)
+        return values, gradient
 
     def expand_step(self, dx_free: np.ndarray) -> np.ndarray:
         """Per-vertex ``(N, 6)`` increments from the solution over free vertices (gauge: zero)."""

@@ -158,7 +158,8 @@ def test_compiled_scatter_assembles_what_the_sparse_operators_do(rng, monkeypatc
     from pgo_chordal.normal_equations import NormalEquationsPattern
 
     n, m = 30, 120
-    i, j = random_edges(rng, n, m)
+    i, j = random_edges(rng, n, m - 10)
+    i, j = np.concatenate([i, j[:10]]), np.concatenate([j, i[:10]])  # reversed copies share a block
     pattern = NormalEquationsPattern(n, i, j, np.array([0, 7]))  # two gauge vertices: some targets are -1
     blocks = [rng.normal(size=(m, 6, 6)) for _ in range(3)]
     A = blocks[0] + np.swapaxes(blocks[0], 1, 2)
@@ -194,5 +195,7 @@ def test_wrong_shapes_and_indices_raise_instead_of_reading_past_the_arrays(rng):
         kernels.chordal_normal_blocks(R, t, i, j, np.zeros((20, 12)), np.zeros((19, 12, 12)))
     with pytest.raises(ValueError, match="dx has shape"):
         kernels.chordal_retract(R, t, np.zeros((10, 3)))
-    with pytest.raises(ValueError, match="targets has shape"):
-        kernels.scatter_add(np.array([[0], [4], [1]]), np.ones(1), np.ones(2), np.zeros(5))
+    with pytest.raises(ValueError, match="H_ij has shape"):
+        edges, blocks = np.zeros(3, dtype=np.int64), np.zeros((3, 6, 6))
+        kernels.assemble_blocks(edges, edges, edges, edges, np.zeros((1, 6)), np.zeros((1, 6)), blocks, blocks,
+                                blocks[:2], np.zeros((3, 6)), np.zeros((3, 6)), np.ones(5), np.zeros(36), np.zeros(6))
