@@ -105,11 +105,12 @@ class NormalEquationsPattern:
     @cached_property
     def _block_target(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n_diag, num_off = self.num_free, self._off_start.shape[0]
-        lower = np.divmod(_ENTRIES, 6)[0] >= np.divmod(_ENTRIES, 6)[1]
+        r6, c6 = np.divmod(_ENTRIES, 6)
         diag_table = np.full((n_diag + 1, 36), -1, dtype=np.int64)
-        diag_table[:n_diag, lower] = self._diag_position
+        diag_table[:n_diag, r6 >= c6] = self._diag_position
         off_tables = np.full((2, num_off + 1, 36), -1, dtype=np.int64)
-        off_tables[0, :num_off], off_tables[1, :num_off] = self._off_position, self._off_position[:, _TRANSPOSED_ENTRIES]
+        off_tables[0, :num_off] = self._off_position
+        off_tables[1, :num_off] = self._off_position[:, _TRANSPOSED_ENTRIES]
         slot = np.where(self._edge_off >= 0, self._edge_off + (num_off + 1) * self._edge_transposed.astype(np.int64),
                         num_off)
         return tuple(table[index].reshape(-1) for table, index in
