@@ -11,21 +11,25 @@
 #include <math.h>
 #include <stdint.h>
 
-/* RA = R_i^T R_j, tA = R_i^T (t_j - t_i) per edge: se3.relative. */
+/* RA = R_i^T R_j, tA = R_i^T (t_j - t_i) of one edge: se3.relative. */
+static inline void relative_one(const double *Ri, const double *ti, const double *Rj, const double *tj, double *RA,
+                                double *tA)
+{
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c)
+            RA[3 * r + c] = Ri[r] * Rj[c] + Ri[3 + r] * Rj[3 + c] + Ri[6 + r] * Rj[6 + c];
+    const double d0 = tj[0] - ti[0], d1 = tj[1] - ti[1], d2 = tj[2] - ti[2];
+    for (int r = 0; r < 3; ++r)
+        tA[r] = Ri[r] * d0 + Ri[3 + r] * d1 + Ri[6 + r] * d2;
+}
+
+/* relative_one per edge. */
 void pgo_relative_poses(int64_t m, const int64_t *edge_i, const int64_t *edge_j, const double *R,
                         const double *t, double *RA, double *tA)
 {
-    for (int64_t k = 0; k < m; ++k) {
-        const double *Ri = R + 9 * edge_i[k], *Rj = R + 9 * edge_j[k];
-        const double *ti = t + 3 * edge_i[k], *tj = t + 3 * edge_j[k];
-        double *out = RA + 9 * k;
-        for (int r = 0; r < 3; ++r)
-            for (int c = 0; c < 3; ++c)
-                out[3 * r + c] = Ri[r] * Rj[c] + Ri[3 + r] * Rj[3 + c] + Ri[6 + r] * Rj[6 + c];
-        const double d0 = tj[0] - ti[0], d1 = tj[1] - ti[1], d2 = tj[2] - ti[2];
-        for (int r = 0; r < 3; ++r)
-            tA[3 * k + r] = Ri[r] * d0 + Ri[3 + r] * d1 + Ri[6 + r] * d2;
-    }
+    for (int64_t k = 0; k < m; ++k)
+        relative_one(R + 9 * edge_i[k], t + 3 * edge_i[k], R + 9 * edge_j[k], t + 3 * edge_j[k], RA + 9 * k,
+                     tA + 3 * k);
 }
 
 /* e^T O e of one d-vector and one row-major d x d matrix. */
@@ -45,39 +49,77 @@ static inline double quadratic_form(int64_t d, const double *O, const double *e)
 double pgo_quadratic_sum(int64_t m, int64_t d, const double *e, const double *omega)
 {
     double total = 0.0;
-    for (int64_t k = 0; k < m; ++k)
-        total += quadratic_form(d, omega + d * d * k, e + d * k);
+    /* the two dimensions of the solver's errors as constants: unrolled loops */
+    if (d == 12)
+        for (int64_t k = 0; k < m; ++k)
+            total += quadratic_form(12, omega + 144 * k, e + 12 * k);
+    else if (d == 6)
+        for (int64_t k = 0; k < m; ++k)
+            total += quadratic_form(6, omega + 36 * k, e + 6 * k);
+    else
+        for (int64_t k = 0; k < m; ++k)
+            total += quadratic_form(d, omega + d * d * k, e + d * k);
     return total;
 }
 
-/* sum_k e_k^T omega_k e_k of the standard error e = (t_E, q_E,xyz), E = Z^-1 A (standard_error.relative_residuals
- * + solver._chi2), over the edges whose error rotation has trace > 0, where the quaternion is the w branch
- * w = sqrt(1 + trace) / 2, v = vee(R - R^T) / (4 w), normalised (standard_error._error_quaternion). The other
- * edges are flagged in slow[] and left out: the caller adds them from the general routine. */
+/* e^T omega e of the standard error e = (t_E, q_E,xyz), E = Z^-1 A (standard_error.relative_residuals +
+ * solver._chi2) of one edge whose error rotation has trace > 0, where the quaternion is the w branch
+ * w = sqrt(1 + trace) / 2, v = vee(R - R^T) / (4 w), normalised (standard_error._error_quaternion). Returns 0
+ * and sets *slow for the other edges, which the caller adds from the general routine. */
+static inline double standard_chi2_one(const double *A, const double *tA, const double *Z, const double *Zt,
+                                       const double *O, uint8_t *slow)
+{
+    double E[3][3], e[6];
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c)
+            E[r][c] = Z[r] * A[c] + Z[3 + r] * A[3 + c] + Z[6 + r] * A[6 + c];
+    const double trace = E[0][0] + E[1][1] + E[2][2];
+    *slow = !(trace > 0.0);
+    if (*slow)
+        return 0.0;
+    const double d0 = tA[0] - Zt[0], d1 = tA[1] - Zt[1], d2 = tA[2] - Zt[2];
+    for (int r = 0; r < 3; ++r)
+        e[r] = Z[r] * d0 + Z[3 + r] * d1 + Z[6 + r] * d2;
+    const double w = 0.5 * sqrt(1.0 + trace), scale = 0.25 / w;
+    const double x = (E[2][1] - E[1][2]) * scale, y = (E[0][2] - E[2][0]) * scale, z = (E[1][0] - E[0][1]) * scale;
+    const double norm = sqrt(x * x + y * y + z * z + w * w);
+    e[3] = x / norm, e[4] = y / norm, e[5] = z / norm;
+    return quadratic_form(6, O, e);
+}
+
+/* sum of standard_chi2_one over the edges (slow[] flags the ones left out). */
 double pgo_standard_chi2(int64_t m, const double *RA, const double *tA, const double *ZR, const double *Zt,
                          const double *omega, uint8_t *slow)
 {
     double total = 0.0;
-    for (int64_t k = 0; k < m; ++k) {
-        const double *A = RA + 9 * k, *Z = ZR + 9 * k, *O = omega + 36 * k;
-        double E[3][3], e[6];
-        for (int r = 0; r < 3; ++r)
-            for (int c = 0; c < 3; ++c)
-                E[r][c] = Z[r] * A[c] + Z[3 + r] * A[3 + c] + Z[6 + r] * A[6 + c];
-        const double trace = E[0][0] + E[1][1] + E[2][2];
-        slow[k] = !(trace > 0.0);
-        if (slow[k])
-            continue;
-        const double d0 = tA[3 * k] - Zt[3 * k], d1 = tA[3 * k + 1] - Zt[3 * k + 1], d2 = tA[3 * k + 2] - Zt[3 * k + 2];
-        for (int r = 0; r < 3; ++r)
-            e[r] = Z[r] * d0 + Z[3 + r] * d1 + Z[6 + r] * d2;
-        const double w = 0.5 * sqrt(1.0 + trace), scale = 0.25 / w;
-        const double x = (E[2][1] - E[1][2]) * scale, y = (E[0][2] - E[2][0]) * scale, z = (E[1][0] - E[0][1]) * scale;
-        const double norm = sqrt(x * x + y * y + z * z + w * w);
-        e[3] = x / norm, e[4] = y / norm, e[5] = z / norm;
-        total += quadratic_form(6, O, e);
-    }
+    for (int64_t k = 0; k < m; ++k)
+        total += standard_chi2_one(RA + 9 * k, tA + 3 * k, ZR + 9 * k, Zt + 3 * k, omega + 36 * k, slow + k);
     return total;
+}
+
+/* One pass of the chordal solver's evaluation (solver._Problem.evaluate + state_standard_chi2): per edge the
+ * relative pose (RA, tA), the chordal residual e = flatten(RA, tA) - flatten(Z) (chordal_error.relative_residuals:
+ * the columns of RA, then tA), e^T omega12 e and the standard chi2 of the same relative pose (slow[] as above).
+ * Returns the chordal chi2; the standard one (without the slow edges) in *standard. */
+double pgo_chordal_evaluate(int64_t m, const int64_t *edge_i, const int64_t *edge_j, const double *R, const double *t,
+                            const double *Z_flat, const double *omega12, const double *ZR, const double *Zt,
+                            const double *omega6, double *RA, double *tA, double *e, uint8_t *slow, double *standard)
+{
+    double chordal = 0.0, total_standard = 0.0;
+    for (int64_t k = 0; k < m; ++k) {
+        double *A = RA + 9 * k, *a = tA + 3 * k, *ek = e + 12 * k;
+        const double *Zk = Z_flat + 12 * k;
+        relative_one(R + 9 * edge_i[k], t + 3 * edge_i[k], R + 9 * edge_j[k], t + 3 * edge_j[k], A, a);
+        for (int c = 0; c < 3; ++c)
+            for (int r = 0; r < 3; ++r)
+                ek[3 * c + r] = A[3 * r + c] - Zk[3 * c + r];
+        for (int r = 0; r < 3; ++r)
+            ek[9 + r] = a[r] - Zk[9 + r];
+        chordal += quadratic_form(12, omega12 + 144 * k, ek);
+        total_standard += standard_chi2_one(A, a, ZR + 9 * k, Zt + 3 * k, omega6 + 36 * k, slow + k);
+    }
+    *standard = total_standard;
+    return chordal;
 }
 
 /* X = K O K^T with K = blockdiag(R x4) (information._rotate_blocks): the 16 3x3 blocks B of the canonical

@@ -1,7 +1,7 @@
 """Compiled per-edge kernels of the Gauss-Newton inner loop, with the numpy reference as fallback.
 
 ``_kernels.c`` (built by ``setup.py`` as the extension ``pgo_chordal._kernels``, loaded here with
-:mod:`ctypes`) fuses nine batched numpy expressions of the solver's hot path and set-up:
+:mod:`ctypes`) fuses batched numpy expressions of the solver's hot path and set-up:
 
 * :func:`relative_poses`: ``X_i^-1 X_j`` per edge, gathered from the vertex arrays (``se3.relative``);
 * :func:`quadratic_sum`: ``sum_k e_k^T Omega_k e_k`` (the chi2);
@@ -11,6 +11,8 @@
   (:func:`pgo_chordal.chordal_error.retract`);
 * :func:`standard_chi2_of_relative`: the standard chi2 from the relative poses (what a chordal
   run reports every iteration);
+* :func:`chordal_evaluate`: the three above and the chordal residual in one pass (a chordal
+  iteration's evaluation of its new estimate);
 * :func:`rotate_information`: the 12x12 information in each measurement's frame
   (``information._rotate_blocks``, set-up);
 * :func:`standard_normal_blocks`: the five per-edge blocks of the standard error
@@ -35,9 +37,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ACTIVE", "assemble_blocks", "chordal_normal_blocks", "chordal_retract", "project_information",
-           "quadratic_sum", "relative_poses", "rotate_information", "standard_chi2_of_relative",
-           "standard_normal_blocks"]
+__all__ = ["ACTIVE", "assemble_blocks", "chordal_evaluate", "chordal_normal_blocks", "chordal_retract",
+           "project_information", "quadratic_sum", "relative_poses", "rotate_information",
+           "standard_chi2_of_relative", "standard_normal_blocks"]
 
 
 def _load() -> ctypes.CDLL | None:
@@ -62,6 +64,8 @@ def _load() -> ctypes.CDLL | None:
     lib.pgo_chordal_retract.restype = i64
     lib.pgo_standard_chi2.argtypes = [i64, ptr, ptr, ptr, ptr, ptr, ptr]
     lib.pgo_standard_chi2.restype = ctypes.c_double
+    lib.pgo_chordal_evaluate.argtypes = [i64] + [ptr] * 14
+    lib.pgo_chordal_evaluate.restype = ctypes.c_double
     lib.pgo_rotate_information.argtypes = [i64, ptr, ptr, ptr, ptr]
     lib.pgo_rotate_information.restype = None
     dbl = ctypes.c_double
@@ -187,11 +191,51 @@ def standard_chi2_of_relative(RA: np.ndarray, tA: np.ndarray, ZR: np.ndarray, Zt
     slow = np.empty(RA.shape[0], dtype=np.uint8)
     total = _LIB.pgo_standard_chi2(RA.shape[0], RA.ctypes.data, tA.ctypes.data, ZR.ctypes.data, Zt.ctypes.data,
                                    information.ctypes.data, slow.ctypes.data)
-    if slow.any():  # error rotations of 120 degrees or more: the general quaternion routine
-        k = slow.astype(bool)
-        e = relative_residuals(RA[k], tA[k], np.swapaxes(ZR[k], -1, -2), Zt[k])[0]
-        total += quadratic_sum(e, information[k], use_compiled=False)
-    return float(total)
+    return total + _slow_standard_chi2(slow, RA, tA, ZR, Zt, information)
+
+
+def _slow_standard_chi2(slow: np.ndarray, RA, tA, ZR, Zt, information) -> float:
+    """The standard chi2 of the edges the C code flagged (error rotations of 120 degrees or more): the
+    general quaternion routine."""
+    from .standard_error import relative_residuals
+
+    if not slow.any():
+        return 0.0
+    k = slow.astype(bool)
+    e = relative_residuals(RA[k], tA[k], np.swapaxes(ZR[k], -1, -2), Zt[k])[0]
+    return quadratic_sum(e, information[k], use_compiled=False)
+
+
+def chordal_evaluate(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray, Z_flat: np.ndarray,
+                     information_12d: np.ndarray, ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray,
+                     use_compiled: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """``(RA, tA, e, chordal chi2, standard chi2)`` at the vertex poses ``R (N,3,3)``, ``t (N,3)``.
+
+    :func:`relative_poses`, the chordal residual ``flatten(RA, tA) - Z_flat``
+    (:func:`pgo_chordal.chordal_error.relative_residuals`), its chi2 with ``information_12d`` and
+    :func:`standard_chi2_of_relative` with ``information_6d``: what a chordal iteration evaluates at a new
+    estimate, compiled as one pass over the edges.
+    """
+    from .chordal_error import relative_residuals
+
+    if _LIB is None or not use_compiled:
+        RA, tA = relative_poses(R, t, edge_i, edge_j, use_compiled=False)
+        e = relative_residuals(RA, tA, Z_flat)
+        return (RA, tA, e, quadratic_sum(e, information_12d, use_compiled=False),
+                standard_chi2_of_relative(RA, tA, ZR, Zt, information_6d, use_compiled=False))
+    R, t, edge_i, edge_j, Z_flat = _f64(R), _f64(t), _i64(edge_i), _i64(edge_j), _f64(Z_flat)
+    information_12d, ZR, Zt, information_6d = _f64(information_12d), _f64(ZR), _f64(Zt), _f64(information_6d)
+    m = edge_i.shape[0]
+    _shapes("chordal_evaluate", R=(R, (-1, 3, 3)), t=(t, (R.shape[0], 3)), edge_j=(edge_j, (m,)),
+            Z_flat=(Z_flat, (m, 12)), information_12d=(information_12d, (m, 12, 12)), ZR=(ZR, (m, 3, 3)),
+            Zt=(Zt, (m, 3)), information_6d=(information_6d, (m, 6, 6)))
+    _indices("chordal_evaluate", R.shape[0], edge_i, edge_j)
+    RA, tA, e, slow = np.empty((m, 3, 3)), np.empty((m, 3)), np.empty((m, 12)), np.empty(m, dtype=np.uint8)
+    standard = np.zeros(1)
+    chordal = _LIB.pgo_chordal_evaluate(m, *(x.ctypes.data for x in (edge_i, edge_j, R, t, Z_flat, information_12d,
+                                                                      ZR, Zt, information_6d, RA, tA, e, slow,
+                                                                      standard)))
+    return RA, tA, e, float(chordal), float(standard[0] + _slow_standard_chi2(slow, RA, tA, ZR, Zt, information_6d))
 
 
 def rotate_information(omega0: np.ndarray, index: np.ndarray, R: np.ndarray, use_compiled: bool = True) -> np.ndarray:

@@ -203,6 +203,7 @@ class _State:
     e: np.ndarray
     error_chi2: float
     standard: tuple | None = None  # standard (e, R_E, q_E) once computed
+    standard_chi2: float | None = None  # the plain standard chi2, when the evaluation computed it on the way
 
 
 class _Problem:
@@ -221,18 +222,20 @@ class _Problem:
 
     def evaluate(self, R, t) -> _State:
         """Residuals and chi2 of the optimised error at ``(R, t)``."""
-        RA, tA = kernels.relative_poses(R, t, self._edge_i, self._edge_j)
-        standard = None
         if self.error == "chordal":
-            e = chordal_error.relative_residuals(RA, tA, self._Z_flat)
-        else:
-            standard = standard_error.relative_residuals(RA, tA, self._ZRt, self._Zt)
-            e = standard[0]
-        return _State(R, t, None, None, None, RA, tA, e, _chi2(e, self.information), standard)
+            RA, tA, e, chi2, standard_chi2 = kernels.chordal_evaluate(
+                R, t, self._edge_i, self._edge_j, self._Z_flat, self.information, self.graph.measurement_rotations,
+                self._Zt, self.graph.information)
+            return _State(R, t, None, None, None, RA, tA, e, chi2, standard_chi2=standard_chi2)
+        RA, tA = kernels.relative_poses(R, t, self._edge_i, self._edge_j)
+        standard = standard_error.relative_residuals(RA, tA, self._ZRt, self._Zt)
+        return _State(R, t, None, None, None, RA, tA, standard[0], _chi2(standard[0], self.information), standard)
 
     def state_standard_chi2(self, state: _State) -> float:
         if self.error == "standard":
             return state.error_chi2
+        if state.standard_chi2 is not None:
+            return state.standard_chi2
         if state.standard is None:  # the residuals themselves are not needed: fused
             return kernels.standard_chi2_of_relative(state.RA, state.tA, self.graph.measurement_rotations,
                                                      self._Zt, self.graph.information)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import dataset_path
 
-from pgo_chordal import kernels, se3
+from pgo_chordal import chordal_error, kernels, se3
 from pgo_chordal.chordal_error import relative_residuals
 from pgo_chordal.g2o_io import read_g2o
 from pgo_chordal.information import project_information_12d
@@ -96,6 +96,28 @@ def test_standard_chi2_of_relative_both_quaternion_branches(rng):
     assert np.sum(trace > 0) > 50 and np.sum(trace <= 0) > 50
     expected = kernels.standard_chi2_of_relative(RA, tA, ZR, Zt, information, use_compiled=False)
     assert kernels.standard_chi2_of_relative(RA, tA, ZR, Zt, information) == pytest.approx(expected, rel=1e-13)
+
+
+def test_chordal_evaluate_is_the_evaluation_in_one_pass(rng):
+    """Relative poses, chordal residual and chi2, standard chi2 (both quaternion branches) against numpy."""
+    R, t = random_poses(rng, 60)
+    i, j = random_edges(rng, 60, 400)
+    ZR, Zt = random_poses(rng, 400)  # random measurements: many error rotations beyond 120 degrees
+    A12 = rng.normal(size=(400, 12, 12))
+    A6 = rng.normal(size=(400, 6, 6))
+    information_12d, information_6d = A12 @ np.swapaxes(A12, 1, 2), A6 @ np.swapaxes(A6, 1, 2) + np.eye(6)
+    Z_flat = se3.flatten(ZR, Zt)
+    ours = kernels.chordal_evaluate(R, t, i, j, Z_flat, information_12d, ZR, Zt, information_6d)
+    reference = kernels.chordal_evaluate(R, t, i, j, Z_flat, information_12d, ZR, Zt, information_6d,
+                                         use_compiled=False)
+    for a, b in zip(ours[:3], reference[:3]):
+        assert relative_max(a, b) < 1e-14
+    assert ours[3] == pytest.approx(reference[3], rel=1e-13)
+    assert ours[4] == pytest.approx(reference[4], rel=1e-13)
+    np.testing.assert_allclose(reference[2], chordal_error.residuals(R[i], t[i], R[j], t[j], ZR, Zt), atol=1e-13)
+    RA, tA = ours[:2]
+    trace = np.trace(np.swapaxes(ZR, 1, 2) @ RA, axis1=1, axis2=2)
+    assert np.sum(trace > 0) > 50 and np.sum(trace <= 0) > 50
 
 
 def test_rotate_information_is_the_block_rotation(rng):
