@@ -171,7 +171,7 @@ class PardisoSolver(SparseSPDSolver):
     name = "pardiso"
     _MTYPE_SPD = 2
 
-    def __init__(self, n: int, rows: np.ndarray, indptr: np.ndarray) -> None:
+    def __init__(self, n: int, rows: np.ndarray, indptr: np.ndarray, count_flops: bool = False) -> None:
         super().__init__(n, rows, indptr)
         library = _mkl_runtime()
         if library is None:
@@ -191,6 +191,8 @@ class PardisoSolver(SparseSPDSolver):
         iparm[1] = 0
         iparm[9] = 13   # pivot perturbation 1e-13 (unused for SPD, set as documented)
         iparm[17] = -1  # report nnz(L)
+        self._count_flops = count_flops
+        iparm[18] = -1 if count_flops else 0  # report the factorisation's Mflop (makes the analysis slower)
         iparm[34] = 1   # zero-based indices
         self._values = np.zeros(self.rows.size)
         self._dummy = np.zeros(1)
@@ -236,6 +238,10 @@ class PardisoSolver(SparseSPDSolver):
 
     def factor_nonzeros(self) -> int | None:
         return int(self._iparm[17]) if self._analysed else None
+
+    def factor_mflop(self) -> int | None:
+        """Floating-point operations of one numeric factorisation, in millions (``count_flops=True`` only)."""
+        return int(self._iparm[18]) if self._analysed and self._count_flops else None
 
     def __del__(self) -> None:
         # phase -1 frees PARDISO's internal memory of this handle

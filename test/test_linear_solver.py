@@ -87,6 +87,24 @@ def test_factor_nonzeros_cover_the_lower_triangle(backend, rng):
     assert rows.size <= solver.factor_nonzeros() <= n * (n + 1) // 2
 
 
+def test_pardiso_counts_a_dense_factorisation_as_n_cubed_over_three(rng):
+    """The flop count the bench reports, on a matrix whose Cholesky costs n^3/3 flops whatever the ordering."""
+    from pgo_chordal.linear_solver import PardisoSolver
+
+    n = 360
+    lower = np.tril(np.ones((n, n), dtype=bool))
+    full = spd_values(rng, n, lower)
+    csc = sp.csc_matrix(np.tril(full))
+    csc.sort_indices()
+    rows, indptr = csc.indices.astype(np.int64), csc.indptr.astype(np.int64)
+    counting = PardisoSolver(n, rows, indptr, count_flops=True)
+    counting.factorize(csc.data)
+    assert 0.7 * n**3 / 3e6 <= counting.factor_mflop() <= 1.5 * n**3 / 3e6
+    plain = PardisoSolver(n, rows, indptr)
+    plain.factorize(csc.data)
+    assert plain.factor_mflop() is None
+
+
 def test_unknown_backend_is_named():
     with pytest.raises(ValueError, match="unknown linear solver backend 'umfpack'"):
         make_solver("umfpack", 1, np.zeros(1, dtype=np.int64), np.array([0, 1]))

@@ -374,9 +374,17 @@ def _fill_ratio(graph) -> dict:
 
         optimizer = Optimizer(SolverOptions(error="standard", max_iterations=1))
         optimizer.optimize(graph)
-        nnz_l = optimizer._linear_solver.factor_nonzeros()
-        return {"backend": optimizer._linear_solver.name, "nnz_h_lower": int(optimizer._pattern.nnz_lower),
-                "nnz_l": int(nnz_l), "ratio": nnz_l / optimizer._pattern.nnz_lower}
+        solver, pattern = optimizer._linear_solver, optimizer._pattern
+        nnz_l = solver.factor_nonzeros()
+        fill = {"backend": solver.name, "nnz_h_lower": int(pattern.nnz_lower), "nnz_l": int(nnz_l),
+                "ratio": nnz_l / pattern.nnz_lower}
+        if solver.name == "pardiso":  # the factorisation's work, from a second analysis asked to count it
+            from ..linear_solver import PardisoSolver
+
+            counting = PardisoSolver(pattern.dim, pattern.rows, pattern.indptr, count_flops=True)
+            counting.factorize(solver._values)
+            fill["factor_mflop"] = counting.factor_mflop()
+        return fill
     except Exception as exc:  # the fill is informative only
         return {"error": str(exc)}
 
@@ -684,7 +692,8 @@ def summarise(measurements: list[Measurement], tolerance: float) -> dict:
                     row[f"{key}_ms"] = _ms(value)
                 if "fill" in m.result:
                     row.update({"vertices": m.result["vertices"], "edges": m.result["edges"],
-                                "fill_ratio": m.result["fill"].get("ratio"), "nnz_l": m.result["fill"].get("nnz_l")})
+                                "fill_ratio": m.result["fill"].get("ratio"), "nnz_l": m.result["fill"].get("nnz_l"),
+                                "factor_mflop": m.result["fill"].get("factor_mflop")})
             rows[m.solver] = row
         for row in rows.values():
             for ref in ("gtsam-gn", "g2o-gn"):
@@ -738,6 +747,8 @@ def summarise(measurements: list[Measurement], tolerance: float) -> dict:
         row = {"solver": solver, "from": pts[0][2], "to": pts[-1][2]}
         row["slope_vs_edges"] = _slope(edges, [p[1] for p in pts])
         row["slope_vs_edges_x_fill"] = _slope(work, [p[1] for p in pts])
+        row["slope_vs_factor_flops"] = _slope([ours.get(p[2], {}).get("factor_mflop") or 0 for p in pts],
+                                              [p[1] for p in pts])
         scaling.append(row)
     return {"periter": periter, "tts": tts, "conversion": checks, "scaling": scaling, "tolerance": tolerance}
 
@@ -811,14 +822,19 @@ def render_markdown(header: dict, tables: dict) -> str:
             for r in shares) + ".", ""]
     fills = [r for r in tables["periter"] if r["solver"] == "ours-chordal-gn" and r.get("fill_ratio")]
     if fills:
-        lines += ["Graphs: " + ", ".join(f"{r['dataset']} {r['vertices']} vertices / {r['edges']} edges, fill "
-                                         f"nnz(L)/nnz(tril H) = {r['fill_ratio']:.2f}" for r in fills) + ".", ""]
+        lines += ["Graphs: " + ", ".join(
+            f"{r['dataset']} {r['vertices']} vertices / {r['edges']} edges, fill nnz(L)/nnz(tril H) = "
+            f"{r['fill_ratio']:.2f}" + (f", {r['factor_mflop']} Mflop a factorisation" if r.get("factor_mflop") else "")
+            for r in fills) + ".", "",
+            "The flops are PARDISO's own count for its ordering of H (the slope against them says how our "
+            "iteration grows with the factorisation's work, which edges x fill does not measure).", ""]
     if tables["scaling"]:
         lines += ["## Scaling on the synthetic graphs (log-log slope of ms/iteration)", "",
-                  "| solver | from | to | slope vs edges | slope vs edges × fill |", "| --- | --- | --- | --- | --- |"]
+                  "| solver | from | to | slope vs edges | slope vs edges × fill | slope vs factorisation flops |",
+                  "| --- | --- | --- | --- | --- | --- |"]
         for r in tables["scaling"]:
             lines.append(f"| {r['solver']} | {r['from']} | {r['to']} | {_fmt(r['slope_vs_edges'], '.2f')} | "
-                         f"{_fmt(r['slope_vs_edges_x_fill'], '.2f')} |")
+                         f"{_fmt(r['slope_vs_edges_x_fill'], '.2f')} | {_fmt(r.get('slope_vs_factor_flops'), '.2f')} |")
         lines.append("")
     if tables["tts"]:
         lines += [f"## Time to solution (standard chi2 within {100 * tables['tolerance']:g}% of the best any solver "
