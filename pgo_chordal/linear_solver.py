@@ -160,6 +160,14 @@ _PARDISO_ERRORS = {
 }
 
 
+# PARDISO's fill-reducing orderings (iparm[1]). Minimum degree factorises the public datasets (<= 30 000
+# unknowns) as fast as METIS nested dissection (torus3D) or 1.6x faster (sphere2500: 314 vs 507 Mflop);
+# on the synthetic 10k-200k-vertex graphs METIS needs fewer flops, increasingly so (795 vs 933 Mflop at
+# 60 000 unknowns, 86.9 vs 178.7 Gflop at 1.2 million: the factorisation twice as fast).
+_PARDISO_ORDERINGS = {"minimum-degree": 0, "metis": 2}
+METIS_FROM_UNKNOWNS = 60_000
+
+
 class PardisoSolver(SparseSPDSolver):
     """MKL PARDISO on the pattern, matrix type 2 (real symmetric positive definite).
 
@@ -171,8 +179,14 @@ class PardisoSolver(SparseSPDSolver):
     name = "pardiso"
     _MTYPE_SPD = 2
 
-    def __init__(self, n: int, rows: np.ndarray, indptr: np.ndarray, count_flops: bool = False) -> None:
+    def __init__(self, n: int, rows: np.ndarray, indptr: np.ndarray, count_flops: bool = False,
+                 ordering: str = "auto") -> None:
         super().__init__(n, rows, indptr)
+        if ordering == "auto":
+            ordering = "minimum-degree" if n < METIS_FROM_UNKNOWNS else "metis"
+        if ordering not in _PARDISO_ORDERINGS:
+            raise ValueError(f"unknown PARDISO ordering {ordering!r} (expected auto, minimum-degree or metis)")
+        self.ordering = ordering
         library = _mkl_runtime()
         if library is None:
             raise ImportError("backend 'pardiso' needs Intel MKL (pip install mkl)")
@@ -186,9 +200,7 @@ class PardisoSolver(SparseSPDSolver):
         self._iparm = np.zeros(64, dtype=np.int32)
         iparm = self._iparm
         iparm[0] = 1    # the values below, not the defaults
-        # minimum-degree ordering: on the public datasets it factorises as fast as METIS nested
-        # dissection (torus3D) or up to 1.5x faster (sphere2500), with 10-20% less fill
-        iparm[1] = 0
+        iparm[1] = _PARDISO_ORDERINGS[ordering]
         iparm[9] = 13   # pivot perturbation 1e-13 (unused for SPD, set as documented)
         iparm[17] = -1  # report nnz(L)
         self._count_flops = count_flops

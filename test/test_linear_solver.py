@@ -60,6 +60,22 @@ def test_solves_match_dense_solve_across_refactorisations(backend, rng):
         np.testing.assert_allclose(solver.solve(rhs), np.linalg.solve(full, rhs), rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("ordering", ["minimum-degree", "metis"])
+def test_pardiso_solves_with_either_ordering(ordering, rng):
+    """The ordering chosen by size ("auto": METIS from METIS_FROM_UNKNOWNS up) changes the work, not the answer."""
+    from pgo_chordal.linear_solver import PardisoSolver
+
+    n, rows, indptr, mask = random_spd_pattern(rng)
+    solver = PardisoSolver(n, rows, indptr, ordering=ordering)
+    full = spd_values(rng, n, mask)
+    rhs = rng.normal(size=n)
+    solver.factorize(csc_lower_values(full, rows, indptr))
+    np.testing.assert_allclose(solver.solve(rhs), np.linalg.solve(full, rhs), rtol=1e-10, atol=1e-12)
+    assert PardisoSolver(n, rows, indptr).ordering == "minimum-degree"  # n = 240, far below the threshold
+    with pytest.raises(ValueError, match="unknown PARDISO ordering 'amd'"):
+        PardisoSolver(n, rows, indptr, ordering="amd")
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_indefinite_matrix_is_refused(backend, rng):
     n, rows, indptr, mask = random_spd_pattern(rng)
