@@ -163,9 +163,10 @@ _PARDISO_ERRORS = {
 # PARDISO's fill-reducing orderings (iparm[1]). Minimum degree factorises the public datasets (<= 30 000
 # unknowns) as fast as METIS nested dissection (torus3D) or 1.6x faster (sphere2500: 314 vs 507 Mflop);
 # on the synthetic 10k-200k-vertex graphs METIS needs fewer flops, increasingly so (795 vs 933 Mflop at
-# 60 000 unknowns, 86.9 vs 178.7 Gflop at 1.2 million: the factorisation twice as fast).
+# 60 000 unknowns, 86.9 vs 178.7 Gflop at 1.2 million: the factorisation twice as fast). The switch sits
+# between the two sizes measured.
 _PARDISO_ORDERINGS = {"minimum-degree": 0, "metis": 2}
-METIS_FROM_UNKNOWNS = 60_000
+METIS_FROM_UNKNOWNS = 50_000
 
 
 class PardisoSolver(SparseSPDSolver):
