@@ -378,56 +378,59 @@ int64_t pgo_project_information(int64_t m, const double *information, const doub
 /* A = J^T Omega J and g = J^T Omega e per edge, J = J_j of the chordal error (chordal_error.jacobian_j):
  * rows 3k..3k+2 (k = 0..2: column k of R_j; k = 3: t_j as c) hold -R_i^T [c]_x in the rotation columns
  * 3..5, rows 9..11 hold R_i^T in the translation columns 0..2, every other entry is zero. */
+static inline void chordal_normal_one(const double *Ri, const double *Rj, const double *tj, const double *O,
+                                      const double *ek, double *Ak, double *gk)
+{
+    double J[12][6] = {{0.0}};
+    double Rit[3][3];
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c)
+            Rit[r][c] = Ri[3 * c + r];
+    for (int b = 0; b < 4; ++b) {
+        const double c0 = b < 3 ? Rj[b] : tj[0], c1 = b < 3 ? Rj[3 + b] : tj[1],
+                     c2 = b < 3 ? Rj[6 + b] : tj[2];
+        const double S[3][3] = {{0.0, -c2, c1}, {c2, 0.0, -c0}, {-c1, c0, 0.0}};  /* [c]_x */
+        for (int r = 0; r < 3; ++r)
+            for (int s = 0; s < 3; ++s)
+                J[3 * b + r][3 + s] = -(Rit[r][0] * S[0][s] + Rit[r][1] * S[1][s] + Rit[r][2] * S[2][s]);
+    }
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c)
+            J[9 + r][c] = Rit[r][c];
+    double OJ[12][6];
+    for (int r = 0; r < 12; ++r) {
+        const double *Or = O + 12 * r;
+        for (int c = 0; c < 3; ++c)
+            OJ[r][c] = Or[9] * J[9][c] + Or[10] * J[10][c] + Or[11] * J[11][c];
+        for (int c = 3; c < 6; ++c) {
+            double sum = 0.0;
+            for (int s = 0; s < 12; ++s)
+                sum += Or[s] * J[s][c];
+            OJ[r][c] = sum;
+        }
+    }
+    for (int c1 = 0; c1 < 6; ++c1) {
+        /* the translation columns of J are zero outside rows 9..11 */
+        const int first = c1 < 3 ? 9 : 0;
+        for (int c2 = c1; c2 < 6; ++c2) {
+            double sum = 0.0;
+            for (int r = first; r < 12; ++r)
+                sum += J[r][c1] * OJ[r][c2];
+            Ak[6 * c1 + c2] = Ak[6 * c2 + c1] = sum;
+        }
+        double sum = 0.0;
+        for (int r = 0; r < 12; ++r)
+            sum += OJ[r][c1] * ek[r];
+        gk[c1] = sum;
+    }
+}
+
 void pgo_chordal_normal_blocks(int64_t m, const int64_t *edge_i, const int64_t *edge_j, const double *R,
                                const double *t, const double *e, const double *omega, double *A, double *g)
 {
-    for (int64_t k = 0; k < m; ++k) {
-        const double *Ri = R + 9 * edge_i[k], *Rj = R + 9 * edge_j[k], *tj = t + 3 * edge_j[k];
-        const double *O = omega + 144 * k, *ek = e + 12 * k;
-        double J[12][6] = {{0.0}};
-        double Rit[3][3];
-        for (int r = 0; r < 3; ++r)
-            for (int c = 0; c < 3; ++c)
-                Rit[r][c] = Ri[3 * c + r];
-        for (int b = 0; b < 4; ++b) {
-            const double c0 = b < 3 ? Rj[b] : tj[0], c1 = b < 3 ? Rj[3 + b] : tj[1],
-                         c2 = b < 3 ? Rj[6 + b] : tj[2];
-            const double S[3][3] = {{0.0, -c2, c1}, {c2, 0.0, -c0}, {-c1, c0, 0.0}};  /* [c]_x */
-            for (int r = 0; r < 3; ++r)
-                for (int s = 0; s < 3; ++s)
-                    J[3 * b + r][3 + s] = -(Rit[r][0] * S[0][s] + Rit[r][1] * S[1][s] + Rit[r][2] * S[2][s]);
-        }
-        for (int r = 0; r < 3; ++r)
-            for (int c = 0; c < 3; ++c)
-                J[9 + r][c] = Rit[r][c];
-        double OJ[12][6];
-        for (int r = 0; r < 12; ++r) {
-            const double *Or = O + 12 * r;
-            for (int c = 0; c < 3; ++c)
-                OJ[r][c] = Or[9] * J[9][c] + Or[10] * J[10][c] + Or[11] * J[11][c];
-            for (int c = 3; c < 6; ++c) {
-                double sum = 0.0;
-                for (int s = 0; s < 12; ++s)
-                    sum += Or[s] * J[s][c];
-                OJ[r][c] = sum;
-            }
-        }
-        double *Ak = A + 36 * k, *gk = g + 6 * k;
-        for (int c1 = 0; c1 < 6; ++c1) {
-            /* the translation columns of J are zero outside rows 9..11 */
-            const int first = c1 < 3 ? 9 : 0;
-            for (int c2 = c1; c2 < 6; ++c2) {
-                double sum = 0.0;
-                for (int r = first; r < 12; ++r)
-                    sum += J[r][c1] * OJ[r][c2];
-                Ak[6 * c1 + c2] = Ak[6 * c2 + c1] = sum;
-            }
-            double sum = 0.0;
-            for (int r = 0; r < 12; ++r)
-                sum += OJ[r][c1] * ek[r];
-            gk[c1] = sum;
-        }
-    }
+    for (int64_t k = 0; k < m; ++k)
+        chordal_normal_one(R + 9 * edge_i[k], R + 9 * edge_j[k], t + 3 * edge_j[k], omega + 144 * k, e + 12 * k,
+                           A + 36 * k, g + 6 * k);
 }
 
 /* X <- ev2t(dx) X with the rotation made orthonormal again (chordal_error.retract): R' = polar(dR R),
@@ -554,39 +557,65 @@ void pgo_standard_normal_blocks(int64_t m, const double *tA, const double *RE, c
  * its free vertex indices a, b (-1: gauge), its off-diagonal block o (-1: none) and whether H_ij lands in it
  * transposed; diag_start / off_start (per block, 6) where each block column starts in values. A diagonal block's
  * entry (r >= c, c) is at diag_start[c] + r - c, an off-diagonal block's (r, c) at off_start[c] + r. signs: of
- * H_ii, H_jj, H_ij, g_i, g_j. Edges are added in order, as the sparse operators of the numpy path sum them. */
+ * H_ii, H_jj, H_ij, g_i, g_j. Edges are added in order (the numpy path's sparse operators add block kind by block
+ * kind: the same sums to rounding). */
+static inline void assemble_one(int64_t a, int64_t b, int64_t off, uint8_t transposed, const int64_t *diag_start,
+                                const int64_t *off_start, const double *Hii, const double *Hjj, const double *Hij,
+                                const double *gi, const double *gj, const double *signs, double *values,
+                                double *gradient)
+{
+    const int64_t vertex[2] = {a, b};
+    const double *diagonal[2] = {Hii, Hjj}, *vector[2] = {gi, gj};
+    for (int side = 0; side < 2; ++side) {
+        if (vertex[side] < 0)
+            continue;
+        const int64_t *start = diag_start + 6 * vertex[side];
+        const double *H = diagonal[side], sign = signs[side];
+        for (int c = 0; c < 6; ++c)
+            for (int r = c; r < 6; ++r)
+                values[start[c] + r - c] += sign * H[6 * r + c];
+        for (int r = 0; r < 6; ++r)
+            gradient[6 * vertex[side] + r] += signs[3 + side] * vector[side][r];
+    }
+    if (off < 0)
+        return;
+    const int64_t *start = off_start + 6 * off;
+    const double sign = signs[2];
+    if (transposed) {
+        for (int r = 0; r < 6; ++r)
+            for (int c = 0; c < 6; ++c)
+                values[start[r] + c] += sign * Hij[6 * r + c];
+    } else {
+        for (int c = 0; c < 6; ++c)
+            for (int r = 0; r < 6; ++r)
+                values[start[c] + r] += sign * Hij[6 * r + c];
+    }
+}
+
 void pgo_assemble_blocks(int64_t m, const int64_t *a, const int64_t *b, const int64_t *off, const uint8_t *transposed,
                          const int64_t *diag_start, const int64_t *off_start, const double *Hii, const double *Hjj,
                          const double *Hij, const double *gi, const double *gj, const double *signs, double *values,
                          double *gradient)
 {
+    for (int64_t k = 0; k < m; ++k)
+        assemble_one(a[k], b[k], off[k], transposed[k], diag_start, off_start, Hii + 36 * k, Hjj + 36 * k,
+                     Hij + 36 * k, gi + 6 * k, gj + 6 * k, signs, values, gradient);
+}
+
+/* pgo_chordal_normal_blocks and pgo_assemble_blocks in one pass (the chordal error's J_i = -J_j: H_ii = H_jj = A,
+ * H_ij = -A, b_i = -g, b_j = g), without the (m,6,6) stack of A in between. The same arithmetic in the same order:
+ * the same bits as the two calls. */
+void pgo_chordal_normal_assemble(int64_t m, const int64_t *edge_i, const int64_t *edge_j, const double *R,
+                                 const double *t, const double *e, const double *omega, const int64_t *a,
+                                 const int64_t *b, const int64_t *off, const uint8_t *transposed,
+                                 const int64_t *diag_start, const int64_t *off_start, double *values, double *gradient)
+{
+    static const double pair_signs[5] = {1.0, 1.0, -1.0, -1.0, 1.0};
     for (int64_t k = 0; k < m; ++k) {
-        const int64_t vertex[2] = {a[k], b[k]};
-        const double *diagonal[2] = {Hii + 36 * k, Hjj + 36 * k}, *vector[2] = {gi + 6 * k, gj + 6 * k};
-        for (int side = 0; side < 2; ++side) {
-            if (vertex[side] < 0)
-                continue;
-            const int64_t *start = diag_start + 6 * vertex[side];
-            const double *H = diagonal[side], sign = signs[side];
-            for (int c = 0; c < 6; ++c)
-                for (int r = c; r < 6; ++r)
-                    values[start[c] + r - c] += sign * H[6 * r + c];
-            for (int r = 0; r < 6; ++r)
-                gradient[6 * vertex[side] + r] += signs[3 + side] * vector[side][r];
-        }
-        if (off[k] < 0)
-            continue;
-        const int64_t *start = off_start + 6 * off[k];
-        const double *H = Hij + 36 * k, sign = signs[2];
-        if (transposed[k]) {
-            for (int r = 0; r < 6; ++r)
-                for (int c = 0; c < 6; ++c)
-                    values[start[r] + c] += sign * H[6 * r + c];
-        } else {
-            for (int c = 0; c < 6; ++c)
-                for (int r = 0; r < 6; ++r)
-                    values[start[c] + r] += sign * H[6 * r + c];
-        }
+        double A[36], g[6];
+        chordal_normal_one(R + 9 * edge_i[k], R + 9 * edge_j[k], t + 3 * edge_j[k], omega + 144 * k, e + 12 * k, A, g);
+        assemble_one(a[k], b[k], off[k], transposed[k], diag_start, off_start, A, A, A, g, g, pair_signs, values,
+                     gradient);
     }
 }
 

@@ -19,6 +19,7 @@
   (``solver._Problem.linear_system_at`` with :func:`pgo_chordal.standard_error.jacobians`);
 * :func:`assemble_blocks`: the assembly of per-edge blocks into ``H`` and the gradient (what
   ``normal_equations``' sparse scatter operators do, without building them);
+* :func:`chordal_normal_assemble`: the chordal blocks and their assembly in one pass;
 * :func:`project_information`: the 12x12 information of every edge (``information.py``, set-up).
 
 Why: on a graph of a few thousand edges each numpy call costs little arithmetic but a pass over
@@ -37,7 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ACTIVE", "assemble_blocks", "chordal_evaluate", "chordal_normal_blocks", "chordal_retract",
+__all__ = ["ACTIVE", "assemble_blocks", "chordal_evaluate", "chordal_normal_assemble", "chordal_normal_blocks",
+           "chordal_retract",
            "project_information", "quadratic_sum", "relative_poses", "rotate_information",
            "standard_chi2_of_relative", "standard_normal_blocks"]
 
@@ -75,6 +77,8 @@ def _load() -> ctypes.CDLL | None:
     lib.pgo_project_information.restype = i64
     lib.pgo_assemble_blocks.argtypes = [i64] + [ptr] * 14
     lib.pgo_assemble_blocks.restype = None
+    lib.pgo_chordal_normal_assemble.argtypes = [i64] + [ptr] * 14
+    lib.pgo_chordal_normal_assemble.restype = None
     lib.pgo_standard_normal_blocks.argtypes = [i64] + [ptr] * 11
     lib.pgo_standard_normal_blocks.restype = None
     return lib
@@ -316,6 +320,35 @@ def assemble_blocks(a: np.ndarray, b: np.ndarray, off: np.ndarray, transposed: n
             raise ValueError(f"assemble_blocks: {label} must be a contiguous float64 array")
     _LIB.pgo_assemble_blocks(m, *(x.ctypes.data for x in (a, b, off, transposed, diag_start, off_start, H_ii, H_jj,
                                                            H_ij, g_i, g_j, signs, values, gradient)))
+
+
+def chordal_normal_assemble(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray, e: np.ndarray,
+                            information: np.ndarray, block_indices: tuple, nnz: int, dim: int
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """``(H lower CSC values, gradient)`` of the chordal error: :func:`chordal_normal_blocks` and
+    :func:`assemble_blocks` in one compiled pass (the same bits), without the ``(M,6,6)`` stack of ``A``.
+
+    ``block_indices``: :attr:`pgo_chordal.normal_equations.NormalEquationsPattern.block_indices`; ``nnz``,
+    ``dim``: its ``nnz_lower`` and ``dim``. Compiled path only (the numpy path assembles with the pattern's
+    sparse operators).
+    """
+    if _LIB is None:
+        raise RuntimeError("chordal_normal_assemble needs the compiled kernels")
+    m = len(edge_i)
+    R, t, edge_i, edge_j, e, information = _f64(R), _f64(t), _i64(edge_i), _i64(edge_j), _f64(e), _f64(information)
+    _shapes("chordal_normal_assemble", R=(R, (-1, 3, 3)), t=(t, (R.shape[0], 3)), edge_j=(edge_j, (m,)),
+            e=(e, (m, 12)), information=(information, (m, 12, 12)))
+    _indices("chordal_normal_assemble", R.shape[0], edge_i, edge_j)
+    a, b, off, transposed, diag_start, off_start = block_indices
+    a, b, off, diag_start, off_start = _i64(a), _i64(b), _i64(off), _i64(diag_start), _i64(off_start)
+    transposed = np.ascontiguousarray(transposed, dtype=np.uint8)
+    _shapes("chordal_normal_assemble", a=(a, (m,)), b=(b, (m,)), off=(off, (m,)), transposed=(transposed, (m,)),
+            diag_start=(diag_start, (dim // 6, 6)), off_start=(off_start, (-1, 6)))
+    values, gradient = np.zeros(nnz), np.zeros(dim)
+    _LIB.pgo_chordal_normal_assemble(m, *(x.ctypes.data for x in (edge_i, edge_j, R, t, e, information, a, b, off,
+                                                                   transposed, diag_start, off_start, values,
+                                                                   gradient)))
+    return values, gradient
 
 
 def standard_normal_blocks(tA: np.ndarray, RE: np.ndarray, q: np.ndarray, ZR: np.ndarray, information: np.ndarray,

@@ -174,10 +174,17 @@ class NormalEquationsPattern:
             return self._assemble_compiled(A, A, A, g, g, _PAIR_SIGNS)
         return self._pair_operator @ _flat(A), self._pair_gradient_operator @ _flat(g)
 
+    @property
+    def block_indices(self) -> tuple[np.ndarray, ...]:
+        """What the compiled assembly reads: per edge its free vertex indices ``a``, ``b`` (-1: gauge), its
+        off-diagonal block (-1: none) and whether ``H_ij`` lands in it transposed; per block the start of each
+        of its 6 columns in the value array (diagonal blocks, off-diagonal blocks)."""
+        return (self._edge_a, self._edge_b, self._edge_off, self._edge_transposed, self._diag_start,
+                self._off_start)
+
     def _assemble_compiled(self, H_ii, H_jj, H_ij, g_i, g_j, signs) -> tuple[np.ndarray, np.ndarray]:
         values, gradient = np.zeros(self.nnz_lower), np.zeros(self.dim)
-        kernels.assemble_blocks(self._edge_a, self._edge_b, self._edge_off, self._edge_transposed, self._diag_start,
-                                self._off_start, H_ii, H_jj, H_ij, g_i, g_j, signs, values, gradient)
+        kernels.assemble_blocks(*self.block_indices, H_ii, H_jj, H_ij, g_i, g_j, signs, values, gradient)
         return values, gradient
 
     def expand_step(self, dx_free: np.ndarray) -> np.ndarray:

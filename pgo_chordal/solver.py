@@ -262,6 +262,9 @@ class _Problem:
         """``(H lower CSC values, gradient)`` linearised at an evaluated state."""
         Omega = self.information
         if self.error == "chordal":
+            if kernels.ACTIVE == "compiled":
+                return kernels.chordal_normal_assemble(state.R, state.t, self._edge_i, self._edge_j, state.e, Omega,
+                                                       pattern.block_indices, pattern.nnz_lower, pattern.dim)
             A, g = kernels.chordal_normal_blocks(state.R, state.t, self._edge_i, self._edge_j, state.e, Omega)
             return pattern.assemble_symmetric_pair(A, g)
         e, RE, q = state.standard

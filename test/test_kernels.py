@@ -194,6 +194,32 @@ def test_compiled_scatter_assembles_what_the_sparse_operators_do(rng, monkeypatc
             np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13)
 
 
+def test_fused_chordal_assembly_is_blocks_then_assembly(rng):
+    """One pass (blocks straight into H) against the two calls it fuses: the same bits, gauge vertices and
+    reversed edges included; and against the numpy path's operators to rounding."""
+    from pgo_chordal.normal_equations import NormalEquationsPattern
+
+    n, m = 30, 120
+    R, t = random_poses(rng, n)
+    i, j = random_edges(rng, n, m - 10)
+    i, j = np.concatenate([i, j[:10]]), np.concatenate([j, i[:10]])
+    pattern = NormalEquationsPattern(n, i, j, np.array([0, 7]))
+    A = rng.normal(size=(m, 12, 12))
+    information = A @ np.swapaxes(A, 1, 2)
+    e = rng.normal(size=(m, 12))
+    fused = kernels.chordal_normal_assemble(R, t, i, j, e, information, pattern.block_indices, pattern.nnz_lower,
+                                            pattern.dim)
+    blocks = kernels.chordal_normal_blocks(R, t, i, j, e, information)
+    two_calls = pattern.assemble_symmetric_pair(*blocks)
+    for a, b in zip(fused, two_calls):
+        np.testing.assert_array_equal(a, b)
+    numpy_blocks = kernels.chordal_normal_blocks(R, t, i, j, e, information, use_compiled=False)
+    operators = (pattern._pair_operator @ numpy_blocks[0].reshape(-1),
+                 pattern._pair_gradient_operator @ numpy_blocks[1].reshape(-1))
+    for a, b in zip(fused, operators):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
+
+
 def test_standard_normal_blocks_match_the_numpy_jacobian_products(rng):
     from pgo_chordal.standard_error import relative_residuals as standard_residuals
 
