@@ -34,7 +34,9 @@ Here the centre point is kept and the inverse is taken in the measurement's fram
 
 Everything is batched over ``M`` edges: ``ZR (M,3,3)``, ``Zt (M,3)``, information
 ``(M,6,6)`` / ``(M,12,12)``; stacks of Cholesky / SVD factorisations, no loop per
-edge. The projection is a deterministic function of ``(Z, Omega, epsilon)``.
+edge. The projection is a deterministic function of ``(Z, Omega, epsilon)``. The numpy code
+here is the definition; :func:`project_information_12d` runs the compiled
+:func:`pgo_chordal.kernels.project_information` when it is built (the same to rounding).
 """
 
 from __future__ import annotations

@@ -13,8 +13,13 @@ the lower triangle. :class:`NormalEquationsPattern` fixes, once per topology:
   sparse mat-vec per block kind replaces a scatter-add and a gather, and only the
   lower triangle of a diagonal block is ever read. They are stored by column (one
   column per block entry, at most three rows each), which builds without a sort. With the
-  compiled kernels (:mod:`pgo_chordal.kernels`) the same per-entry targets drive a direct
-  scatter-add instead, and the operators are never built.
+  compiled kernels (:mod:`pgo_chordal.kernels`) the assembly reads per-edge block indices and
+  per-block column starts instead (:attr:`NormalEquationsPattern.block_indices`), and neither
+  the operators nor their per-entry targets are built.
+
+The CSC layout itself is computed block by block (no sort of the scalar entries): scalar column
+``6c + c6`` holds rows ``c6..5`` of the diagonal block ``c``, then the 6 rows of each
+off-diagonal block of block column ``c`` in increasing block row.
 
 Per iteration only values are computed: :meth:`assemble` takes the per-edge blocks;
 :meth:`assemble_symmetric_pair` the single block of an error with ``J_i = -J_j``
