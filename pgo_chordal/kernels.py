@@ -39,8 +39,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["ACTIVE", "assemble_blocks", "chordal_evaluate", "chordal_normal_assemble", "chordal_normal_blocks",
-           "chordal_retract",
-           "project_information", "quadratic_sum", "relative_poses", "rotate_information",
+           "chordal_retract", "project_information", "quadratic_sum", "relative_poses", "rotate_information",
            "standard_chi2_of_relative", "standard_normal_blocks"]
 
 
@@ -309,17 +308,25 @@ def assemble_blocks(a: np.ndarray, b: np.ndarray, off: np.ndarray, transposed: n
     if _LIB is None:
         raise RuntimeError("assemble_blocks needs the compiled kernels (the numpy path uses sparse operators)")
     m = a.shape[0]
+    indices = _block_index_arguments("assemble_blocks", (a, b, off, transposed, diag_start, off_start), m)
     H_ii, H_jj, H_ij, g_i, g_j, signs = _f64(H_ii), _f64(H_jj), _f64(H_ij), _f64(g_i), _f64(g_j), _f64(signs)
-    a, b, off, diag_start, off_start = _i64(a), _i64(b), _i64(off), _i64(diag_start), _i64(off_start)
-    transposed = np.ascontiguousarray(transposed, dtype=np.uint8)
-    _shapes("assemble_blocks", b=(b, (m,)), off=(off, (m,)), transposed=(transposed, (m,)),
-            diag_start=(diag_start, (-1, 6)), off_start=(off_start, (-1, 6)), H_ii=(H_ii, (m, 6, 6)),
-            H_jj=(H_jj, (m, 6, 6)), H_ij=(H_ij, (m, 6, 6)), g_i=(g_i, (m, 6)), g_j=(g_j, (m, 6)), signs=(signs, (5,)))
+    _shapes("assemble_blocks", H_ii=(H_ii, (m, 6, 6)), H_jj=(H_jj, (m, 6, 6)), H_ij=(H_ij, (m, 6, 6)),
+            g_i=(g_i, (m, 6)), g_j=(g_j, (m, 6)), signs=(signs, (5,)))
     for label, out in (("values", values), ("gradient", gradient)):
         if not (out.flags.c_contiguous and out.dtype == np.float64):
             raise ValueError(f"assemble_blocks: {label} must be a contiguous float64 array")
-    _LIB.pgo_assemble_blocks(m, *(x.ctypes.data for x in (a, b, off, transposed, diag_start, off_start, H_ii, H_jj,
-                                                           H_ij, g_i, g_j, signs, values, gradient)))
+    _LIB.pgo_assemble_blocks(m, *(x.ctypes.data for x in (*indices, H_ii, H_jj, H_ij, g_i, g_j, signs, values,
+                                                           gradient)))
+
+
+def _block_index_arguments(name: str, block_indices: tuple, m: int) -> tuple[np.ndarray, ...]:
+    """``NormalEquationsPattern.block_indices`` as the C assembly reads them, shapes checked."""
+    a, b, off, transposed, diag_start, off_start = block_indices
+    a, b, off, diag_start, off_start = _i64(a), _i64(b), _i64(off), _i64(diag_start), _i64(off_start)
+    transposed = np.ascontiguousarray(transposed, dtype=np.uint8)
+    _shapes(name, a=(a, (m,)), b=(b, (m,)), off=(off, (m,)), transposed=(transposed, (m,)),
+            diag_start=(diag_start, (-1, 6)), off_start=(off_start, (-1, 6)))
+    return a, b, off, transposed, diag_start, off_start
 
 
 def chordal_normal_assemble(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray, e: np.ndarray,
@@ -339,15 +346,11 @@ def chordal_normal_assemble(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, ed
     _shapes("chordal_normal_assemble", R=(R, (-1, 3, 3)), t=(t, (R.shape[0], 3)), edge_j=(edge_j, (m,)),
             e=(e, (m, 12)), information=(information, (m, 12, 12)))
     _indices("chordal_normal_assemble", R.shape[0], edge_i, edge_j)
-    a, b, off, transposed, diag_start, off_start = block_indices
-    a, b, off, diag_start, off_start = _i64(a), _i64(b), _i64(off), _i64(diag_start), _i64(off_start)
-    transposed = np.ascontiguousarray(transposed, dtype=np.uint8)
-    _shapes("chordal_normal_assemble", a=(a, (m,)), b=(b, (m,)), off=(off, (m,)), transposed=(transposed, (m,)),
-            diag_start=(diag_start, (dim // 6, 6)), off_start=(off_start, (-1, 6)))
+    indices = _block_index_arguments("chordal_normal_assemble", block_indices, m)
+    _shapes("chordal_normal_assemble", diag_start=(indices[4], (dim // 6, 6)))
     values, gradient = np.zeros(nnz), np.zeros(dim)
-    _LIB.pgo_chordal_normal_assemble(m, *(x.ctypes.data for x in (edge_i, edge_j, R, t, e, information, a, b, off,
-                                                                   transposed, diag_start, off_start, values,
-                                                                   gradient)))
+    _LIB.pgo_chordal_normal_assemble(m, *(x.ctypes.data for x in (edge_i, edge_j, R, t, e, information, *indices,
+                                                                   values, gradient)))
     return values, gradient
 
 
