@@ -1,7 +1,8 @@
-/* Per-edge kernels of the Gauss-Newton inner loop (loaded with ctypes by pgo_chordal/kernels.py).
+/* Per-edge kernels of the Gauss-Newton inner loop and its set-up (loaded with ctypes by pgo_chordal/kernels.py).
  *
- * Each function is the fused form of a batched numpy expression in chordal_error.py / solver.py,
- * which stays the reference and the fallback: kernels.py documents the correspondence and the tests
+ * Each function is the fused form of a batched numpy expression in chordal_error.py, solver.py,
+ * information.py or normal_equations.py, which stays the reference and the fallback: kernels.py
+ * documents the correspondence and the tests
  * (test_kernels.py) hold the two to rounding. Arrays are C-contiguous float64 / int64:
  *   R (n,3,3), t (n,3) vertex poses; edge_i, edge_j (m,) vertex indices;
  *   e (m,d) residuals, omega (m,d,d) information; A (m,6,6), g (m,6) outputs.

@@ -39,6 +39,8 @@ from . import kernels
 __all__ = ["NormalEquationsPattern"]
 
 _ENTRIES = np.arange(36)
+_R6, _C6 = np.divmod(_ENTRIES, 6)  # row and column of each entry of a row-major 6x6 block
+_LOWER = _R6 >= _C6
 # entry (r, c) of a 6x6 block read as entry (c, r): adds a block's transpose in place
 _TRANSPOSED_ENTRIES = (np.arange(36) % 6) * 6 + np.arange(36) // 6
 # signs of (H_ii, H_jj, H_ij, g_i, g_j) in the compiled assembly
@@ -86,15 +88,12 @@ class NormalEquationsPattern:
         # diag_start[c6] + r6 - c6, an off-diagonal block's (r6, c6) at off_start[c6] + r6
         self._diag_start = np.ascontiguousarray(self.indptr[:-1].reshape(n_diag, 6))
         self._off_start = self._diag_start[off_cols] + (6 - np.arange(6)) + 6 * rank[:, None]
-        r6, c6 = np.divmod(_ENTRIES, 6)
-        lower = r6 >= c6
-        diag_position = self._diag_start[:, c6[lower]] + (r6 - c6)[lower]  # (diagonal block, lower entry)
-        off_position = self._off_start[:, c6] + r6  # (off block, entry)
+        diag_position, off_position = self._entry_positions()
         diag_blocks = np.arange(n_diag)[:, None]
         nnz = int(self.indptr[-1])
         self.rows, self.cols = np.empty(nnz, dtype=np.int64), np.empty(nnz, dtype=np.int64)
-        self.rows[diag_position], self.rows[off_position] = diag_blocks * 6 + r6[lower], off_rows[:, None] * 6 + r6
-        self.cols[diag_position], self.cols[off_position] = diag_blocks * 6 + c6[lower], off_cols[:, None] * 6 + c6
+        self.rows[diag_position], self.rows[off_position] = diag_blocks * 6 + _R6[_LOWER], off_rows[:, None] * 6 + _R6
+        self.cols[diag_position], self.cols[off_position] = diag_blocks * 6 + _C6[_LOWER], off_cols[:, None] * 6 + _C6
         self.diagonal_positions = self._diag_start.ravel()  # (c6, c6) of a diagonal block comes first in its column
 
         # per edge: the free index of i and j (-1: gauge), its off-diagonal block (-1: none) and whether H_ij (rows of
@@ -103,19 +102,23 @@ class NormalEquationsPattern:
         self._edge_off = np.full(edge_i.size, -1, dtype=np.int64)
         self._edge_off[both] = off_slot
         self._edge_transposed = (both & (a <= b)).astype(np.uint8)
-        self._diag_position, self._off_position = diag_position, off_position
+
+    def _entry_positions(self) -> tuple[np.ndarray, np.ndarray]:
+        """Value-array positions of every stored entry: ``(diagonal block, lower entry)`` and ``(off block,
+        entry)``, from the column starts (derived when needed rather than kept: 288 bytes an off block)."""
+        return (self._diag_start[:, _C6[_LOWER]] + (_R6 - _C6)[_LOWER], self._off_start[:, _C6] + _R6)
 
     # per flattened block entry of every edge (36 M), the CSC position it lands on (-1: nowhere), for the sparse
     # operators of the numpy path; gathered from per-block tables whose last row (index -1) is all -1
     @cached_property
     def _block_target(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n_diag, num_off = self.num_free, self._off_start.shape[0]
-        r6, c6 = np.divmod(_ENTRIES, 6)
+        diag_position, off_position = self._entry_positions()
         diag_table = np.full((n_diag + 1, 36), -1, dtype=np.int64)
-        diag_table[:n_diag, r6 >= c6] = self._diag_position
+        diag_table[:n_diag, _LOWER] = diag_position
         off_tables = np.full((2, num_off + 1, 36), -1, dtype=np.int64)
-        off_tables[0, :num_off] = self._off_position
-        off_tables[1, :num_off] = self._off_position[:, _TRANSPOSED_ENTRIES]
+        off_tables[0, :num_off] = off_position
+        off_tables[1, :num_off] = off_position[:, _TRANSPOSED_ENTRIES]
         slot = np.where(self._edge_off >= 0, self._edge_off + (num_off + 1) * self._edge_transposed.astype(np.int64),
                         num_off)
         return tuple(table[index].reshape(-1) for table, index in
