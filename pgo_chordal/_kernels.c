@@ -6,11 +6,71 @@
  * (test_kernels.py) hold the two to rounding. Arrays are C-contiguous float64 / int64:
  *   R (n,3,3), t (n,3) vertex poses; edge_i, edge_j (m,) vertex indices;
  *   e (m,d) residuals, omega (m,d,d) information; A (m,6,6), g (m,6) outputs.
- * No allocation, no global state: safe to call from several threads on disjoint outputs.
+ * No allocation; the only global state is the OpenMP entry points set once by pgo_set_parallel (below): safe
+ * to call from several threads on disjoint outputs.
  */
 #include <Python.h>
 #include <math.h>
 #include <stdint.h>
+
+/* Two-way parallelism on the OpenMP runtime MKL already runs. After every PARDISO call MKL's worker thread spins
+ * on the second core waiting for the next parallel region (KMP_BLOCKTIME), so a thread of our own would share
+ * that core with it; a region started on the same runtime runs on that worker at once. kernels.py hands in
+ * libiomp5's GNU-compatible GOMP_parallel and its omp_get_thread_num / omp_get_num_threads once MKL is loaded.
+ * The work is always split into the same two halves, whether or not a second thread runs them, so results do
+ * not depend on the thread count. */
+typedef void (*gomp_parallel_fn)(void (*)(void *), void *, unsigned, unsigned);
+typedef int (*omp_query_fn)(void);
+static gomp_parallel_fn gomp_parallel = NULL;
+static omp_query_fn omp_thread_num = NULL, omp_num_threads = NULL;
+
+void pgo_set_parallel(void *parallel, void *thread_num, void *num_threads)
+{
+    gomp_parallel = (gomp_parallel_fn)parallel;
+    omp_thread_num = (omp_query_fn)thread_num;
+    omp_num_threads = (omp_query_fn)num_threads;
+}
+
+int64_t pgo_parallel_available(void)
+{
+    return gomp_parallel != NULL && omp_thread_num != NULL && omp_num_threads != NULL;
+}
+
+struct halves {
+    void (*part)(void *, int);
+    void *args;
+};
+
+static void run_half(void *data)
+{
+    const struct halves *h = data;
+    const int k = omp_thread_num();
+    if (omp_num_threads() < 2) {  /* the runtime gave one thread: it does both */
+        h->part(h->args, 0);
+        h->part(h->args, 1);
+    } else if (k < 2) {
+        h->part(h->args, k);
+    }
+}
+
+/* part(args, 0) and part(args, 1), on two threads when parallel != 0 and the runtime is set. */
+static void run_halves(void (*part)(void *, int), void *args, int64_t parallel)
+{
+    if (parallel && pgo_parallel_available()) {
+        struct halves h = {part, args};
+        gomp_parallel(run_half, &h, 2, 0);
+    } else {
+        part(args, 0);
+        part(args, 1);
+    }
+}
+
+/* [*lo, *hi) of half `half` of m items. */
+static inline void half_range(int64_t m, int half, int64_t *lo, int64_t *hi)
+{
+    *lo = half ? m / 2 : 0;
+    *hi = half ? m : m / 2;
+}
 
 /* RA = R_i^T R_j, tA = R_i^T (t_j - t_i) of one edge: se3.relative. */
 static inline void relative_one(const double *Ri, const double *ti, const double *Rj, const double *tj, double *RA,
@@ -33,16 +93,28 @@ void pgo_relative_poses(int64_t m, const int64_t *edge_i, const int64_t *edge_j,
                      tA + 3 * k);
 }
 
-/* e^T O e of one d-vector and one row-major d x d matrix. */
+/* e^T O e of one d-vector and one row-major d x d matrix, as sum_c e_c (O^T e)_c with O^T e accumulated row
+ * by row of O: the inner loop runs over independent outputs (vectorised; not one chain of dependent additions
+ * per row, which bound the row-wise form by the adder's latency). Each (O^T e)_c sums over r in order: for a
+ * symmetric O the same bits as the row-wise dot products. d <= 12 (the solver's errors); larger d row-wise. */
 static inline double quadratic_form(int64_t d, const double *O, const double *e)
 {
     double value = 0.0;
-    for (int64_t r = 0; r < d; ++r) {
-        double row = 0.0;
-        for (int64_t c = 0; c < d; ++c)
-            row += O[d * r + c] * e[c];
-        value += e[r] * row;
+    if (d > 12) {
+        for (int64_t r = 0; r < d; ++r) {
+            double row = 0.0;
+            for (int64_t c = 0; c < d; ++c)
+                row += O[d * r + c] * e[c];
+            value += e[r] * row;
+        }
+        return value;
     }
+    double y[12] = {0.0};
+    for (int64_t r = 0; r < d; ++r)
+        for (int64_t c = 0; c < d; ++c)
+            y[c] += O[d * r + c] * e[r];
+    for (int64_t c = 0; c < d; ++c)
+        value += e[c] * y[c];
     return value;
 }
 
@@ -101,26 +173,51 @@ double pgo_standard_chi2(int64_t m, const double *RA, const double *tA, const do
 /* One pass of the chordal solver's evaluation (solver._Problem.evaluate + state_standard_chi2): per edge the
  * relative pose (RA, tA), the chordal residual e = flatten(RA, tA) - flatten(Z) (chordal_error.relative_residuals:
  * the columns of RA, then tA), e^T omega12 e and the standard chi2 of the same relative pose (slow[] as above).
- * Returns the chordal chi2; the standard one (without the slow edges) in *standard. */
-double pgo_chordal_evaluate(int64_t m, const int64_t *edge_i, const int64_t *edge_j, const double *R, const double *t,
-                            const double *Z_flat, const double *omega12, const double *ZR, const double *Zt,
-                            const double *omega6, double *RA, double *tA, double *e, uint8_t *slow, double *standard)
+ */
+struct evaluate_args {
+    const int64_t *edge_i, *edge_j;
+    const double *R, *t, *Z_flat, *omega12, *ZR, *Zt, *omega6;
+    double *RA, *tA, *e;
+    uint8_t *slow;
+    int64_t m;
+    double chordal[2], standard[2];
+};
+
+static void evaluate_part(void *data, int half)
 {
+    struct evaluate_args *a = data;
+    int64_t lo, hi;
+    half_range(a->m, half, &lo, &hi);
     double chordal = 0.0, total_standard = 0.0;
-    for (int64_t k = 0; k < m; ++k) {
-        double *A = RA + 9 * k, *a = tA + 3 * k, *ek = e + 12 * k;
-        const double *Zk = Z_flat + 12 * k;
-        relative_one(R + 9 * edge_i[k], t + 3 * edge_i[k], R + 9 * edge_j[k], t + 3 * edge_j[k], A, a);
+    for (int64_t k = lo; k < hi; ++k) {
+        double *A = a->RA + 9 * k, *ta = a->tA + 3 * k, *ek = a->e + 12 * k;
+        const double *Zk = a->Z_flat + 12 * k;
+        relative_one(a->R + 9 * a->edge_i[k], a->t + 3 * a->edge_i[k], a->R + 9 * a->edge_j[k],
+                     a->t + 3 * a->edge_j[k], A, ta);
         for (int c = 0; c < 3; ++c)
             for (int r = 0; r < 3; ++r)
                 ek[3 * c + r] = A[3 * r + c] - Zk[3 * c + r];
         for (int r = 0; r < 3; ++r)
-            ek[9 + r] = a[r] - Zk[9 + r];
-        chordal += quadratic_form(12, omega12 + 144 * k, ek);
-        total_standard += standard_chi2_one(A, a, ZR + 9 * k, Zt + 3 * k, omega6 + 36 * k, slow + k);
+            ek[9 + r] = ta[r] - Zk[9 + r];
+        chordal += quadratic_form(12, a->omega12 + 144 * k, ek);
+        total_standard += standard_chi2_one(A, ta, a->ZR + 9 * k, a->Zt + 3 * k, a->omega6 + 36 * k, a->slow + k);
     }
-    *standard = total_standard;
-    return chordal;
+    a->chordal[half] = chordal;
+    a->standard[half] = total_standard;
+}
+
+/* Returns the chordal chi2; the standard one (without the slow edges) in *standard. Each is the sum of the two
+ * halves' sums (parallel: see run_halves). */
+double pgo_chordal_evaluate(int64_t m, const int64_t *edge_i, const int64_t *edge_j, const double *R, const double *t,
+                            const double *Z_flat, const double *omega12, const double *ZR, const double *Zt,
+                            const double *omega6, double *RA, double *tA, double *e, uint8_t *slow, double *standard,
+                            int64_t parallel)
+{
+    struct evaluate_args args = {edge_i, edge_j, R, t, Z_flat, omega12, ZR, Zt, omega6, RA, tA, e, slow, m,
+                                 {0.0, 0.0}, {0.0, 0.0}};
+    run_halves(evaluate_part, &args, parallel);
+    *standard = args.standard[0] + args.standard[1];
+    return args.chordal[0] + args.chordal[1];
 }
 
 /* X = K O K^T with K = blockdiag(R x4) (information._rotate_blocks): the 16 3x3 blocks B of the canonical
@@ -398,31 +495,35 @@ static inline void chordal_normal_one(const double *Ri, const double *Rj, const 
     for (int r = 0; r < 3; ++r)
         for (int c = 0; c < 3; ++c)
             J[9 + r][c] = Rit[r][c];
-    double OJ[12][6];
-    for (int r = 0; r < 12; ++r) {
-        const double *Or = O + 12 * r;
-        for (int c = 0; c < 3; ++c)
-            OJ[r][c] = Or[9] * J[9][c] + Or[10] * J[10][c] + Or[11] * J[11][c];
-        for (int c = 3; c < 6; ++c) {
-            double sum = 0.0;
-            for (int s = 0; s < 12; ++s)
-                sum += Or[s] * J[s][c];
-            OJ[r][c] = sum;
+    /* JtO = J^T O (= (O J)^T, O symmetric), accumulated row by row of O so that the inner loops run over 12
+     * independent outputs; each entry sums over s in order (the translation columns of J are zero outside
+     * rows 9..11) */
+    double JtO[6][12] = {{0.0}};
+    for (int s = 0; s < 12; ++s) {
+        const double *Os = O + 12 * s;
+        for (int c = s < 9 ? 3 : 0; c < 6; ++c) {
+            const double j = J[s][c];
+            for (int r = 0; r < 12; ++r)
+                JtO[c][r] += j * Os[r];
         }
     }
-    for (int c1 = 0; c1 < 6; ++c1) {
-        /* the translation columns of J are zero outside rows 9..11 */
+    double upper[21], gradient[6] = {0.0};
+    for (int c1 = 0, u = 0; c1 < 6; ++c1) {
         const int first = c1 < 3 ? 9 : 0;
-        for (int c2 = c1; c2 < 6; ++c2) {
+        for (int c2 = c1; c2 < 6; ++c2, ++u) {
             double sum = 0.0;
             for (int r = first; r < 12; ++r)
-                sum += J[r][c1] * OJ[r][c2];
-            Ak[6 * c1 + c2] = Ak[6 * c2 + c1] = sum;
+                sum += J[r][c1] * JtO[c2][r];
+            upper[u] = sum;
         }
-        double sum = 0.0;
-        for (int r = 0; r < 12; ++r)
-            sum += OJ[r][c1] * ek[r];
-        gk[c1] = sum;
+    }
+    for (int r = 0; r < 12; ++r)
+        for (int c = 0; c < 6; ++c)
+            gradient[c] += JtO[c][r] * ek[r];
+    for (int c1 = 0, u = 0; c1 < 6; ++c1) {
+        for (int c2 = c1; c2 < 6; ++c2, ++u)
+            Ak[6 * c1 + c2] = Ak[6 * c2 + c1] = upper[u];
+        gk[c1] = gradient[c1];
     }
 }
 
@@ -560,10 +661,9 @@ void pgo_standard_normal_blocks(int64_t m, const double *tA, const double *RE, c
  * entry (r >= c, c) is at diag_start[c] + r - c, an off-diagonal block's (r, c) at off_start[c] + r. signs: of
  * H_ii, H_jj, H_ij, g_i, g_j. Edges are added in order (the numpy path's sparse operators add block kind by block
  * kind: the same sums to rounding). */
-static inline void assemble_one(int64_t a, int64_t b, int64_t off, uint8_t transposed, const int64_t *diag_start,
-                                const int64_t *off_start, const double *Hii, const double *Hjj, const double *Hij,
-                                const double *gi, const double *gj, const double *signs, double *values,
-                                double *gradient)
+static inline void assemble_diagonal_one(int64_t a, int64_t b, const int64_t *diag_start, const double *Hii,
+                                         const double *Hjj, const double *gi, const double *gj, const double *signs,
+                                         double *values, double *gradient)
 {
     const int64_t vertex[2] = {a, b};
     const double *diagonal[2] = {Hii, Hjj}, *vector[2] = {gi, gj};
@@ -578,10 +678,14 @@ static inline void assemble_one(int64_t a, int64_t b, int64_t off, uint8_t trans
         for (int r = 0; r < 6; ++r)
             gradient[6 * vertex[side] + r] += signs[3 + side] * vector[side][r];
     }
+}
+
+static inline void assemble_off_one(int64_t off, uint8_t transposed, const int64_t *off_start, const double *Hij,
+                                    double sign, double *values)
+{
     if (off < 0)
         return;
     const int64_t *start = off_start + 6 * off;
-    const double sign = signs[2];
     if (transposed) {
         for (int r = 0; r < 6; ++r)
             for (int c = 0; c < 6; ++c)
@@ -591,6 +695,17 @@ static inline void assemble_one(int64_t a, int64_t b, int64_t off, uint8_t trans
             for (int r = 0; r < 6; ++r)
                 values[start[c] + r] += sign * Hij[6 * r + c];
     }
+}
+
+/* The diagonal blocks and gradient entries touch other values than the off-diagonal blocks: the two can be added
+ * by two threads, each entry still in edge order (the same bits as one pass). */
+static inline void assemble_one(int64_t a, int64_t b, int64_t off, uint8_t transposed, const int64_t *diag_start,
+                                const int64_t *off_start, const double *Hii, const double *Hjj, const double *Hij,
+                                const double *gi, const double *gj, const double *signs, double *values,
+                                double *gradient)
+{
+    assemble_diagonal_one(a, b, diag_start, Hii, Hjj, gi, gj, signs, values, gradient);
+    assemble_off_one(off, transposed, off_start, Hij, signs[2], values);
 }
 
 void pgo_assemble_blocks(int64_t m, const int64_t *a, const int64_t *b, const int64_t *off, const uint8_t *transposed,
@@ -603,19 +718,63 @@ void pgo_assemble_blocks(int64_t m, const int64_t *a, const int64_t *b, const in
                      Hij + 36 * k, gi + 6 * k, gj + 6 * k, signs, values, gradient);
 }
 
-/* pgo_chordal_normal_blocks and pgo_assemble_blocks in one pass (the chordal error's J_i = -J_j: H_ii = H_jj = A,
- * H_ij = -A, b_i = -g, b_j = g), without the (m,6,6) stack of A in between. The same arithmetic in the same order:
- * the same bits as the two calls. */
+/* pgo_chordal_normal_blocks and pgo_assemble_blocks (the chordal error's J_i = -J_j: H_ii = H_jj = A,
+ * H_ij = -A, b_i = -g, b_j = g). Serial: in one pass, without the (m,6,6) stack of A in between. parallel != 0
+ * (and the runtime set): the blocks of the two halves of the edges into A_stack (m,6,6) / g_stack (m,6) on two
+ * threads, then the diagonal blocks and gradient on one and the off-diagonal blocks on the other. The same
+ * arithmetic and, per entry, the same order either way: the same bits as the two calls. */
+struct normal_args {
+    const int64_t *edge_i, *edge_j;
+    const double *R, *t, *e, *omega;
+    const int64_t *a, *b, *off;
+    const uint8_t *transposed;
+    const int64_t *diag_start, *off_start;
+    double *values, *gradient, *A, *g;
+    int64_t m;
+};
+
+static const double PAIR_SIGNS[5] = {1.0, 1.0, -1.0, -1.0, 1.0};
+
+static void normal_blocks_part(void *data, int half)
+{
+    const struct normal_args *n = data;
+    int64_t lo, hi;
+    half_range(n->m, half, &lo, &hi);
+    for (int64_t k = lo; k < hi; ++k)
+        chordal_normal_one(n->R + 9 * n->edge_i[k], n->R + 9 * n->edge_j[k], n->t + 3 * n->edge_j[k],
+                           n->omega + 144 * k, n->e + 12 * k, n->A + 36 * k, n->g + 6 * k);
+}
+
+static void normal_assemble_part(void *data, int half)
+{
+    const struct normal_args *n = data;
+    if (half == 0) {
+        for (int64_t k = 0; k < n->m; ++k)
+            assemble_diagonal_one(n->a[k], n->b[k], n->diag_start, n->A + 36 * k, n->A + 36 * k, n->g + 6 * k,
+                                  n->g + 6 * k, PAIR_SIGNS, n->values, n->gradient);
+    } else {
+        for (int64_t k = 0; k < n->m; ++k)
+            assemble_off_one(n->off[k], n->transposed[k], n->off_start, n->A + 36 * k, PAIR_SIGNS[2], n->values);
+    }
+}
+
 void pgo_chordal_normal_assemble(int64_t m, const int64_t *edge_i, const int64_t *edge_j, const double *R,
                                  const double *t, const double *e, const double *omega, const int64_t *a,
                                  const int64_t *b, const int64_t *off, const uint8_t *transposed,
-                                 const int64_t *diag_start, const int64_t *off_start, double *values, double *gradient)
+                                 const int64_t *diag_start, const int64_t *off_start, double *values, double *gradient,
+                                 double *A_stack, double *g_stack, int64_t parallel)
 {
-    static const double pair_signs[5] = {1.0, 1.0, -1.0, -1.0, 1.0};
+    if (parallel && pgo_parallel_available()) {
+        struct normal_args n = {edge_i, edge_j, R, t, e, omega, a, b, off, transposed, diag_start, off_start,
+                                values, gradient, A_stack, g_stack, m};
+        run_halves(normal_blocks_part, &n, 1);
+        run_halves(normal_assemble_part, &n, 1);
+        return;
+    }
     for (int64_t k = 0; k < m; ++k) {
         double A[36], g[6];
         chordal_normal_one(R + 9 * edge_i[k], R + 9 * edge_j[k], t + 3 * edge_j[k], omega + 144 * k, e + 12 * k, A, g);
-        assemble_one(a[k], b[k], off[k], transposed[k], diag_start, off_start, A, A, A, g, g, pair_signs, values,
+        assemble_one(a[k], b[k], off[k], transposed[k], diag_start, off_start, A, A, A, g, g, PAIR_SIGNS, values,
                      gradient);
     }
 }

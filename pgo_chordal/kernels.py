@@ -38,9 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ACTIVE", "assemble_blocks", "chordal_evaluate", "chordal_normal_assemble", "chordal_normal_blocks",
-           "chordal_retract", "project_information", "quadratic_sum", "relative_poses", "rotate_information",
-           "standard_chi2_of_relative", "standard_normal_blocks"]
+__all__ = ["ACTIVE", "PARALLEL_FROM_EDGES", "assemble_blocks", "chordal_evaluate", "chordal_normal_assemble",
+           "chordal_normal_blocks", "chordal_retract", "project_information", "quadratic_sum", "relative_poses",
+           "rotate_information", "share_openmp_runtime", "standard_chi2_of_relative", "standard_normal_blocks"]
 
 
 def _load() -> ctypes.CDLL | None:
@@ -65,7 +65,7 @@ def _load() -> ctypes.CDLL | None:
     lib.pgo_chordal_retract.restype = i64
     lib.pgo_standard_chi2.argtypes = [i64, ptr, ptr, ptr, ptr, ptr, ptr]
     lib.pgo_standard_chi2.restype = ctypes.c_double
-    lib.pgo_chordal_evaluate.argtypes = [i64] + [ptr] * 14
+    lib.pgo_chordal_evaluate.argtypes = [i64] + [ptr] * 14 + [i64]
     lib.pgo_chordal_evaluate.restype = ctypes.c_double
     lib.pgo_rotate_information.argtypes = [i64, ptr, ptr, ptr, ptr]
     lib.pgo_rotate_information.restype = None
@@ -76,8 +76,12 @@ def _load() -> ctypes.CDLL | None:
     lib.pgo_project_information.restype = i64
     lib.pgo_assemble_blocks.argtypes = [i64] + [ptr] * 14
     lib.pgo_assemble_blocks.restype = None
-    lib.pgo_chordal_normal_assemble.argtypes = [i64] + [ptr] * 14
+    lib.pgo_chordal_normal_assemble.argtypes = [i64] + [ptr] * 16 + [i64]
     lib.pgo_chordal_normal_assemble.restype = None
+    lib.pgo_set_parallel.argtypes = [ptr, ptr, ptr]
+    lib.pgo_set_parallel.restype = None
+    lib.pgo_parallel_available.argtypes = []
+    lib.pgo_parallel_available.restype = i64
     lib.pgo_standard_normal_blocks.argtypes = [i64] + [ptr] * 11
     lib.pgo_standard_normal_blocks.restype = None
     return lib
@@ -86,6 +90,45 @@ def _load() -> ctypes.CDLL | None:
 _LIB = _load()
 ACTIVE = "compiled" if _LIB is not None else "numpy"
 """``"compiled"`` when ``_kernels.c`` is used, ``"numpy"`` when the fallback is."""
+
+
+# Edges from which the chordal evaluation and assembly run their two halves on two threads (a parallel region
+# costs a few microseconds; below this the halves are too short to gain)
+PARALLEL_FROM_EDGES = 1000
+_THREADS_LIBRARY: ctypes.CDLL | None = None  # MKL's runtime, asked how many threads it may use
+
+
+def share_openmp_runtime(mkl: ctypes.CDLL) -> bool:
+    """Run the chordal kernels' two halves on the OpenMP runtime of ``mkl`` (``mkl_rt``), when it is libiomp5.
+
+    After every PARDISO call MKL's worker thread spins on the other core waiting for its next parallel region;
+    a thread of our own would share that core with it, a region on the same runtime starts on it at once. The
+    kernels then use two threads while MKL may use two or more (``MKL_NUM_THREADS``, ``set_mkl_threads``).
+    Returns whether the runtime was found (MKL's GNU or sequential threading layers: not; the kernels run
+    serially, with the same results).
+    """
+    global _THREADS_LIBRARY
+    if _LIB is None:
+        return False
+    if _THREADS_LIBRARY is not None:
+        return True
+    mkl.MKL_Get_Max_Threads.restype = ctypes.c_int
+    mkl.MKL_Get_Max_Threads()  # loads MKL's threading layer
+    try:
+        omp = ctypes.CDLL("libiomp5.so", mode=os.RTLD_NOLOAD)
+        entry = [ctypes.cast(getattr(omp, name), ctypes.c_void_p).value
+                 for name in ("GOMP_parallel", "omp_get_thread_num", "omp_get_num_threads")]
+    except (OSError, AttributeError):
+        return False
+    _LIB.pgo_set_parallel(*entry)
+    _THREADS_LIBRARY = mkl
+    return True
+
+
+def _parallel(m: int) -> int:
+    """1 when an ``m``-edge kernel should run its halves on two threads."""
+    return int(m >= PARALLEL_FROM_EDGES and _THREADS_LIBRARY is not None
+               and _THREADS_LIBRARY.MKL_Get_Max_Threads() >= 2)
 
 
 def _f64(a: np.ndarray) -> np.ndarray:
@@ -237,7 +280,7 @@ def chordal_evaluate(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: n
     standard = np.zeros(1)
     chordal = _LIB.pgo_chordal_evaluate(m, *(x.ctypes.data for x in (edge_i, edge_j, R, t, Z_flat, information_12d,
                                                                       ZR, Zt, information_6d, RA, tA, e, slow,
-                                                                      standard)))
+                                                                      standard)), _parallel(m))
     return RA, tA, e, float(chordal), float(standard[0] + _slow_standard_chi2(slow, RA, tA, ZR, Zt, information_6d))
 
 
@@ -349,8 +392,11 @@ def chordal_normal_assemble(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, ed
     indices = _block_index_arguments("chordal_normal_assemble", block_indices, m)
     _shapes("chordal_normal_assemble", diag_start=(indices[4], (dim // 6, 6)))
     values, gradient = np.zeros(nnz), np.zeros(dim)
+    parallel = _parallel(m)
+    # the per-edge blocks between the two parallel steps (serially they go straight into H)
+    A, g = (np.empty((m, 6, 6)), np.empty((m, 6))) if parallel else (np.empty(0), np.empty(0))
     _LIB.pgo_chordal_normal_assemble(m, *(x.ctypes.data for x in (edge_i, edge_j, R, t, e, information, *indices,
-                                                                   values, gradient)))
+                                                                   values, gradient, A, g)), parallel)
     return values, gradient
 
 

@@ -35,6 +35,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from . import kernels
+
 __all__ = ["NotPositiveDefiniteError", "PardisoSolver", "SparseSPDSolver", "available_backends", "make_solver",
            "set_mkl_threads"]
 
@@ -193,6 +195,7 @@ class PardisoSolver(SparseSPDSolver):
             raise ImportError("backend 'pardiso' needs Intel MKL (pip install mkl)")
         self._pardiso = library.pardiso
         self._pardiso.restype = None
+        kernels.share_openmp_runtime(library)
         self._ia = np.ascontiguousarray(self.indptr, dtype=np.int32)
         self._ja = np.ascontiguousarray(self.rows, dtype=np.int32)
         if self._ia[-1] != self.rows.size:

@@ -220,6 +220,53 @@ def test_fused_chordal_assembly_is_blocks_then_assembly(rng):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
 
 
+@pytest.mark.parametrize("m", [120, 121])
+def test_two_threads_give_the_serial_bits(rng, monkeypatch, m):
+    """The chordal evaluation and assembly on MKL's OpenMP runtime (two halves of the edges; then the diagonal
+    blocks on one thread and the off-diagonal ones on the other) against the same calls run serially: the same
+    bits, an odd edge count, gauge vertices and reversed edges included."""
+    from pgo_chordal.linear_solver import _mkl_runtime, set_mkl_threads
+    from pgo_chordal.normal_equations import NormalEquationsPattern
+
+    mkl = _mkl_runtime()
+    assert mkl is not None and kernels.share_openmp_runtime(mkl)
+    n = 30
+    R, t = random_poses(rng, n)
+    i, j = random_edges(rng, n, m - 10)
+    i, j = np.concatenate([i, j[:10]]), np.concatenate([j, i[:10]])
+    pattern = NormalEquationsPattern(n, i, j, np.array([0, 7]))
+    A = rng.normal(size=(m, 12, 12))
+    information = A @ np.swapaxes(A, 1, 2)
+    A6 = rng.normal(size=(m, 6, 6))
+    information_6d = A6 @ np.swapaxes(A6, 1, 2) + np.eye(6)
+    ZR, Zt = random_poses(rng, m)
+    e = rng.normal(size=(m, 12))
+
+    def run():
+        assembled = kernels.chordal_normal_assemble(R, t, i, j, e, information, pattern.block_indices,
+                                                    pattern.nnz_lower, pattern.dim)
+        return (*assembled, *kernels.chordal_evaluate(R, t, i, j, se3.flatten(ZR, Zt), information, ZR, Zt,
+                                                      information_6d))
+
+    before = mkl.MKL_Get_Max_Threads()
+    set_mkl_threads(2)
+    try:
+        monkeypatch.setattr(kernels, "PARALLEL_FROM_EDGES", 1)
+        assert kernels._parallel(m) == 1
+        parallel = run()
+        monkeypatch.setattr(kernels, "PARALLEL_FROM_EDGES", 10**9)
+        assert kernels._parallel(m) == 0
+        serial = run()
+    finally:
+        set_mkl_threads(before)
+    for a, b in zip(parallel, serial):
+        np.testing.assert_array_equal(a, b)
+    reference = kernels.chordal_evaluate(R, t, i, j, se3.flatten(ZR, Zt), information, ZR, Zt, information_6d,
+                                         use_compiled=False)
+    assert parallel[5] == pytest.approx(reference[3], rel=1e-13)
+    assert parallel[6] == pytest.approx(reference[4], rel=1e-13)
+
+
 def test_standard_normal_blocks_match_the_numpy_jacobian_products(rng):
     from pgo_chordal.standard_error import relative_residuals as standard_residuals
 
