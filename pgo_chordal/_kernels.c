@@ -594,11 +594,20 @@ int64_t pgo_chordal_retract(int64_t n, const double *R, const double *t, const d
  * per edge for the standard error (solver._Problem.linear_system_at), with standard_error.jacobians:
  * J_j = [[R_E, 0], [0, w I + [v]_x]], J_i = [[-R_Z^T, 2 R_Z^T [t_A]_x], [0, ([v]_x - w I) R_Z^T]],
  * q_E = (v, w). Inputs per edge: t_A (3), R_E (3x3), q_E (4), R_Z (3x3), Omega (6x6), e (6). */
-void pgo_standard_normal_blocks(int64_t m, const double *tA, const double *RE, const double *q, const double *ZR,
-                                const double *omega, const double *e, double *H_ii, double *H_jj, double *H_ij,
-                                double *g_i, double *g_j)
+struct standard_blocks_args {
+    const double *tA, *RE, *q, *ZR, *omega, *e;
+    double *H_ii, *H_jj, *H_ij, *g_i, *g_j;
+    int64_t m;
+};
+
+static void standard_normal_part(void *data, int half)
 {
-    for (int64_t k = 0; k < m; ++k) {
+    const struct standard_blocks_args *s = data;
+    const double *tA = s->tA, *RE = s->RE, *q = s->q, *ZR = s->ZR, *omega = s->omega, *e = s->e;
+    double *H_ii = s->H_ii, *H_jj = s->H_jj, *H_ij = s->H_ij, *g_i = s->g_i, *g_j = s->g_j;
+    int64_t lo, hi;
+    half_range(s->m, half, &lo, &hi);
+    for (int64_t k = lo; k < hi; ++k) {
         const double *t = tA + 3 * k, *E = RE + 9 * k, *qk = q + 4 * k, *Z = ZR + 9 * k, *O = omega + 36 * k;
         const double *ek = e + 6 * k;
         const double v0 = qk[0], v1 = qk[1], v2 = qk[2], w = qk[3];
@@ -651,6 +660,15 @@ void pgo_standard_normal_blocks(int64_t m, const double *tA, const double *RE, c
             g_i[6 * k + a] = gi, g_j[6 * k + a] = gj;
         }
     }
+}
+
+/* The five blocks per edge, the two halves of the edges on two threads when parallel != 0 (run_halves). */
+void pgo_standard_normal_blocks(int64_t m, const double *tA, const double *RE, const double *q, const double *ZR,
+                                const double *omega, const double *e, double *H_ii, double *H_jj, double *H_ij,
+                                double *g_i, double *g_j, int64_t parallel)
+{
+    struct standard_blocks_args args = {tA, RE, q, ZR, omega, e, H_ii, H_jj, H_ij, g_i, g_j, m};
+    run_halves(standard_normal_part, &args, parallel);
 }
 
 /* out[targets[k, p]] += signs[p] x[k] for every part p whose target is not -1 (normal_equations' scatter
@@ -708,14 +726,43 @@ static inline void assemble_one(int64_t a, int64_t b, int64_t off, uint8_t trans
     assemble_off_one(off, transposed, off_start, Hij, signs[2], values);
 }
 
+struct assemble_args {
+    const int64_t *a, *b, *off;
+    const uint8_t *transposed;
+    const int64_t *diag_start, *off_start;
+    const double *Hii, *Hjj, *Hij, *gi, *gj, *signs;
+    double *values, *gradient;
+    int64_t m;
+};
+
+/* half 0: the diagonal blocks and the gradient, half 1: the off-diagonal blocks (assemble_one). */
+static void assemble_part(void *data, int half)
+{
+    const struct assemble_args *n = data;
+    if (half == 0) {
+        for (int64_t k = 0; k < n->m; ++k)
+            assemble_diagonal_one(n->a[k], n->b[k], n->diag_start, n->Hii + 36 * k, n->Hjj + 36 * k, n->gi + 6 * k,
+                                  n->gj + 6 * k, n->signs, n->values, n->gradient);
+    } else {
+        for (int64_t k = 0; k < n->m; ++k)
+            assemble_off_one(n->off[k], n->transposed[k], n->off_start, n->Hij + 36 * k, n->signs[2], n->values);
+    }
+}
+
 void pgo_assemble_blocks(int64_t m, const int64_t *a, const int64_t *b, const int64_t *off, const uint8_t *transposed,
                          const int64_t *diag_start, const int64_t *off_start, const double *Hii, const double *Hjj,
                          const double *Hij, const double *gi, const double *gj, const double *signs, double *values,
-                         double *gradient)
+                         double *gradient, int64_t parallel)
 {
-    for (int64_t k = 0; k < m; ++k)
-        assemble_one(a[k], b[k], off[k], transposed[k], diag_start, off_start, Hii + 36 * k, Hjj + 36 * k,
-                     Hij + 36 * k, gi + 6 * k, gj + 6 * k, signs, values, gradient);
+    if (!parallel) {  /* one pass: each edge's data read once */
+        for (int64_t k = 0; k < m; ++k)
+            assemble_one(a[k], b[k], off[k], transposed[k], diag_start, off_start, Hii + 36 * k, Hjj + 36 * k,
+                         Hij + 36 * k, gi + 6 * k, gj + 6 * k, signs, values, gradient);
+        return;
+    }
+    struct assemble_args args = {a, b, off, transposed, diag_start, off_start, Hii, Hjj, Hij, gi, gj, signs,
+                                 values, gradient, m};
+    run_halves(assemble_part, &args, 1);
 }
 
 /* pgo_chordal_normal_blocks and pgo_assemble_blocks (the chordal error's J_i = -J_j: H_ii = H_jj = A,
@@ -726,10 +773,7 @@ void pgo_assemble_blocks(int64_t m, const int64_t *a, const int64_t *b, const in
 struct normal_args {
     const int64_t *edge_i, *edge_j;
     const double *R, *t, *e, *omega;
-    const int64_t *a, *b, *off;
-    const uint8_t *transposed;
-    const int64_t *diag_start, *off_start;
-    double *values, *gradient, *A, *g;
+    double *A, *g;
     int64_t m;
 };
 
@@ -745,19 +789,6 @@ static void normal_blocks_part(void *data, int half)
                            n->omega + 144 * k, n->e + 12 * k, n->A + 36 * k, n->g + 6 * k);
 }
 
-static void normal_assemble_part(void *data, int half)
-{
-    const struct normal_args *n = data;
-    if (half == 0) {
-        for (int64_t k = 0; k < n->m; ++k)
-            assemble_diagonal_one(n->a[k], n->b[k], n->diag_start, n->A + 36 * k, n->A + 36 * k, n->g + 6 * k,
-                                  n->g + 6 * k, PAIR_SIGNS, n->values, n->gradient);
-    } else {
-        for (int64_t k = 0; k < n->m; ++k)
-            assemble_off_one(n->off[k], n->transposed[k], n->off_start, n->A + 36 * k, PAIR_SIGNS[2], n->values);
-    }
-}
-
 void pgo_chordal_normal_assemble(int64_t m, const int64_t *edge_i, const int64_t *edge_j, const double *R,
                                  const double *t, const double *e, const double *omega, const int64_t *a,
                                  const int64_t *b, const int64_t *off, const uint8_t *transposed,
@@ -765,10 +796,11 @@ void pgo_chordal_normal_assemble(int64_t m, const int64_t *edge_i, const int64_t
                                  double *A_stack, double *g_stack, int64_t parallel)
 {
     if (parallel && pgo_parallel_available()) {
-        struct normal_args n = {edge_i, edge_j, R, t, e, omega, a, b, off, transposed, diag_start, off_start,
-                                values, gradient, A_stack, g_stack, m};
+        struct normal_args n = {edge_i, edge_j, R, t, e, omega, A_stack, g_stack, m};
         run_halves(normal_blocks_part, &n, 1);
-        run_halves(normal_assemble_part, &n, 1);
+        struct assemble_args assemble = {a, b, off, transposed, diag_start, off_start, A_stack, A_stack, A_stack,
+                                         g_stack, g_stack, PAIR_SIGNS, values, gradient, m};
+        run_halves(assemble_part, &assemble, 1);
         return;
     }
     for (int64_t k = 0; k < m; ++k) {

@@ -95,12 +95,14 @@ class PoseGraph:
         ei_ids = np.asarray(edge_from_ids, dtype=np.int64).reshape(-1)
         ej_ids = np.asarray(edge_to_ids, dtype=np.int64).reshape(-1)
         m = ei_ids.shape[0]
-        R = np.array(rotations, dtype=float).reshape(n, 3, 3)
-        t = np.array(translations, dtype=float).reshape(n, 3)
+        # C order whatever the input's (a loader's column slices are strided): the kernels take C-contiguous
+        # arrays and would otherwise copy them on every call
+        R = np.array(rotations, dtype=float, order="C").reshape(n, 3, 3)
+        t = np.array(translations, dtype=float, order="C").reshape(n, 3)
         fixed_arr = np.array(fixed, dtype=bool).reshape(n)
-        ZR = np.array(measurement_rotations, dtype=float).reshape(m, 3, 3)
-        Zt = np.array(measurement_translations, dtype=float).reshape(m, 3)
-        info = np.array(information, dtype=float).reshape(m, 6, 6)
+        ZR = np.array(measurement_rotations, dtype=float, order="C").reshape(m, 3, 3)
+        Zt = np.array(measurement_translations, dtype=float, order="C").reshape(m, 3)
+        info = np.array(information, dtype=float, order="C").reshape(m, 6, 6)
         kind = (np.full(m, EDGE_KIND_OTHER, dtype=np.int8) if kinds is None
                 else np.array(kinds, dtype=np.int8).reshape(m))
         if ej_ids.shape[0] != m:

@@ -74,7 +74,7 @@ def _load() -> ctypes.CDLL | None:
     lib.pgo_canonical_information.restype = i64
     lib.pgo_project_information.argtypes = [i64, ptr, ptr, dbl, dbl, dbl, dbl, dbl, ptr, ptr]
     lib.pgo_project_information.restype = i64
-    lib.pgo_assemble_blocks.argtypes = [i64] + [ptr] * 14
+    lib.pgo_assemble_blocks.argtypes = [i64] + [ptr] * 14 + [i64]
     lib.pgo_assemble_blocks.restype = None
     lib.pgo_chordal_normal_assemble.argtypes = [i64] + [ptr] * 16 + [i64]
     lib.pgo_chordal_normal_assemble.restype = None
@@ -82,7 +82,7 @@ def _load() -> ctypes.CDLL | None:
     lib.pgo_set_parallel.restype = None
     lib.pgo_parallel_available.argtypes = []
     lib.pgo_parallel_available.restype = i64
-    lib.pgo_standard_normal_blocks.argtypes = [i64] + [ptr] * 11
+    lib.pgo_standard_normal_blocks.argtypes = [i64] + [ptr] * 11 + [i64]
     lib.pgo_standard_normal_blocks.restype = None
     return lib
 
@@ -359,7 +359,7 @@ def assemble_blocks(a: np.ndarray, b: np.ndarray, off: np.ndarray, transposed: n
         if not (out.flags.c_contiguous and out.dtype == np.float64):
             raise ValueError(f"assemble_blocks: {label} must be a contiguous float64 array")
     _LIB.pgo_assemble_blocks(m, *(x.ctypes.data for x in (*indices, H_ii, H_jj, H_ij, g_i, g_j, signs, values,
-                                                           gradient)))
+                                                           gradient)), _parallel(m))
 
 
 def _block_index_arguments(name: str, block_indices: tuple, m: int) -> tuple[np.ndarray, ...]:
@@ -416,5 +416,5 @@ def standard_normal_blocks(tA: np.ndarray, RE: np.ndarray, q: np.ndarray, ZR: np
             information=(information, (m, 6, 6)), e=(e, (m, 6)))
     out = [np.empty((m, 6, 6)) for _ in range(3)] + [np.empty((m, 6)) for _ in range(2)]
     _LIB.pgo_standard_normal_blocks(m, tA.ctypes.data, RE.ctypes.data, q.ctypes.data, ZR.ctypes.data,
-                                    information.ctypes.data, e.ctypes.data, *(a.ctypes.data for a in out))
+                                    information.ctypes.data, e.ctypes.data, *(a.ctypes.data for a in out), _parallel(m))
     return tuple(out)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import dataset_path
 
-from pgo_chordal import chordal_error, kernels, se3
+from pgo_chordal import chordal_error, kernels, se3, standard_error
 from pgo_chordal.chordal_error import relative_residuals
 from pgo_chordal.g2o_io import read_g2o
 from pgo_chordal.information import project_information_12d
@@ -222,9 +222,9 @@ def test_fused_chordal_assembly_is_blocks_then_assembly(rng):
 
 @pytest.mark.parametrize("m", [120, 121])
 def test_two_threads_give_the_serial_bits(rng, monkeypatch, m):
-    """The chordal evaluation and assembly on MKL's OpenMP runtime (two halves of the edges; then the diagonal
-    blocks on one thread and the off-diagonal ones on the other) against the same calls run serially: the same
-    bits, an odd edge count, gauge vertices and reversed edges included."""
+    """The chordal evaluation and assembly, the standard blocks and the assembly of blocks on MKL's OpenMP runtime
+    (two halves of the edges; the diagonal blocks on one thread and the off-diagonal ones on the other) against
+    the same calls run serially: the same bits, an odd edge count, gauge vertices and reversed edges included."""
     from pgo_chordal.linear_solver import _mkl_runtime, set_mkl_threads
     from pgo_chordal.normal_equations import NormalEquationsPattern
 
@@ -242,11 +242,15 @@ def test_two_threads_give_the_serial_bits(rng, monkeypatch, m):
     ZR, Zt = random_poses(rng, m)
     e = rng.normal(size=(m, 12))
 
+    RA, tA = kernels.relative_poses(R, t, i, j)
+    e6, RE, q = standard_error.relative_residuals(RA, tA, np.swapaxes(ZR, 1, 2), Zt)
+
     def run():
         assembled = kernels.chordal_normal_assemble(R, t, i, j, e, information, pattern.block_indices,
                                                     pattern.nnz_lower, pattern.dim)
-        return (*assembled, *kernels.chordal_evaluate(R, t, i, j, se3.flatten(ZR, Zt), information, ZR, Zt,
-                                                      information_6d))
+        evaluated = kernels.chordal_evaluate(R, t, i, j, se3.flatten(ZR, Zt), information, ZR, Zt, information_6d)
+        standard_blocks = kernels.standard_normal_blocks(tA, RE, q, ZR, information_6d, e6)
+        return (*assembled, *evaluated, *standard_blocks, *pattern.assemble(*standard_blocks))
 
     before = mkl.MKL_Get_Max_Threads()
     set_mkl_threads(2)
