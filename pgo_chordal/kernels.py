@@ -22,6 +22,12 @@
 * :func:`chordal_normal_assemble`: the chordal blocks and their assembly in one pass;
 * :func:`project_information`: the 12x12 information of every edge (``information.py``, set-up).
 
+Threads: from :data:`PARALLEL_FROM_EDGES` edges the chordal evaluation, the chordal and standard blocks
+and the assembly run on two threads of MKL's own OpenMP runtime (:func:`share_openmp_runtime`, set up by
+the PARDISO backend): the edges in two halves, the assembly split into diagonal and off-diagonal
+blocks. Each entry of ``H`` is summed in the same order as serially (the same bits); the chi2 is the
+sum of the two halves' sums whether or not a second thread runs them.
+
 Why: on a graph of a few thousand edges each numpy call costs little arithmetic but a pass over
 MB-sized temporaries (``Omega`` alone is 1.2 kB an edge); fused, an edge's data is read once. The
 numpy expressions stay the definition: every function here computes the same thing in numpy when
@@ -92,20 +98,20 @@ ACTIVE = "compiled" if _LIB is not None else "numpy"
 """``"compiled"`` when ``_kernels.c`` is used, ``"numpy"`` when the fallback is."""
 
 
-# Edges from which the chordal evaluation and assembly run their two halves on two threads (a parallel region
-# costs a few microseconds; below this the halves are too short to gain)
+# Edges from which the parallel kernels (module docstring) use two threads: a parallel region costs a few
+# microseconds, and below this the halves are too short to gain
 PARALLEL_FROM_EDGES = 1000
 _THREADS_LIBRARY: ctypes.CDLL | None = None  # MKL's runtime, asked how many threads it may use
 
 
 def share_openmp_runtime(mkl: ctypes.CDLL) -> bool:
-    """Run the chordal kernels' two halves on the OpenMP runtime of ``mkl`` (``mkl_rt``), when it is libiomp5.
+    """Run the parallel kernels' two halves on the OpenMP runtime of ``mkl`` (``mkl_rt``) when it is libiomp5.
 
-    After every PARDISO call MKL's worker thread spins on the other core waiting for its next parallel region;
-    a thread of our own would share that core with it, a region on the same runtime starts on it at once. The
-    kernels then use two threads while MKL may use two or more (``MKL_NUM_THREADS``, ``set_mkl_threads``).
-    Returns whether the runtime was found (MKL's GNU or sequential threading layers: not; the kernels run
-    serially, with the same results).
+    After every PARDISO call MKL's worker thread spins on the other core (``KMP_BLOCKTIME``) waiting for its
+    next parallel region; a thread of our own would share that core with it, a region on the same runtime
+    starts on it at once. The kernels use two threads while MKL may use two or more (``MKL_NUM_THREADS``,
+    ``set_mkl_threads``: one thread keeps them serial). Returns whether the runtime was found (not with MKL's
+    GNU or sequential threading layers: the kernels then run serially, with the same results). Idempotent.
     """
     global _THREADS_LIBRARY
     if _LIB is None:

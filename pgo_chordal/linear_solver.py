@@ -11,6 +11,7 @@ Backends (``auto`` takes the first available, in this order):
   threads (``MKL_NUM_THREADS``; default: the physical cores). Analysis (minimum-degree
   ordering, symbolic factorisation) once per pattern, then numeric factorisations only.
   In ``pgo-chordal bench`` it factorises 2-3.5x faster than CHOLMOD on the public datasets.
+  Its OpenMP runtime also runs the per-edge kernels' second thread (``kernels.share_openmp_runtime``).
 * ``cholmod`` -- supernodal CHOLMOD through ``cvxopt`` (used when installed): the
   symbolic factorisation (AMD ordering) is computed once and reused.
 * ``splu`` -- scipy's SuperLU, the fallback. The ``MMD_AT_PLUS_A`` column ordering of

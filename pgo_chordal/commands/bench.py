@@ -192,10 +192,15 @@ def machine_report() -> dict:
             versions[name] = version(name)
         except Exception:  # a missing package is just not reported
             versions[name] = None
-    from ..kernels import ACTIVE as kernels
+    from .. import kernels as per_edge
+    from ..linear_solver import _mkl_runtime
 
+    mkl = _mkl_runtime()
+    threads = (f"two threads from {per_edge.PARALLEL_FROM_EDGES} edges (MKL's OpenMP runtime)"
+               if mkl is not None and per_edge.share_openmp_runtime(mkl) and mkl.MKL_Get_Max_Threads() >= 2
+               else "one thread")
     return {"nproc": command("nproc"), "lscpu": lines, "python": platform.python_version(),
-            "load_average": os.getloadavg(), "versions": versions, "kernels": kernels}
+            "load_average": os.getloadavg(), "versions": versions, "kernels": f"{per_edge.ACTIVE}, {threads}"}
 
 
 # --------------------------------------------------------------------------- synthetic graphs
