@@ -671,8 +671,6 @@ void pgo_standard_normal_blocks(int64_t m, const double *tA, const double *RE, c
     run_halves(standard_normal_part, &args, parallel);
 }
 
-/* out[targets[k, p]] += signs[p] x[k] for every part p whose target is not -1 (normal_equations' scatter
- * operators: the same sums, in the same order per output entry as the CSC mat-vec). targets is (n, parts). */
 /* The assembly of per-edge blocks into H's lower CSC values and the gradient (normal_equations.assemble): per edge
  * its free vertex indices a, b (-1: gauge), its off-diagonal block o (-1: none) and whether H_ij lands in it
  * transposed; diag_start / off_start (per block, 6) where each block column starts in values. A diagonal block's

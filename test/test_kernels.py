@@ -194,18 +194,23 @@ def test_compiled_scatter_assembles_what_the_sparse_operators_do(rng, monkeypatc
             np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-13)
 
 
-def test_fused_chordal_assembly_is_blocks_then_assembly(rng):
-    """One pass (blocks straight into H) against the two calls it fuses: the same bits, gauge vertices and
-    reversed edges included; and against the numpy path's operators to rounding."""
+def graph_with_gauges_and_reversed_edges(rng, n: int, m: int) -> tuple:
+    """``(R, t, edge_i, edge_j, pattern, information_12d)``: random poses, ``m`` edges of which the last 10
+    reverse earlier ones, gauge vertices 0 and 7, random SPD 12x12 informations."""
     from pgo_chordal.normal_equations import NormalEquationsPattern
 
-    n, m = 30, 120
     R, t = random_poses(rng, n)
     i, j = random_edges(rng, n, m - 10)
     i, j = np.concatenate([i, j[:10]]), np.concatenate([j, i[:10]])
-    pattern = NormalEquationsPattern(n, i, j, np.array([0, 7]))
     A = rng.normal(size=(m, 12, 12))
-    information = A @ np.swapaxes(A, 1, 2)
+    return R, t, i, j, NormalEquationsPattern(n, i, j, np.array([0, 7])), A @ np.swapaxes(A, 1, 2)
+
+
+def test_fused_chordal_assembly_is_blocks_then_assembly(rng):
+    """One pass (blocks straight into H) against the two calls it fuses: the same bits, gauge vertices and
+    reversed edges included; and against the numpy path's operators to rounding."""
+    m = 120
+    R, t, i, j, pattern, information = graph_with_gauges_and_reversed_edges(rng, 30, m)
     e = rng.normal(size=(m, 12))
     fused = kernels.chordal_normal_assemble(R, t, i, j, e, information, pattern.block_indices, pattern.nnz_lower,
                                             pattern.dim)
@@ -226,17 +231,10 @@ def test_two_threads_give_the_serial_bits(rng, monkeypatch, m):
     (two halves of the edges; the diagonal blocks on one thread and the off-diagonal ones on the other) against
     the same calls run serially: the same bits, an odd edge count, gauge vertices and reversed edges included."""
     from pgo_chordal.linear_solver import _mkl_runtime, set_mkl_threads
-    from pgo_chordal.normal_equations import NormalEquationsPattern
 
     mkl = _mkl_runtime()
     assert mkl is not None and kernels.share_openmp_runtime(mkl)
-    n = 30
-    R, t = random_poses(rng, n)
-    i, j = random_edges(rng, n, m - 10)
-    i, j = np.concatenate([i, j[:10]]), np.concatenate([j, i[:10]])
-    pattern = NormalEquationsPattern(n, i, j, np.array([0, 7]))
-    A = rng.normal(size=(m, 12, 12))
-    information = A @ np.swapaxes(A, 1, 2)
+    R, t, i, j, pattern, information = graph_with_gauges_and_reversed_edges(rng, 30, m)
     A6 = rng.normal(size=(m, 6, 6))
     information_6d = A6 @ np.swapaxes(A6, 1, 2) + np.eye(6)
     ZR, Zt = random_poses(rng, m)
