@@ -135,29 +135,39 @@ double pgo_quadratic_sum(int64_t m, int64_t d, const double *e, const double *om
     return total;
 }
 
-/* e^T omega e of the standard error e = (t_E, q_E,xyz), E = Z^-1 A (standard_error.relative_residuals +
- * solver._chi2) of one edge whose error rotation has trace > 0, where the quaternion is the w branch
- * w = sqrt(1 + trace) / 2, v = vee(R - R^T) / (4 w), normalised (standard_error._error_quaternion). Returns 0
- * and sets *slow for the other edges, which the caller adds from the general routine. */
-static inline double standard_chi2_one(const double *A, const double *tA, const double *Z, const double *Zt,
-                                       const double *O, uint8_t *slow)
+/* The standard error of one edge from its relative pose A (standard_error.relative_residuals): E = Z^-1 A as
+ * R_E = Z^T R_A (RE, row-major) and t_E = Z^T (t_A - t_Z), and, where trace(R_E) > 0, the quaternion of the w
+ * branch w = sqrt(1 + trace) / 2, v = vee(R - R^T) / (4 w), normalised (standard_error._error_quaternion) into
+ * q = (v, w) and e = (t_E, v). Returns 1 (slow: q and e[3..5] not written) for the other edges, whose
+ * quaternion the caller takes from the general routine. */
+static inline int standard_error_one(const double *A, const double *tA, const double *Z, const double *Zt,
+                                     double *RE, double *q, double *e)
 {
-    double E[3][3], e[6];
     for (int r = 0; r < 3; ++r)
         for (int c = 0; c < 3; ++c)
-            E[r][c] = Z[r] * A[c] + Z[3 + r] * A[3 + c] + Z[6 + r] * A[6 + c];
-    const double trace = E[0][0] + E[1][1] + E[2][2];
-    *slow = !(trace > 0.0);
-    if (*slow)
-        return 0.0;
+            RE[3 * r + c] = Z[r] * A[c] + Z[3 + r] * A[3 + c] + Z[6 + r] * A[6 + c];
     const double d0 = tA[0] - Zt[0], d1 = tA[1] - Zt[1], d2 = tA[2] - Zt[2];
     for (int r = 0; r < 3; ++r)
         e[r] = Z[r] * d0 + Z[3 + r] * d1 + Z[6 + r] * d2;
+    const double trace = RE[0] + RE[4] + RE[8];
+    if (!(trace > 0.0))
+        return 1;
     const double w = 0.5 * sqrt(1.0 + trace), scale = 0.25 / w;
-    const double x = (E[2][1] - E[1][2]) * scale, y = (E[0][2] - E[2][0]) * scale, z = (E[1][0] - E[0][1]) * scale;
+    const double x = (RE[7] - RE[5]) * scale, y = (RE[2] - RE[6]) * scale, z = (RE[3] - RE[1]) * scale;
     const double norm = sqrt(x * x + y * y + z * z + w * w);
-    e[3] = x / norm, e[4] = y / norm, e[5] = z / norm;
-    return quadratic_form(6, O, e);
+    q[0] = x / norm, q[1] = y / norm, q[2] = z / norm, q[3] = w / norm;
+    e[3] = q[0], e[4] = q[1], e[5] = q[2];
+    return 0;
+}
+
+/* e^T omega e of the standard error of one edge (standard_error_one + solver._chi2). Returns 0 and sets *slow
+ * for the edges standard_error_one leaves to the general routine. */
+static inline double standard_chi2_one(const double *A, const double *tA, const double *Z, const double *Zt,
+                                       const double *O, uint8_t *slow)
+{
+    double RE[9], q[4], e[6];
+    *slow = (uint8_t)standard_error_one(A, tA, Z, Zt, RE, q, e);
+    return *slow ? 0.0 : quadratic_form(6, O, e);
 }
 
 /* sum of standard_chi2_one over the edges (slow[] flags the ones left out). */
@@ -218,6 +228,45 @@ double pgo_chordal_evaluate(int64_t m, const int64_t *edge_i, const int64_t *edg
     run_halves(evaluate_part, &args, parallel);
     *standard = args.standard[0] + args.standard[1];
     return args.chordal[0] + args.chordal[1];
+}
+
+/* One pass of the standard solver's evaluation (solver._Problem.evaluate): per edge the relative pose (RA, tA),
+ * standard_error_one (R_E, q_E, e) and e^T omega e. slow[] flags the edges whose q_E, e[3..5] and chi2 the caller
+ * computes with the general routine (RA, tA, R_E and e[0..2] are written for all). Returns the chi2 of the others,
+ * the sum of the two halves' sums (run_halves). */
+struct standard_evaluate_args {
+    const int64_t *edge_i, *edge_j;
+    const double *R, *t, *ZR, *Zt, *omega;
+    double *RA, *tA, *e, *RE, *q;
+    uint8_t *slow;
+    int64_t m;
+    double chi2[2];
+};
+
+static void standard_evaluate_part(void *data, int half)
+{
+    struct standard_evaluate_args *a = data;
+    int64_t lo, hi;
+    half_range(a->m, half, &lo, &hi);
+    double chi2 = 0.0;
+    for (int64_t k = lo; k < hi; ++k) {
+        double *A = a->RA + 9 * k, *ta = a->tA + 3 * k, *ek = a->e + 6 * k;
+        relative_one(a->R + 9 * a->edge_i[k], a->t + 3 * a->edge_i[k], a->R + 9 * a->edge_j[k],
+                     a->t + 3 * a->edge_j[k], A, ta);
+        a->slow[k] = (uint8_t)standard_error_one(A, ta, a->ZR + 9 * k, a->Zt + 3 * k, a->RE + 9 * k, a->q + 4 * k, ek);
+        if (!a->slow[k])
+            chi2 += quadratic_form(6, a->omega + 36 * k, ek);
+    }
+    a->chi2[half] = chi2;
+}
+
+double pgo_standard_evaluate(int64_t m, const int64_t *edge_i, const int64_t *edge_j, const double *R, const double *t,
+                             const double *ZR, const double *Zt, const double *omega, double *RA, double *tA, double *e,
+                             double *RE, double *q, uint8_t *slow, int64_t parallel)
+{
+    struct standard_evaluate_args args = {edge_i, edge_j, R, t, ZR, Zt, omega, RA, tA, e, RE, q, slow, m, {0.0, 0.0}};
+    run_halves(standard_evaluate_part, &args, parallel);
+    return args.chi2[0] + args.chi2[1];
 }
 
 /* X = K O K^T with K = blockdiag(R x4) (information._rotate_blocks): the 16 3x3 blocks B of the canonical

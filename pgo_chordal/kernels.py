@@ -13,6 +13,8 @@
   run reports every iteration);
 * :func:`chordal_evaluate`: the three above and the chordal residual in one pass (a chordal
   iteration's evaluation of its new estimate);
+* :func:`standard_evaluate`: the same for the standard error (relative poses, residual, error
+  rotation and quaternion, chi2);
 * :func:`rotate_information`: the 12x12 information in each measurement's frame
   (``information._rotate_blocks``, set-up);
 * :func:`standard_normal_blocks`: the five per-edge blocks of the standard error
@@ -22,7 +24,7 @@
 * :func:`chordal_normal_assemble`: the chordal blocks and their assembly in one pass;
 * :func:`project_information`: the 12x12 information of every edge (``information.py``, set-up).
 
-Threads: from :data:`PARALLEL_FROM_EDGES` edges the chordal evaluation, the chordal and standard blocks
+Threads: from :data:`PARALLEL_FROM_EDGES` edges both evaluations, the chordal and standard blocks
 and the assembly run on two threads of MKL's own OpenMP runtime (:func:`share_openmp_runtime`, set up by
 the PARDISO backend): the edges in two halves, the assembly split into diagonal and off-diagonal
 blocks. Each entry of ``H`` is summed in the same order as serially (the same bits); the chi2 is the
@@ -46,7 +48,8 @@ import numpy as np
 
 __all__ = ["ACTIVE", "PARALLEL_FROM_EDGES", "assemble_blocks", "chordal_evaluate", "chordal_normal_assemble",
            "chordal_normal_blocks", "chordal_retract", "project_information", "quadratic_sum", "relative_poses",
-           "rotate_information", "share_openmp_runtime", "standard_chi2_of_relative", "standard_normal_blocks"]
+           "rotate_information", "share_openmp_runtime", "standard_chi2_of_relative", "standard_evaluate",
+           "standard_normal_blocks"]
 
 
 def _load() -> ctypes.CDLL | None:
@@ -73,6 +76,8 @@ def _load() -> ctypes.CDLL | None:
     lib.pgo_standard_chi2.restype = ctypes.c_double
     lib.pgo_chordal_evaluate.argtypes = [i64] + [ptr] * 14 + [i64]
     lib.pgo_chordal_evaluate.restype = ctypes.c_double
+    lib.pgo_standard_evaluate.argtypes = [i64] + [ptr] * 13 + [i64]
+    lib.pgo_standard_evaluate.restype = ctypes.c_double
     lib.pgo_rotate_information.argtypes = [i64, ptr, ptr, ptr, ptr]
     lib.pgo_rotate_information.restype = None
     dbl = ctypes.c_double
@@ -288,6 +293,38 @@ def chordal_evaluate(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: n
                                                                       ZR, Zt, information_6d, RA, tA, e, slow,
                                                                       standard)), _parallel(m))
     return RA, tA, e, float(chordal), float(standard[0] + _slow_standard_chi2(slow, RA, tA, ZR, Zt, information_6d))
+
+
+def standard_evaluate(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray, ZR: np.ndarray,
+                      Zt: np.ndarray, information: np.ndarray, use_compiled: bool = True) -> tuple:
+    """``(RA, tA, e, R_E, q_E, chi2)`` of the standard error at the vertex poses ``R (N,3,3)``, ``t (N,3)``.
+
+    :func:`relative_poses`, :func:`pgo_chordal.standard_error.relative_residuals` (with ``Z_R^T``) and the
+    chi2 ``sum e^T Omega e``: what a standard iteration evaluates at a new estimate, compiled as one pass.
+    Error rotations of 120 degrees or more (``trace(R_E) <= 0``) get their quaternion from the general
+    routine, as in numpy.
+    """
+    from .standard_error import relative_residuals
+
+    m = len(edge_i)
+    if _LIB is None or not use_compiled:
+        RA, tA = relative_poses(R, t, edge_i, edge_j, use_compiled=False)
+        e, RE, q = relative_residuals(RA, tA, np.swapaxes(ZR, -1, -2), Zt)
+        return RA, tA, e, RE, q, quadratic_sum(e, information, use_compiled=False)
+    R, t, edge_i, edge_j, ZR, Zt, information = (_f64(R), _f64(t), _i64(edge_i), _i64(edge_j), _f64(ZR), _f64(Zt),
+                                                 _f64(information))
+    _shapes("standard_evaluate", R=(R, (-1, 3, 3)), t=(t, (R.shape[0], 3)), edge_j=(edge_j, (m,)),
+            ZR=(ZR, (m, 3, 3)), Zt=(Zt, (m, 3)), information=(information, (m, 6, 6)))
+    _indices("standard_evaluate", R.shape[0], edge_i, edge_j)
+    RA, tA, e, RE, q = np.empty((m, 3, 3)), np.empty((m, 3)), np.empty((m, 6)), np.empty((m, 3, 3)), np.empty((m, 4))
+    slow = np.empty(m, dtype=np.uint8)
+    chi2 = _LIB.pgo_standard_evaluate(m, *(x.ctypes.data for x in (edge_i, edge_j, R, t, ZR, Zt, information, RA, tA,
+                                                                    e, RE, q, slow)), _parallel(m))
+    if slow.any():
+        k = slow.astype(bool)
+        e[k], RE[k], q[k] = relative_residuals(RA[k], tA[k], np.swapaxes(ZR[k], -1, -2), Zt[k])
+        chi2 += quadratic_sum(e[k], information[k], use_compiled=False)
+    return RA, tA, e, RE, q, float(chi2)
 
 
 def rotate_information(omega0: np.ndarray, index: np.ndarray, R: np.ndarray, use_compiled: bool = True) -> np.ndarray:

@@ -227,9 +227,10 @@ class _Problem:
                 R, t, self._edge_i, self._edge_j, self._Z_flat, self.information, self.graph.measurement_rotations,
                 self._Zt, self.graph.information)
             return _State(R, t, None, None, None, RA, tA, e, chi2, standard_chi2=standard_chi2)
-        RA, tA = kernels.relative_poses(R, t, self._edge_i, self._edge_j)
-        standard = standard_error.relative_residuals(RA, tA, self._ZRt, self._Zt)
-        return _State(R, t, None, None, None, RA, tA, standard[0], _chi2(standard[0], self.information), standard)
+        RA, tA, e, RE, q, chi2 = kernels.standard_evaluate(R, t, self._edge_i, self._edge_j,
+                                                           self.graph.measurement_rotations, self._Zt,
+                                                           self.information)
+        return _State(R, t, None, None, None, RA, tA, e, chi2, (e, RE, q))
 
     def state_standard_chi2(self, state: _State) -> float:
         if self.error == "standard":

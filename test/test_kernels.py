@@ -120,6 +120,24 @@ def test_chordal_evaluate_is_the_evaluation_in_one_pass(rng):
     assert np.sum(trace > 0) > 50 and np.sum(trace <= 0) > 50
 
 
+def test_standard_evaluate_is_the_evaluation_in_one_pass(rng):
+    """Relative poses, the standard residual, error rotation and quaternion, and the chi2 against numpy, with
+    error rotations on both sides of 120 degrees (the C pass leaves those to the general routine)."""
+    R, t = random_poses(rng, 60)
+    i, j = random_edges(rng, 60, 400)
+    ZR, Zt = random_poses(rng, 400)
+    A6 = rng.normal(size=(400, 6, 6))
+    information = A6 @ np.swapaxes(A6, 1, 2) + np.eye(6)
+    ours = kernels.standard_evaluate(R, t, i, j, ZR, Zt, information)
+    reference = kernels.standard_evaluate(R, t, i, j, ZR, Zt, information, use_compiled=False)
+    for a, b in zip(ours[:5], reference[:5]):
+        assert relative_max(a, b) < 1e-13
+    assert ours[5] == pytest.approx(reference[5], rel=1e-13)
+    np.testing.assert_allclose(reference[2], standard_error.residuals(R[i], t[i], R[j], t[j], ZR, Zt), atol=1e-13)
+    trace = np.trace(ours[3], axis1=1, axis2=2)
+    assert np.sum(trace > 0) > 50 and np.sum(trace <= 0) > 50
+
+
 def test_rotate_information_is_the_block_rotation(rng):
     A = rng.normal(size=(3, 12, 12))
     omega0 = A @ np.swapaxes(A, 1, 2)
@@ -227,7 +245,7 @@ def test_fused_chordal_assembly_is_blocks_then_assembly(rng):
 
 @pytest.mark.parametrize("m", [120, 121])
 def test_two_threads_give_the_serial_bits(rng, monkeypatch, m):
-    """The chordal evaluation and assembly, the standard blocks and the assembly of blocks on MKL's OpenMP runtime
+    """Both evaluations, the chordal assembly, the standard blocks and the assembly of blocks on MKL's OpenMP runtime
     (two halves of the edges; the diagonal blocks on one thread and the off-diagonal ones on the other) against
     the same calls run serially: the same bits, an odd edge count, gauge vertices and reversed edges included."""
     from pgo_chordal.linear_solver import _mkl_runtime, set_mkl_threads
@@ -248,7 +266,8 @@ def test_two_threads_give_the_serial_bits(rng, monkeypatch, m):
                                                     pattern.nnz_lower, pattern.dim)
         evaluated = kernels.chordal_evaluate(R, t, i, j, se3.flatten(ZR, Zt), information, ZR, Zt, information_6d)
         standard_blocks = kernels.standard_normal_blocks(tA, RE, q, ZR, information_6d, e6)
-        return (*assembled, *evaluated, *standard_blocks, *pattern.assemble(*standard_blocks))
+        standard_evaluated = kernels.standard_evaluate(R, t, i, j, ZR, Zt, information_6d)
+        return (*assembled, *evaluated, *standard_blocks, *pattern.assemble(*standard_blocks), *standard_evaluated)
 
     before = mkl.MKL_Get_Max_Threads()
     set_mkl_threads(2)
