@@ -42,6 +42,7 @@ from __future__ import annotations
 import ctypes
 import importlib.machinery
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +63,18 @@ def _load() -> ctypes.CDLL | None:
             break
     else:
         return None
-    lib = ctypes.CDLL(str(path))
+    try:
+        return _bind(ctypes.CDLL(str(path)))
+    except (OSError, AttributeError) as exc:
+        # a build left over from an older source tree (a missing entry point) would otherwise make the
+        # package unimportable; the numpy definitions compute the same
+        warnings.warn(f"{path}: compiled kernels not usable ({exc}); rebuild them (pip install -e . or python "
+                      "setup.py build_ext --inplace). Using the numpy kernels.", RuntimeWarning, stacklevel=2)
+        return None
+
+
+def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
+    """``lib`` with the signatures of every entry point declared (AttributeError: one is missing)."""
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     lib.pgo_relative_poses.argtypes = [i64, ptr, ptr, ptr, ptr, ptr, ptr]
     lib.pgo_relative_poses.restype = None

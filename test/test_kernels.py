@@ -40,6 +40,18 @@ def test_the_extension_is_built_and_used():
     assert kernels.ACTIVE == "compiled"
 
 
+def test_a_stale_build_falls_back_to_numpy_with_a_warning(monkeypatch):
+    """A compiled library without one of the entry points (built from an older source tree) must not make the
+    package unimportable: a warning naming the file and the fix, and the numpy kernels."""
+    class Stale:
+        def __getattr__(self, name):
+            raise AttributeError(f"undefined symbol: {name}")
+
+    monkeypatch.setattr(kernels.ctypes, "CDLL", lambda path: Stale())
+    with pytest.warns(RuntimeWarning, match=r"_kernels.*rebuild"):
+        assert kernels._load() is None
+
+
 def test_relative_poses(rng):
     R, t = random_poses(rng, 50)
     i, j = random_edges(rng, 50, 300)
