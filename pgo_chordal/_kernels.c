@@ -143,12 +143,7 @@ double pgo_quadratic_sum(int64_t m, int64_t d, const double *e, const double *om
 static inline int standard_error_one(const double *A, const double *tA, const double *Z, const double *Zt,
                                      double *RE, double *q, double *e)
 {
-    for (int r = 0; r < 3; ++r)
-        for (int c = 0; c < 3; ++c)
-            RE[3 * r + c] = Z[r] * A[c] + Z[3 + r] * A[3 + c] + Z[6 + r] * A[6 + c];
-    const double d0 = tA[0] - Zt[0], d1 = tA[1] - Zt[1], d2 = tA[2] - Zt[2];
-    for (int r = 0; r < 3; ++r)
-        e[r] = Z[r] * d0 + Z[3 + r] * d1 + Z[6 + r] * d2;
+    relative_one(Z, Zt, A, tA, RE, e);  /* Z^-1 A is the relative pose of Z and A */
     const double trace = RE[0] + RE[4] + RE[8];
     if (!(trace > 0.0))
         return 1;
