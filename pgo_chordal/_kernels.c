@@ -31,7 +31,7 @@ void pgo_set_parallel(void *parallel, void *thread_num, void *num_threads)
     omp_num_threads = (omp_query_fn)num_threads;
 }
 
-int64_t pgo_parallel_available(void)
+static int parallel_available(void)
 {
     return gomp_parallel != NULL && omp_thread_num != NULL && omp_num_threads != NULL;
 }
@@ -56,7 +56,7 @@ static void run_half(void *data)
 /* part(args, 0) and part(args, 1), on two threads when parallel != 0 and the runtime is set. */
 static void run_halves(void (*part)(void *, int), void *args, int64_t parallel)
 {
-    if (parallel && pgo_parallel_available()) {
+    if (parallel && parallel_available()) {
         struct halves h = {part, args};
         gomp_parallel(run_half, &h, 2, 0);
     } else {
@@ -837,7 +837,7 @@ void pgo_chordal_normal_assemble(int64_t m, const int64_t *edge_i, const int64_t
                                  const int64_t *diag_start, const int64_t *off_start, double *values, double *gradient,
                                  double *A_stack, double *g_stack, int64_t parallel)
 {
-    if (parallel && pgo_parallel_available()) {
+    if (parallel && parallel_available()) {
         struct normal_args n = {edge_i, edge_j, R, t, e, omega, A_stack, g_stack, m};
         run_halves(normal_blocks_part, &n, 1);
         struct assemble_args assemble = {a, b, off, transposed, diag_start, off_start, A_stack, A_stack, A_stack,

@@ -103,8 +103,6 @@ def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.pgo_chordal_normal_assemble.restype = None
     lib.pgo_set_parallel.argtypes = [ptr, ptr, ptr]
     lib.pgo_set_parallel.restype = None
-    lib.pgo_parallel_available.argtypes = []
-    lib.pgo_parallel_available.restype = i64
     lib.pgo_standard_normal_blocks.argtypes = [i64] + [ptr] * 11 + [i64]
     lib.pgo_standard_normal_blocks.restype = None
     return lib
