@@ -91,3 +91,26 @@ def test_synthetic_graph_is_deterministic_and_connected():
     np.testing.assert_array_equal(a.edge_j, b.edge_j)
     assert a.num_vertices == 600 and a.num_edges > 600  # odometry chain plus loop closures
     assert np.all(a.edge_i < a.edge_j)
+
+
+def test_scaling_slopes_and_the_factorisation_bound():
+    """Power laws put into the summary come out as its slopes; the bound uses the large end's factorisation."""
+    from pgo_chordal.commands.bench import Measurement, summarise
+
+    sizes = {"synthetic-10k": 1.0, "synthetic-50k": 5.0, "synthetic-200k": 20.0}
+    measurements = []
+    for dataset, scale in sizes.items():
+        edges, fill = int(10_000 * scale), 4.0 * scale ** 0.25  # edges x fill grows as scale^1.25
+        ms = 40.0 * (edges * fill / 40_000.0) ** 1.2
+        factorize = 0.2 * ms if scale == 1.0 else 0.7 * ms
+        result = {"repeats": [[ms / 1e3] * 3], "split": {"linearize": 0.1 * ms / 1e3, "factorize": factorize / 1e3,
+                                                         "solve": 0.0, "rest": 0.0},
+                  "final_chi2": 1.0, "peak_rss_mib": 1.0, "rss_before_mib": 0.0, "vertices": edges, "edges": edges,
+                  "fill": {"ratio": fill, "nnz_l": 1, "factor_mflop": int(1e9 * scale ** 1.5)}}
+        measurements.append(Measurement(dataset, "periter", "ours-chordal-gn", "file", result))
+    (row,) = summarise(measurements, 1e-3)["scaling"]
+    assert row["slope_vs_edges_x_fill"] == pytest.approx(1.2)
+    assert row["slope_vs_edges"] == pytest.approx(1.2 * 1.25)
+    assert row["slope_vs_factor_flops"] == pytest.approx(1.2 * 1.25 / 1.5)
+    # 0.7 of the large end's iteration against all of the small end's: 1.2 + log(0.7) / log(work ratio)
+    assert row["slope_bound_factorisation_only"] == pytest.approx(1.2 + np.log(0.7) / np.log(20.0 ** 1.25))

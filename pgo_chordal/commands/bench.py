@@ -754,6 +754,11 @@ def summarise(measurements: list[Measurement], tolerance: float) -> dict:
         row["slope_vs_edges_x_fill"] = _slope(work, [p[1] for p in pts])
         row["slope_vs_factor_flops"] = _slope([ours.get(p[2], {}).get("factor_mflop") or 0 for p in pts],
                                               [p[1] for p in pts])
+        # what the slope vs edges x fill would be if everything at the large end but the factorisation
+        # took no time: a lower bound that no speed-up of the per-edge work can get under
+        largest = next((r for r in synthetic if r["solver"] == solver and r["dataset"] == pts[-1][2]), {})
+        row["slope_bound_factorisation_only"] = (
+            _slope([work[0], work[-1]], [pts[0][1], largest["factorize_ms"]]) if largest.get("factorize_ms") else None)
         scaling.append(row)
     return {"periter": periter, "tts": tts, "conversion": checks, "scaling": scaling, "tolerance": tolerance}
 
@@ -835,12 +840,16 @@ def render_markdown(header: dict, tables: dict) -> str:
             "iteration grows with the factorisation's work, which edges x fill does not measure).", ""]
     if tables["scaling"]:
         lines += ["## Scaling on the synthetic graphs (log-log slope of ms/iteration)", "",
-                  "| solver | from | to | slope vs edges | slope vs edges × fill | slope vs factorisation flops |",
-                  "| --- | --- | --- | --- | --- | --- |"]
+                  "| solver | from | to | slope vs edges | slope vs edges × fill | slope vs factorisation flops | "
+                  "bound: factorisation alone at the large end |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
         for r in tables["scaling"]:
             lines.append(f"| {r['solver']} | {r['from']} | {r['to']} | {_fmt(r['slope_vs_edges'], '.2f')} | "
-                         f"{_fmt(r['slope_vs_edges_x_fill'], '.2f')} | {_fmt(r.get('slope_vs_factor_flops'), '.2f')} |")
-        lines.append("")
+                         f"{_fmt(r['slope_vs_edges_x_fill'], '.2f')} | {_fmt(r.get('slope_vs_factor_flops'), '.2f')} | "
+                         f"{_fmt(r.get('slope_bound_factorisation_only'), '.2f')} |")
+        lines += ["", "The bound is the slope vs edges × fill between the whole iteration at the small end and the "
+                  "factorisation alone at the large end: the slope if everything else at the large end took no "
+                  "time (g2o: its whole linear solve).", ""]
     if tables["tts"]:
         lines += [f"## Time to solution (standard chi2 within {100 * tables['tolerance']:g}% of the best any solver "
                   "reached)", "",
