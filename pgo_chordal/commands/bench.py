@@ -121,6 +121,7 @@ def _rerender(source: Path, out: Path) -> int:
     header, tables = saved["header"], saved["tables"]
     for dataset in dict.fromkeys(r["dataset"] for r in tables["tts"]):
         tts_ratios([r for r in tables["tts"] if r["dataset"] == dataset])
+    tables["scaling"] = scaling_rows(tables["periter"])
     header["rerendered"] = f"{source} re-rendered on {time.strftime('%Y-%m-%d %H:%M:%S')}"
     out.mkdir(parents=True, exist_ok=True)
     _write_outputs(out, header, tables)
@@ -677,7 +678,7 @@ def _ratio(a: float | None, b: float | None) -> float | None:
 
 def summarise(measurements: list[Measurement], tolerance: float) -> dict:
     """Per-iteration, split and time-to-solution rows (plain dicts, the CSV/Markdown source)."""
-    periter, tts, checks, scaling = [], [], [], []
+    periter, tts, checks = [], [], []
     datasets = list(dict.fromkeys(m.dataset for m in measurements))
     for dataset in datasets:
         rows = {}
@@ -740,6 +741,13 @@ def summarise(measurements: list[Measurement], tolerance: float) -> dict:
             median_without = statistics.median(without_init) if without_init else math.inf
             row["tts_without_init_s"] = median_without if math.isfinite(median_without) else None
         tts += tts_ratios(list(dataset_rows.values()))
+    return {"periter": periter, "tts": tts, "conversion": checks, "scaling": scaling_rows(periter),
+            "tolerance": tolerance}
+
+
+def scaling_rows(periter: list[dict]) -> list[dict]:
+    """Log-log slopes of ms/iteration over the synthetic graphs, per solver (needs two sizes)."""
+    scaling = []
     synthetic = [r for r in periter if r["dataset"] in SYNTHETIC_SIZES and r.get("ms_per_iteration")]
     for solver in ("ours-chordal-gn", "ours-standard-gn", "g2o-gn", "gtsam-gn"):
         pts = sorted((SYNTHETIC_SIZES[r["dataset"]], r["ms_per_iteration"], r["dataset"]) for r in synthetic
@@ -757,10 +765,11 @@ def summarise(measurements: list[Measurement], tolerance: float) -> dict:
         # what the slope vs edges x fill would be if everything at the large end but the factorisation
         # took no time: a lower bound that no speed-up of the per-edge work can get under
         largest = next((r for r in synthetic if r["solver"] == solver and r["dataset"] == pts[-1][2]), {})
+        factorisation = largest.get("factorize_ms", largest.get("linear_solver_ms"))
         row["slope_bound_factorisation_only"] = (
-            _slope([work[0], work[-1]], [pts[0][1], largest["factorize_ms"]]) if largest.get("factorize_ms") else None)
+            _slope([work[0], work[-1]], [pts[0][1], factorisation]) if factorisation else None)
         scaling.append(row)
-    return {"periter": periter, "tts": tts, "conversion": checks, "scaling": scaling, "tolerance": tolerance}
+    return scaling
 
 
 def tts_ratios(rows: list[dict]) -> list[dict]:
