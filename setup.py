@@ -9,6 +9,7 @@ rosbag2 bag directories stay whole) and the marker
 
 from __future__ import annotations
 
+import hashlib
 import re
 from pathlib import Path
 
@@ -44,6 +45,12 @@ def tree_data_files(source: str, destination: str) -> list[tuple[str, list[str]]
     return sorted(by_directory.items())
 
 
+def kernels_source_stamp() -> str:
+    """The first 16 hex digits of ``_kernels.c``'s sha256, compiled in: ``kernels.py`` tells a stale build by it."""
+    source = HERE / PACKAGE / "_kernels.c"
+    return hashlib.sha256(source.read_bytes()).hexdigest()[:16] if source.is_file() else "unstamped"
+
+
 setup(
     name=PACKAGE,
     version=read_version(),
@@ -64,6 +71,7 @@ setup(
     # the inner loop's per-edge kernels (pgo_chordal/kernels.py); optional: without a C compiler the
     # package installs and runs on its numpy fallback
     ext_modules=[Extension(f"{PACKAGE}._kernels", [f"{PACKAGE}/_kernels.c"], extra_compile_args=["-O3"],
+                           define_macros=[("PGO_KERNELS_SOURCE_STAMP", f'"{kernels_source_stamp()}"')],
                            optional=True)],
     zip_safe=False,
     entry_points={

@@ -853,6 +853,14 @@ void pgo_chordal_normal_assemble(int64_t m, const int64_t *edge_i, const int64_t
     }
 }
 
+/* The first 16 hex digits of this file's sha256 when it was built (setup.py defines it): kernels.py compares it
+ * with the source beside the library, so a build older than its source is not used silently. */
+#ifndef PGO_KERNELS_SOURCE_STAMP
+#define PGO_KERNELS_SOURCE_STAMP "unstamped"
+#endif
+
+const char *pgo_source_stamp(void) { return PGO_KERNELS_SOURCE_STAMP; }
+
 /* An importable (empty) module, so that setuptools builds this file as an ordinary extension. */
 static struct PyModuleDef kernels_module = {PyModuleDef_HEAD_INIT, "_kernels", NULL, -1, NULL};
 

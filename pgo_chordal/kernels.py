@@ -40,6 +40,7 @@ two to rounding). ``ACTIVE`` says which one runs.
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import importlib.machinery
 import os
 import warnings
@@ -63,14 +64,29 @@ def _load() -> ctypes.CDLL | None:
             break
     else:
         return None
+    rebuild = "rebuild them (pip install -e . or python setup.py build_ext --inplace). Using the numpy kernels."
     try:
-        return _bind(ctypes.CDLL(str(path)))
+        lib = _bind(ctypes.CDLL(str(path)))
     except (OSError, AttributeError) as exc:
         # a build left over from an older source tree (a missing entry point) would otherwise make the
         # package unimportable; the numpy definitions compute the same
-        warnings.warn(f"{path}: compiled kernels not usable ({exc}); rebuild them (pip install -e . or python "
-                      "setup.py build_ext --inplace). Using the numpy kernels.", RuntimeWarning, stacklevel=2)
+        warnings.warn(f"{path}: compiled kernels not usable ({exc}); {rebuild}", RuntimeWarning, stacklevel=2)
         return None
+    source = here / "_kernels.c"
+    if source.is_file():  # a source tree or an editable install (an installed package ships the library only)
+        built, current = lib.pgo_source_stamp().decode(), source_stamp(source)
+        if built != current:
+            # same entry points, older code: it would run without complaint and compute what the source no
+            # longer says
+            warnings.warn(f"{path}: built from another version of {source.name} (stamp {built}, source {current}); "
+                          f"{rebuild}", RuntimeWarning, stacklevel=2)
+            return None
+    return lib
+
+
+def source_stamp(source: Path) -> str:
+    """The first 16 hex digits of the file's sha256: what ``setup.py`` compiles into the library."""
+    return hashlib.sha256(source.read_bytes()).hexdigest()[:16]
 
 
 def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
@@ -105,6 +121,8 @@ def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.pgo_set_parallel.restype = None
     lib.pgo_standard_normal_blocks.argtypes = [i64] + [ptr] * 11 + [i64]
     lib.pgo_standard_normal_blocks.restype = None
+    lib.pgo_source_stamp.argtypes = []
+    lib.pgo_source_stamp.restype = ctypes.c_char_p
     return lib
 
 

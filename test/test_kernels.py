@@ -52,6 +52,21 @@ def test_a_stale_build_falls_back_to_numpy_with_a_warning(monkeypatch):
         assert kernels._load() is None
 
 
+def test_the_library_is_built_from_the_source_beside_it():
+    """setup.py compiles the source's sha256 in; the loaded library must carry that of the file in this tree."""
+    source = kernels.Path(kernels.__file__).with_name("_kernels.c")
+    assert kernels._LIB.pgo_source_stamp().decode() == kernels.source_stamp(source)
+    assert len(kernels.source_stamp(source)) == 16
+
+
+def test_a_build_older_than_its_source_falls_back_to_numpy_with_a_warning(monkeypatch):
+    """A library with every entry point but built from another _kernels.c would compute what the source no longer
+    says: a warning naming both stamps and the fix, and the numpy kernels."""
+    monkeypatch.setattr(kernels, "source_stamp", lambda source: "0123456789abcdef")
+    with pytest.warns(RuntimeWarning, match=r"built from another version of _kernels.c .*0123456789abcdef.*rebuild"):
+        assert kernels._load() is None
+
+
 def test_relative_poses(rng):
     R, t = random_poses(rng, 50)
     i, j = random_edges(rng, 50, 300)
