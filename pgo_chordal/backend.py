@@ -1171,7 +1171,7 @@ class PoseGraphBackend:
 
     # ================================================================== files
     def to_g2o(self, path) -> Path:
-        """Write the graph at the current estimate as a g2o file."""
+        """Write the graph at the current estimate as a g2o file (rejected closures as comments: ``format_g2o``)."""
         from .g2o_io import write_g2o
 
         graph = self.graph_copy()

@@ -86,6 +86,7 @@ from .graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, PoseGraph
 from .se3 import euler_to_rotmat, quat_to_rotmat, rotmat_to_quat
 
 __all__ = [
+    "DISABLED_EDGE_PREFIX",
     "G2oSkippedLinesWarning",
     "format_g2o",
     "parse_g2o_lines",
@@ -629,19 +630,32 @@ def _check_references(edge_lines, ei_ids, ej_ids, fix_lines, fix_ids, sorted_ids
 
 
 # ------------------------------------------------------------------------- writing
+DISABLED_EDGE_PREFIX = "# weight 0, disabled: "
+
+
 def format_g2o(graph: PoseGraph) -> str:
     """The graph as g2o text: ``VERTEX_SE3:QUAT`` lines, a ``FIX`` line, ``EDGE_SE3:QUAT`` lines.
 
-    Numbers are written with ``repr`` (shortest string that reads back to the same
+    The file is the problem the solver sees: g2o has no edge weight, so an edge of weight
+    ``w`` is written with the information ``w Omega``, and an edge of weight 0 (disabled,
+    e.g. a loop closure the consistency gate rejected) as a comment, prefixed with
+    :data:`DISABLED_EDGE_PREFIX`, that keeps its measurement and information (deleting the
+    prefix enables it again). Reading the file back gives the graph without the disabled
+    edges. Numbers are written with ``repr`` (shortest string that reads back to the same
     double). Raises :class:`GraphError` on a non-finite pose, measurement or information,
     which the reader would reject.
     """
     ids = graph.ids
+    weights = graph.edge_weights
+    disabled = weights == 0
+    # a weight of exactly 1 (nearly every edge) leaves the information's bits as they are
+    information = np.where(((weights == 1) | disabled)[:, None, None], graph.information,
+                           graph.information * weights[:, None, None])
     vertex_values = np.concatenate([graph.translations, rotmat_to_quat(graph.rotations)], axis=1)
     edge_values = np.concatenate([
         graph.measurement_translations,
         rotmat_to_quat(graph.measurement_rotations),
-        graph.information[:, _UPPER[0], _UPPER[1]],
+        information[:, _UPPER[0], _UPPER[1]],
     ], axis=1)
     for what, values, names in (("vertex", vertex_values, ids),
                                 ("edge", edge_values, np.arange(graph.num_edges))):
@@ -654,9 +668,9 @@ def format_g2o(graph: PoseGraph) -> str:
     fixed_ids = ids[graph.fixed]
     if fixed_ids.size:
         out.append(f"{FIX} {' '.join(map(str, fixed_ids.tolist()))}")
-    out.extend(f"{EDGE_QUAT} {i} {j} {' '.join(map(repr, row))}"
-               for i, j, row in zip(ids[graph.edge_i].tolist(), ids[graph.edge_j].tolist(),
-                                    edge_values.tolist()))
+    out.extend(f"{DISABLED_EDGE_PREFIX if off else ''}{EDGE_QUAT} {i} {j} {' '.join(map(repr, row))}"
+               for i, j, row, off in zip(ids[graph.edge_i].tolist(), ids[graph.edge_j].tolist(),
+                                         edge_values.tolist(), disabled.tolist()))
     return "\n".join(out) + "\n" if out else ""
 
 

@@ -22,7 +22,8 @@ Interface (names relative to the node, so ``--ros-args -r odom:=/x`` remaps them
 ``~/optimization``          pub ``DiagnosticArray``                one per optimisation (its statistics)
 ``~/input_count``           pub ``std_msgs/UInt64``                input messages taken so far (replay pacing)
 ``~/optimize``              srv ``std_srvs/Trigger``               optimise now; answers when the run is published
-``~/save_graph``            srv ``std_srvs/Trigger``               write ``graph.g2o`` and ``trajectory.tum`` into
+``~/save_graph``            srv ``std_srvs/Trigger``               write ``graph.g2o`` (rejected closures as
+                                                                  comments) and ``trajectory.tum`` into
                                                                   ``output_directory``
 =========================== ==================================== ==============================================
 
@@ -387,7 +388,10 @@ class PgoNode(Node):
                 g2o = self.backend.to_g2o(directory / "graph.g2o")
                 tum = self.backend.save_tum(directory / "trajectory.tum")
                 graph = self.backend.graph
-                counts = f"{graph.num_vertices} vertices, {graph.num_edges} edges"
+                in_use = int(self.backend.edge_accepted().sum())
+                counts = f"{graph.num_vertices} vertices, {in_use} edges" + (
+                    f", {graph.num_edges - in_use} rejected loop closures as comments" if in_use < graph.num_edges
+                    else "")
         except Exception as exc:  # OSError, PgoError, anything: an answer, not a dead executor
             response.success, response.message = False, f"cannot save the graph in {directory}: {exc}"
             return response

@@ -15,6 +15,8 @@ from conftest import dataset_path
 from pgo_chordal import se3
 from pgo_chordal.errors import G2oFormatError, GraphError
 from pgo_chordal.g2o_io import (
+    DISABLED_EDGE_PREFIX,
+    EDGE_QUAT,
     G2oSkippedLinesWarning,
     euler_information_to_quaternion,
     format_g2o,
@@ -23,6 +25,7 @@ from pgo_chordal.g2o_io import (
     write_g2o,
 )
 from pgo_chordal.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, PoseGraph
+from pgo_chordal.metrics import standard_chi2
 
 DATASETS = ["tinyGrid3D", "smallGrid3D", "parking-garage", "sphere2500", "torus3D"]
 GTSAM_DATA = Path(gtsam.__file__).resolve().parent / "Data"
@@ -434,6 +437,23 @@ def test_parse_lines_and_format_round_trip_in_memory():
     assert_graphs_equal(parse_g2o_lines(text.splitlines(), "again"), graph)
     with pytest.raises(G2oFormatError, match="^memory:3: "):
         parse_g2o_lines(_replace(3, "VERTEX_SE3:QUAT 1"), "memory")
+
+
+def test_edge_weights_are_written_into_the_information_and_weight_0_as_a_comment():
+    """g2o has no edge weight: the file must be the weighted problem (the same chi2 at the same poses)."""
+    graph = parse_g2o_lines(BASE_LINES, "memory")
+    graph.set_edge_weight(1, 0.25)
+    graph.set_edge_weight(2, 0.0)
+    text = format_g2o(graph)
+    back = parse_g2o_lines(text.splitlines(), "again")
+    assert back.num_edges == 2 and text.splitlines()[-1].startswith(f"{DISABLED_EDGE_PREFIX}{EDGE_QUAT} 0 2 ")
+    np.testing.assert_array_equal(back.information[0], graph.information[0])  # weight 1: the same bits
+    np.testing.assert_allclose(back.information[1], 0.25 * graph.information[1], rtol=1e-15, atol=0)
+    R, t = se3.exp_so3(np.array([[0.1, -0.2, 0.3], [0.0, 0.1, 0.0], [0.3, 0.0, -0.1]])), np.eye(3)
+    assert standard_chi2(back, R, t) == pytest.approx(standard_chi2(graph, R, t), rel=1e-12)
+    # deleting the prefix enables the edge again, with its own information
+    enabled = parse_g2o_lines(text.replace(DISABLED_EDGE_PREFIX, "").splitlines(), "enabled")
+    np.testing.assert_array_equal(enabled.information[2], graph.information[2])
 
 
 def test_writer_refuses_non_finite_values(tmp_path):

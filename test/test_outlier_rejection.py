@@ -137,3 +137,23 @@ def test_rejected_loop_closures_are_drawn_in_their_own_marker_namespace(runs):
     assert len(markers["loop_closure_edges"].points) == 2 * in_use
     values = diagnostic_values(backend.statistics())
     assert values["loop_closures_rejected_by_reason.inconsistent"] == str(int(np.count_nonzero(~accepted)))
+
+
+def test_the_saved_graph_is_the_problem_the_backend_solved(runs, tmp_path):
+    """``~/save_graph``'s g2o file: the rejected closures as comments, so that optimising the file again is the
+    problem the back-end solved (before: written at full weight, the wrong closures were back in it)."""
+    from pgo_chordal.g2o_io import DISABLED_EDGE_PREFIX, read_g2o
+    from pgo_chordal.metrics import standard_chi2
+
+    backend, _ = runs["outliers"]
+    path = backend.to_g2o(tmp_path / "graph.g2o")
+    graph, saved = backend.graph_copy(), read_g2o(path)
+    accepted = backend.edge_accepted()
+    assert (~accepted).sum() >= 5 and saved.num_edges == int(accepted.sum())
+    np.testing.assert_array_equal(saved.edge_j, graph.ids[graph.edge_j[accepted]])
+    assert standard_chi2(saved) == pytest.approx(standard_chi2(graph), rel=1e-12)
+    # the comments keep the rejected measurements: without the prefix the file is the whole graph again
+    enabled = tmp_path / "enabled.g2o"
+    enabled.write_text(path.read_text().replace(DISABLED_EDGE_PREFIX, ""))
+    np.testing.assert_allclose(read_g2o(enabled).measurement_translations, graph.measurement_translations,
+                               rtol=0, atol=1e-12)
