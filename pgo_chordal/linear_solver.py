@@ -331,7 +331,8 @@ class SuperLUSolver(SparseSPDSolver):
 def make_solver(backend: str, n: int, rows: np.ndarray, indptr: np.ndarray) -> SparseSPDSolver:
     """A solver for a lower-triangular CSC pattern; ``backend``: ``auto``, ``pardiso``, ``cholmod`` or ``splu``."""
     if backend == "auto":
-        backend = available_backends()[0]
+        # the first of available_backends(), without importing cvxopt (10 ms) when MKL is there
+        backend = "pardiso" if _mkl_runtime() is not None else available_backends()[0]
     if backend == "pardiso":
         return PardisoSolver(n, rows, indptr)
     if backend == "cholmod":

@@ -21,6 +21,20 @@ def test_every_backend_is_installed():
     assert BACKENDS == ["pardiso", "cholmod", "splu"]
 
 
+def test_auto_is_pardiso_without_importing_cvxopt():
+    """"auto" is the first installed backend; finding it must not import the others (cvxopt: 10 ms a process)."""
+    import subprocess
+    import sys
+
+    script = ("import sys, numpy as np\n"
+              "from pgo_chordal.linear_solver import make_solver\n"
+              "s = make_solver('auto', 1, np.array([0]), np.array([0, 1]))\n"
+              "s.factorize(np.array([4.0]))\n"
+              "print(s.name, 'cvxopt' in sys.modules, float(s.solve(np.array([2.0]))[0]))\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout.split()
+    assert out == [BACKENDS[0], "False", "0.5"]
+
+
 def random_spd_pattern(rng, n_blocks=40, block=6, extra_pairs=60):
     """A chain plus random off-diagonal blocks, like a pose graph's normal equations."""
     pairs = {(k + 1, k) for k in range(n_blocks - 1)}
