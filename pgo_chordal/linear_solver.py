@@ -8,8 +8,10 @@ Backends (``auto`` takes the first available, in this order):
 
 * ``pardiso`` -- Intel MKL PARDISO (the ``mkl`` wheel), called through ``ctypes``:
   supernodal Cholesky (matrix type 2, real SPD) with MKL's AVX-512 kernels and MKL's
-  threads (``MKL_NUM_THREADS``; default: the physical cores). Analysis (minimum-degree
-  ordering, symbolic factorisation) once per pattern, then numeric factorisations only.
+  threads (``MKL_NUM_THREADS``; default: the physical cores). Analysis (ordering: minimum
+  degree below ``METIS_FROM_UNKNOWNS``, from there METIS nested dissection of the 6x6-block
+  graph via pymetis, else PARDISO's own METIS; symbolic factorisation) once per pattern,
+  then numeric factorisations only.
   In ``pgo-chordal bench`` it factorises 2-3.5x faster than CHOLMOD on the public datasets.
   Its OpenMP runtime also runs the per-edge kernels' second thread (``kernels.share_openmp_runtime``).
 * ``cholmod`` -- supernodal CHOLMOD through ``cvxopt`` (used when installed): the
@@ -38,8 +40,8 @@ import scipy.sparse.linalg as spla
 
 from . import kernels
 
-__all__ = ["NotPositiveDefiniteError", "PardisoSolver", "SparseSPDSolver", "available_backends", "make_solver",
-           "set_mkl_threads"]
+__all__ = ["NotPositiveDefiniteError", "PardisoSolver", "SparseSPDSolver", "available_backends",
+           "block_nested_dissection", "make_solver", "set_mkl_threads"]
 
 
 class NotPositiveDefiniteError(ArithmeticError):
@@ -167,9 +169,50 @@ _PARDISO_ERRORS = {
 # unknowns) as fast as METIS nested dissection (torus3D) or 1.6x faster (sphere2500: 314 vs 507 Mflop);
 # on the synthetic 10k-200k-vertex graphs METIS needs fewer flops, increasingly so (795 vs 933 Mflop at
 # 60 000 unknowns, 86.9 vs 178.7 Gflop at 1.2 million: the factorisation twice as fast). The switch sits
-# between the two sizes measured.
-_PARDISO_ORDERINGS = {"minimum-degree": 0, "metis": 2}
+# between the two sizes measured. "metis-blocks" is METIS nested dissection of the graph of 6x6 blocks
+# (pymetis), handed to PARDISO as its ordering: a graph 6x smaller than the one PARDISO's own METIS
+# orders, so a faster analysis, and 3-15% fewer flops (docs/performance.md, round 6); the default from
+# the same size when pymetis is installed.
+_PARDISO_ORDERINGS = {"minimum-degree": 0, "metis": 2, "metis-blocks": 2}
 METIS_FROM_UNKNOWNS = 50_000
+BLOCK = 6  # unknowns per pose
+
+
+def _have_pymetis() -> bool:
+    try:
+        import pymetis  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def block_nested_dissection(n: int, rows: np.ndarray, indptr: np.ndarray) -> np.ndarray:
+    """Elimination order of the ``n`` unknowns (entry k: the unknown eliminated k-th) from METIS nested
+    dissection of the block graph of a lower CSC pattern of 6x6 blocks.
+
+    Block ``r`` is adjacent to block ``b < r`` when the first column of block column ``b`` holds row
+    ``6 r`` (every row of a stored block is, so each block is seen once); each block's six unknowns stay
+    together, in order. Any pattern gives a valid permutation; one that is not made of whole 6x6 blocks
+    only gets a poorer one. Needs pymetis and ``n`` a positive multiple of 6.
+    """
+    import pymetis
+
+    if n <= 0 or n % BLOCK:
+        raise ValueError(f"block_nested_dissection: {n} unknowns are not whole {BLOCK}x{BLOCK} blocks")
+    blocks = n // BLOCK
+    starts, ends = indptr[:-1:BLOCK], indptr[1::BLOCK]
+    counts = ends - starts
+    column = np.repeat(np.arange(blocks), counts)
+    # the entries of each block column's first column, gathered without a Python loop
+    entry = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(starts, counts)
+    row = rows[entry]
+    keep = (row % BLOCK == 0) & (row // BLOCK != column)
+    lower, upper = row[keep] // BLOCK, column[keep]
+    adjacency = sp.csr_matrix((np.ones(2 * lower.size, dtype=np.int8),
+                               (np.concatenate([lower, upper]), np.concatenate([upper, lower]))),
+                              shape=(blocks, blocks))
+    order, _ = pymetis.nested_dissection(pymetis.CSRAdjacency(adjacency.indptr, adjacency.indices))
+    return (BLOCK * np.asarray(order, dtype=np.int64)[:, None] + np.arange(BLOCK)).ravel()
 
 
 class PardisoSolver(SparseSPDSolver):
@@ -187,9 +230,11 @@ class PardisoSolver(SparseSPDSolver):
                  ordering: str = "auto") -> None:
         super().__init__(n, rows, indptr)
         if ordering == "auto":
-            ordering = "minimum-degree" if n < METIS_FROM_UNKNOWNS else "metis"
+            ordering = ("minimum-degree" if n < METIS_FROM_UNKNOWNS
+                        else "metis-blocks" if n % BLOCK == 0 and _have_pymetis() else "metis")
         if ordering not in _PARDISO_ORDERINGS:
-            raise ValueError(f"unknown PARDISO ordering {ordering!r} (expected auto, minimum-degree or metis)")
+            raise ValueError(f"unknown PARDISO ordering {ordering!r} "
+                             "(expected auto, minimum-degree, metis or metis-blocks)")
         self.ordering = ordering
         library = _mkl_runtime()
         if library is None:
@@ -234,6 +279,11 @@ class PardisoSolver(SparseSPDSolver):
         np.copyto(self._values, values, casting="same_kind")
         self._factorized = False
         if not self._analysed:
+            if self.ordering == "metis-blocks":
+                # PARDISO reads the elimination order from perm (round 5's inverse order was legal but
+                # near-random: its fill kept the analysis busy for minutes)
+                self._perm = block_nested_dissection(self.n, self.rows, self.indptr).astype(np.int32)
+                self._iparm[4] = 1
             code = self._call(11, self._values, self._dummy, self._dummy)
             if code != 0:
                 raise ArithmeticError(f"PARDISO analysis failed: {_PARDISO_ERRORS.get(code, code)}")

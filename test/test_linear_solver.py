@@ -74,7 +74,7 @@ def test_solves_match_dense_solve_across_refactorisations(backend, rng):
         np.testing.assert_allclose(solver.solve(rhs), np.linalg.solve(full, rhs), rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("ordering", ["minimum-degree", "metis"])
+@pytest.mark.parametrize("ordering", ["minimum-degree", "metis", "metis-blocks"])
 def test_pardiso_solves_with_either_ordering(ordering, rng):
     """The ordering chosen by size ("auto": METIS from METIS_FROM_UNKNOWNS up) changes the work, not the answer."""
     from pgo_chordal.linear_solver import PardisoSolver
@@ -88,6 +88,40 @@ def test_pardiso_solves_with_either_ordering(ordering, rng):
     assert PardisoSolver(n, rows, indptr).ordering == "minimum-degree"  # n = 240, far below the threshold
     with pytest.raises(ValueError, match="unknown PARDISO ordering 'amd'"):
         PardisoSolver(n, rows, indptr, ordering="amd")
+
+
+def test_block_nested_dissection_is_a_permutation_of_whole_blocks(rng):
+    from pgo_chordal.linear_solver import block_nested_dissection
+
+    n, rows, indptr, _mask = random_spd_pattern(rng)
+    order = block_nested_dissection(n, rows, indptr)
+    assert sorted(order.tolist()) == list(range(n))
+    blocks = order.reshape(-1, 6)
+    np.testing.assert_array_equal(blocks % 6, np.tile(np.arange(6), (n // 6, 1)))  # each pose's six in order
+    np.testing.assert_array_equal(blocks // 6, np.repeat(blocks[:, :1] // 6, 6, axis=1))
+    with pytest.raises(ValueError, match="not whole 6x6 blocks"):
+        block_nested_dissection(n - 1, rows, indptr)
+
+
+def test_block_nested_dissection_orders_a_large_pose_graph_with_less_fill():
+    """What it is the default for (METIS_FROM_UNKNOWNS up): synthetic-10k's normal equations (59 994 unknowns)
+    solved as with PARDISO's own METIS ordering, with fewer nonzeros in the factor (measured 3.44 vs 3.50 M)."""
+    from pgo_chordal.commands.bench import synthetic_graph
+    from pgo_chordal.linear_solver import METIS_FROM_UNKNOWNS, PardisoSolver
+    from pgo_chordal.solver import Optimizer, SolverOptions, _Problem
+
+    graph = synthetic_graph(10_000)
+    optimizer = Optimizer(SolverOptions())
+    pattern, solver = optimizer._pattern_for(graph)
+    assert pattern.dim >= METIS_FROM_UNKNOWNS and solver.ordering == "metis-blocks"  # pymetis is a dependency
+    problem = _Problem("chordal", graph, optimizer.information_12d(graph))
+    H, gradient = problem.linear_system_at(problem.evaluate(graph.rotations, graph.translations), pattern)
+    own = PardisoSolver(pattern.dim, pattern.rows, pattern.indptr, ordering="metis")
+    for s in (solver, own):
+        s.factorize(H)
+    np.testing.assert_allclose(solver.solve(-gradient), own.solve(-gradient), rtol=0,
+                               atol=1e-9 * np.abs(own.solve(-gradient)).max())
+    assert solver.factor_nonzeros() < own.factor_nonzeros()
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
