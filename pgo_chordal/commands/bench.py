@@ -186,7 +186,7 @@ def machine_report() -> dict:
     keep = ("Model name", "CPU(s)", "Thread(s) per core", "L2 cache", "L3 cache", "Hypervisor vendor")
     lines = [" ".join(line.split()) for line in lscpu.splitlines() if line.split(":")[0].strip() in keep]
     versions = {}
-    for name in ("numpy", "scipy", "mkl", "cvxopt", "g2opy", "gtsam"):
+    for name in ("numpy", "scipy", "mkl", "cvxopt", "pymetis", "g2opy", "gtsam"):
         try:
             from importlib.metadata import version
 
