@@ -83,7 +83,7 @@ from msg_adapters.path_cdr import path_cdr
 from msg_adapters.stamps import stamp_to_ns
 from msg_adapters.validation import Reason
 
-from . import se3
+from . import kernels, se3
 from .backend import PoseGraphBackend
 from .checkpoint import read_checkpoint, write_checkpoint
 from .errors import PgoError
@@ -193,6 +193,9 @@ class PgoNode(Node):
         self.get_logger().info(
             f"listening on {self._odom_sub.topic_name} and {self._loop_sub.topic_name}; "
             f"{s.backend.solver_error} {s.backend.solver_algorithm}, log_backend={s.log_backend}"
+            # the numpy fallback is several times slower: say so where a user of the node looks
+            + ("" if kernels.ACTIVE == "compiled" else "; per-edge kernels: numpy fallback, several times slower "
+               "(C extension not built or stale, or PGO_CHORDAL_KERNELS=numpy)")
             + ("" if self._tf is not None or not s.publish_tf else "; tf2_ros not importable, no /tf broadcast"))
 
     # ================================================================ parameters

@@ -465,3 +465,16 @@ def test_a_node_whose_replay_died_shuts_itself_down(ros_env, tmp_path):
         time.sleep(0.1)
     assert not Path(f"/proc/{pid}").exists() or Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
     assert "exited" in (tmp_path / "orphan.log").read_text()
+
+
+def test_the_startup_line_says_when_the_kernels_are_the_numpy_fallback(ros_env, live_node, tmp_path):
+    """A node without the compiled kernels runs several times slower: its startup line must say so (and a
+    node with them must not)."""
+    assert "listening on" in live_node["log"].read_text()
+    assert "numpy fallback" not in live_node["log"].read_text()
+    node, log = start_node(dict(ros_env, PGO_CHORDAL_KERNELS="numpy"), tmp_path)
+    try:
+        text = wait_for_log(log, "listening on", timeout_s=60.0)
+    finally:
+        node.stop()
+    assert "per-edge kernels: numpy fallback, several times slower" in text
