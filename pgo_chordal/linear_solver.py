@@ -30,6 +30,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import glob
+import importlib
 import os
 import sys
 from functools import cache
@@ -48,9 +49,10 @@ class NotPositiveDefiniteError(ArithmeticError):
     """The factorisation failed: the matrix is singular or indefinite."""
 
 
-def _have_cvxopt() -> bool:
+def _importable(module: str) -> bool:
+    """Whether ``module`` imports (an optional backend or ordering library)."""
     try:
-        import cvxopt.cholmod  # noqa: F401
+        importlib.import_module(module)
     except ImportError:
         return False
     return True
@@ -89,7 +91,8 @@ def set_mkl_threads(threads: int) -> bool:
 
 
 def available_backends() -> list[str]:
-    return (["pardiso"] if _mkl_runtime() is not None else []) + (["cholmod"] if _have_cvxopt() else []) + ["splu"]
+    return ((["pardiso"] if _mkl_runtime() is not None else []) + (["cholmod"] if _importable("cvxopt.cholmod") else [])
+            + ["splu"])
 
 
 class SparseSPDSolver:
@@ -178,14 +181,6 @@ METIS_FROM_UNKNOWNS = 50_000
 BLOCK = 6  # unknowns per pose
 
 
-def _have_pymetis() -> bool:
-    try:
-        import pymetis  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 def block_nested_dissection(n: int, rows: np.ndarray, indptr: np.ndarray) -> np.ndarray:
     """Elimination order of the ``n`` unknowns (entry k: the unknown eliminated k-th) from METIS nested
     dissection of the block graph of a lower CSC pattern of 6x6 blocks.
@@ -231,7 +226,7 @@ class PardisoSolver(SparseSPDSolver):
         super().__init__(n, rows, indptr)
         if ordering == "auto":
             ordering = ("minimum-degree" if n < METIS_FROM_UNKNOWNS
-                        else "metis-blocks" if n % BLOCK == 0 and _have_pymetis() else "metis")
+                        else "metis-blocks" if n % BLOCK == 0 and _importable("pymetis") else "metis")
         if ordering not in _PARDISO_ORDERINGS:
             raise ValueError(f"unknown PARDISO ordering {ordering!r} "
                              "(expected auto, minimum-degree, metis or metis-blocks)")
@@ -386,7 +381,7 @@ def make_solver(backend: str, n: int, rows: np.ndarray, indptr: np.ndarray) -> S
     if backend == "pardiso":
         return PardisoSolver(n, rows, indptr)
     if backend == "cholmod":
-        if not _have_cvxopt():
+        if not _importable("cvxopt.cholmod"):
             raise ImportError("backend 'cholmod' needs cvxopt (pip install cvxopt)")
         return CholmodSolver(n, rows, indptr)
     if backend == "splu":
