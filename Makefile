@@ -27,8 +27,14 @@ $(STAMP): requirements.txt requirements-test.txt setup.py
 lint: setup
 	$(VENV)/bin/ruff check .
 
+# Fail fast: a test over TEST_TIMEOUT seconds fails with its name (pytest-timeout), tracebacks are short,
+# the slowest tests and the suite's wall time are printed.
+TEST_TIMEOUT ?= 120
 test: lint
-	$(PY) -m pytest -q test
+	@start=$$(date +%s); \
+	$(PY) -m pytest -q --tb=short --timeout=$(TEST_TIMEOUT) --durations=15 test; status=$$?; \
+	echo "test suite wall time: $$(( $$(date +%s) - start )) s (per-test timeout $(TEST_TIMEOUT) s)"; \
+	exit $$status
 
 demo: setup
 	mkdir -p $(OUT)

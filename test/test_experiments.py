@@ -324,3 +324,34 @@ def test_dask_path_gives_the_same_numbers_as_the_local_pool(tmp_path):
     for key in local:
         assert _numbers(remote[key]) == _numbers(local[key])
     assert {r["worker"] for r in remote.values()}.isdisjoint({os.getpid()})
+
+
+# --------------------------------------------------------------------------- the committed reproduction
+def test_the_committed_cache_renders_the_committed_tables(tmp_path):
+    """docs/experiment-* are what ``--report-only`` makes of docs/experiment-cache.tar.xz with the recorded command.
+
+    Text outputs compared exactly (their numbers come from the cache, not from this CPU); the figures' PNG
+    bytes depend on matplotlib's version and are only checked to be written.
+    """
+    import shlex
+    import tarfile
+
+    docs = REPO / "docs"
+    with tarfile.open(docs / "experiment-cache.tar.xz") as archive:
+        archive.extractall(tmp_path / "out", filter="data")
+    committed = json.loads((docs / "experiment-summary.json").read_text())
+    argv = shlex.split(committed["command"])[1:]
+    for flag, value in (("--out", tmp_path / "out"), ("--report-dir", tmp_path / "report")):
+        argv[argv.index(flag) + 1] = str(value)
+    assert cli_main([*argv, "--report-only", "--no-progress"]) == 0
+    report = tmp_path / "report"
+    for name in ("experiment-table2.csv", "experiment-table2.md", "experiment-claims.md"):
+        assert (report / name).read_text() == (docs / name).read_text(), name
+    rendered = json.loads((report / "experiment-summary.json").read_text())
+    volatile = ("command", "wall_seconds_this_invocation")
+    for summary in (rendered, committed):
+        for key in volatile:
+            summary.pop(key, None)
+            summary.get("notes", {}).pop(key, None)
+    assert rendered == committed
+    assert all((report / "figures" / name).stat().st_size > 10_000 for name in FIGURES.values())

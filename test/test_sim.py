@@ -12,7 +12,7 @@ import pytest
 from conftest import REPO, dataset_path
 from scipy.stats import chi2
 
-from msg_adapters.bag import bag_topics, deserialize, read_bag
+from msg_adapters.bag import BagWriter, bag_topics, deserialize, read_bag
 from msg_adapters.loop_closure import parse_loop_closure
 from msg_adapters.odometry import odometry_to_pose
 from pgo_chordal import se3
@@ -71,6 +71,57 @@ def test_same_run_gives_byte_identical_bag(tmp_path):
     assert paths[0].read_bytes() == paths[1].read_bytes()
 
 
+# Regenerated bags against the committed ones, by decoded values. make-bag pins numpy's and OpenBLAS's code
+# paths, so on any x86-64 CPU the values should be equal; the tolerance covers what pinning cannot (a libm
+# or package version that rounds otherwise): differences from rounding stay near 1e-11 (the unpinned Intel
+# vs AMD difference), anything above the tolerance is a change of the simulator or of the writer.
+BAG_VALUE_RTOL = 1e-9
+BAG_VALUE_ATOL = 1e-9  # metres, quaternion components, covariance entries
+
+
+def _decoded_messages(path: Path) -> list[tuple[tuple, np.ndarray]]:
+    """Per message (topic, log stamp, every non-float field) and the float fields, decoded by ``rosbags``."""
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    out = []
+    for m in read_bag(path):
+        exact, floats = [m.topic, m.stamp_ns], []
+        _flatten(store.deserialize_cdr(m.data, m.type_name), exact, floats)
+        out.append((tuple(exact), np.asarray(floats, dtype=float)))
+    return out
+
+
+def _flatten(value, exact: list, floats: list) -> None:
+    if isinstance(value, float):
+        floats.append(value)
+    elif isinstance(value, np.ndarray):
+        (floats if value.dtype.kind == "f" else exact).extend(value.ravel().tolist())
+    elif hasattr(value, "__dataclass_fields__"):
+        for name in value.__dataclass_fields__:
+            _flatten(getattr(value, name), exact, floats)
+    elif isinstance(value, list | tuple):
+        for item in value:
+            _flatten(item, exact, floats)
+    else:
+        exact.append(value)
+
+
+def _bag_differences(committed: Path, fresh: Path) -> list[str]:
+    """What differs beyond the tolerance, one short line each (never the messages themselves)."""
+    a, b = _decoded_messages(committed), _decoded_messages(fresh)
+    if len(a) != len(b):
+        return [f"{committed.name}: {len(a)} messages committed, {len(b)} regenerated"]
+    problems, worst = [], 0.0
+    for k, ((exact_a, floats_a), (exact_b, floats_b)) in enumerate(zip(a, b)):
+        if exact_a != exact_b or floats_a.shape != floats_b.shape:
+            problems.append(f"{committed.name} message {k}: topic/stamp/frames/layout differ ({exact_a[:2]})")
+        elif not np.allclose(floats_b, floats_a, rtol=BAG_VALUE_RTOL, atol=BAG_VALUE_ATOL):
+            worst = max(worst, float(np.max(np.abs(floats_b - floats_a))))
+            problems.append(f"{committed.name} message {k} ({exact_a[0]} at {exact_a[1]} ns): max diff {worst:.3g}")
+    return problems[:5] + ([f"... {len(problems) - 5} more"] if len(problems) > 5 else [])
+
+
 def test_make_bag_is_reproducible_small_and_matches_committed_bags(tmp_path):
     outs = [tmp_path / "first", tmp_path / "second"]
     for out in outs:  # separate processes: nothing may depend on process state (CDR padding, hashing, time)
@@ -78,14 +129,32 @@ def test_make_bag_is_reproducible_small_and_matches_committed_bags(tmp_path):
                        check=True, capture_output=True)
     names = sorted(SAMPLE_BAGS)
     assert sorted(p.name for p in outs[0].iterdir()) == names
-    for name in names:
-        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes()
+    for name in names:  # one machine, one process set-up: the same bytes
+        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
     assert sum((outs[0] / n).stat().st_size for n in names) < MAX_BAGS_BYTES
     committed = REPO / "bags"
     assert sum(p.stat().st_size for p in committed.iterdir() if p.is_file()) < MAX_BAGS_BYTES
-    for name in names:  # same content as a fresh make-bag (bytes may differ with another zstd version)
-        fresh = [(m.topic, m.stamp_ns, m.data) for m in read_bag(outs[0] / name)]
-        assert [(m.topic, m.stamp_ns, m.data) for m in read_bag(committed / name)] == fresh
+    problems = [line for name in names for line in _bag_differences(committed / name, outs[0] / name)]
+    assert not problems, "\n".join(problems)
+
+
+def test_bag_comparison_sees_a_change_beyond_the_tolerance(tmp_path):
+    """The committed-bag check fails on a real change (one odometry pose 1e-6 m off) and passes on a copy."""
+    source = REPO / "bags" / "garage_tiny.mcap"
+    messages = list(read_bag(source))
+    odom = next(k for k, m in enumerate(messages) if m.topic == "/odom" and k > 100)
+    shifted = tmp_path / "shifted.mcap"
+    with BagWriter(shifted) as bag:
+        for topic, type_name in bag_topics(source).items():
+            bag.register_topic(topic, type_name)
+        for k, m in enumerate(messages):
+            msg = deserialize(m)
+            if k == odom:
+                msg.pose.pose.position.x += 1e-6
+            bag.write(m.topic, msg, m.stamp_ns)
+    assert _bag_differences(source, source) == []
+    problems = _bag_differences(source, shifted)
+    assert len(problems) == 1 and f"message {odom} (/odom" in problems[0] and "1e-06" in problems[0]
 
 
 # ----------------------------------------------------------------------------- the world

@@ -26,9 +26,18 @@ Topics (DESIGN §4):
 * ``/ground_truth`` ``nav_msgs/Odometry``: the true pose of ``base_link`` in ``world``
   (``world`` and ``odom`` coincide at the first sample), no covariance.
 
-Every stamp comes from the simulation's fixed epoch and nothing else varies, so rerunning
-gives byte-identical files. Each bag also carries an MCAP metadata record ``pgo_chordal.sim``
-with the seed and configuration it was made from.
+Every stamp comes from the simulation's fixed epoch and nothing else varies. Each bag also
+carries an MCAP metadata record ``pgo_chordal.sim`` with the seed and configuration it was made
+from.
+
+Reproducibility: numpy's SIMD loops and OpenBLAS's kernels are chosen by the CPU at run time
+(AVX-512 on one x86-64 machine, AVX2 on another), and their roundings differ: composed over a
+drive, odometry poses differ by up to 1e-11 between an Intel and an AMD machine. ``make-bag``
+therefore simulates in a child process whose numerics are pinned to code paths that every
+x86-64 CPU runs (:func:`pinned_numerics_environment`): numpy's baseline loops and OpenBLAS's
+``Prescott`` kernels, one thread. With the same package versions the files are then the same
+bytes on any x86-64 CPU; the message values are what ``test_sim.py`` checks against the
+committed bags, to a stated tolerance (zstd frames may differ with another zstd version).
 """
 
 from __future__ import annotations
@@ -36,6 +45,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
+import platform
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +65,9 @@ GROUND_TRUTH_TOPIC = "/ground_truth"
 ODOM_FRAME = "odom"
 BASE_FRAME = "base_link"
 WORLD_FRAME = "world"
+
+# set in the child process that simulates with pinned numerics
+PINNED_NUMERICS_VARIABLE = "PGO_CHORDAL_PINNED_NUMERICS"
 
 SAMPLE_BAGS: dict[str, SimConfig] = {
     "garage_sim.mcap": SimConfig(),
@@ -120,8 +136,34 @@ def _write_loop(bag, loops, m: int, loop_closure_message) -> None:
     bag.write(LOOP_CLOSURE_TOPIC, msg, int(loops.publish_stamp_ns[m]))
 
 
+def pinned_numerics_environment(base: dict[str, str] | None = None) -> dict[str, str]:
+    """``base`` (default ``os.environ``) with numpy and OpenBLAS pinned to CPU-independent code paths.
+
+    Both read these variables when they are loaded, hence a child process: numpy's
+    ``NPY_DISABLE_CPU_FEATURES`` turns off every run-time dispatched SIMD target (its baseline
+    loops remain, the same on every CPU of the architecture); on x86-64 ``OPENBLAS_CORETYPE``
+    selects OpenBLAS's SSE3 ``Prescott`` kernels, which every x86-64 CPU runs; one BLAS thread.
+    """
+    env = dict(os.environ if base is None else base)
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__ as dispatched
+    except ImportError:  # another numpy layout: its defaults stay
+        dispatched = []
+    if dispatched:
+        env["NPY_DISABLE_CPU_FEATURES"] = " ".join(dispatched)
+    if platform.machine().lower() in ("x86_64", "amd64"):
+        env["OPENBLAS_CORETYPE"] = "Prescott"
+    env["OPENBLAS_NUM_THREADS"] = "1"
+    env[PINNED_NUMERICS_VARIABLE] = "1"
+    return env
+
+
 def make_sample_bags(out: str | Path, seed: int = DEFAULT_SEED) -> list[Path]:
-    """Simulate and write every bag of :data:`SAMPLE_BAGS` into ``out``; returns their paths."""
+    """Simulate and write every bag of :data:`SAMPLE_BAGS` into ``out``; returns their paths.
+
+    Runs in this process with its numerics as they are: :func:`run` calls it in a child process
+    with :func:`pinned_numerics_environment`.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -133,6 +175,10 @@ def make_sample_bags(out: str | Path, seed: int = DEFAULT_SEED) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if os.environ.get(PINNED_NUMERICS_VARIABLE) != "1":
+        command = [sys.executable, "-m", "pgo_chordal.cli", "make-bag", "--out", str(args.out), "--seed",
+                   str(args.seed)]
+        return subprocess.run(command, env=pinned_numerics_environment(), check=False).returncode
     for path in make_sample_bags(args.out, args.seed):
         print(f"{path}: {path.stat().st_size / 1e6:.2f} MB")
     return 0
