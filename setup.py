@@ -47,7 +47,7 @@ def tree_data_files(source: str, destination: str) -> list[tuple[str, list[str]]
 
 def kernels_source_stamp() -> str:
     """The first 16 hex digits of ``_kernels.c``'s sha256, compiled in: ``kernels.py`` tells a stale build by it."""
-    source = HERE / PACKAGE / "_kernels.c"
+    source = HERE / PACKAGE / "core" / "_kernels.c"
     return hashlib.sha256(source.read_bytes()).hexdigest()[:16] if source.is_file() else "unstamped"
 
 
@@ -70,13 +70,13 @@ setup(
     install_requires=["numpy", "scipy", "mcap", "mcap-ros2-support", "rerun-sdk", "pyyaml", "rosbags"],
     # the inner loop's per-edge kernels (pgo_chordal/kernels.py); optional: without a C compiler the
     # package installs and runs on its numpy fallback
-    ext_modules=[Extension(f"{PACKAGE}._kernels", [f"{PACKAGE}/_kernels.c"], extra_compile_args=["-O3"],
+    ext_modules=[Extension(f"{PACKAGE}.core._kernels", [f"{PACKAGE}/core/_kernels.c"], extra_compile_args=["-O3"],
                            define_macros=[("PGO_KERNELS_SOURCE_STAMP", f'"{kernels_source_stamp()}"')],
                            optional=True)],
     zip_safe=False,
     entry_points={
         "console_scripts": [
-            "pgo_node = pgo_chordal.node:main",
+            "pgo_node = pgo_chordal.node.pgo_node:main",
             "pgo-chordal = pgo_chordal.cli:main",
         ],
     },

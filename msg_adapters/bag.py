@@ -32,7 +32,7 @@ the channels (type, count, problems) from the summary without reading messages.
 
 Hostile or damaged input -- what the reader does, case by case (never a raw
 ``struct.error`` / ``IndexError`` / decompressor traceback: every exception of the mcap
-library, zstandard or lz4 on a damaged file becomes a :class:`~pgo_chordal.errors.BagError`
+library, zstandard or lz4 on a damaged file becomes a :class:`~pgo_chordal.core.errors.BagError`
 ``"<file>: <reason>"``):
 
 * **Structurally broken file -> BagError** naming the file: missing, empty (0 bytes),
@@ -94,7 +94,7 @@ from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 
 from pgo_chordal import __version__ as _PGO_VERSION
-from pgo_chordal.errors import BagError
+from pgo_chordal.core.errors import BagError
 
 __all__ = [
     "BagMessage",

@@ -5,7 +5,7 @@ Conventions:
 * **ROS** (``geometry_msgs/PoseWithCovariance.covariance``): 36 floats, a row-major
   6x6 matrix over ``(x, y, z, rot_x, rot_y, rot_z)``; the rotation part is a small
   rotation vector (radians, ``R_true = R exp([rot]_x)``).
-* **Standard** (g2o ``EDGE_SE3:QUAT``, :mod:`pgo_chordal.graph`'s information): a
+* **Standard** (g2o ``EDGE_SE3:QUAT``, :mod:`pgo_chordal.core.graph`'s information): a
   6x6 matrix over ``(x, y, z, q_x, q_y, q_z)``, the imaginary part of the unit quaternion
   (``q_w >= 0``) of the same perturbation.
 

@@ -4,7 +4,7 @@ Message convention (DESIGN §4): the pose is that of the robot at ``header.stamp
 (``t_j``) expressed in the robot's own frame at an earlier time ``t_i``, and
 ``header.frame_id`` names that frame as ``"<base_frame>@<sec>.<nanosec>"``, e.g.
 ``"base_link@1700000123.045000000"``. So the measurement is ``Z_ij = X_i^-1 X_j``,
-exactly an edge ``i -> j`` of :class:`pgo_chordal.graph.PoseGraph`.
+exactly an edge ``i -> j`` of :class:`pgo_chordal.core.graph.PoseGraph`.
 
 Frame-id grammar, strictly (anything else is ``Reason.BAD_FRAME_ID``):
 
@@ -27,9 +27,9 @@ import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from std_msgs.msg import Header
 
-from .poses import read_pose_with_covariance, rt_to_pose_with_covariance
-from .stamps import NS_PER_S, ns_to_stamp, stamp_to_ns
-from .validation import VALID, Reason, ValidationResult, quote, validate_stamp
+from msg_adapters.poses import read_pose_with_covariance, rt_to_pose_with_covariance
+from msg_adapters.stamps import NS_PER_S, ns_to_stamp, stamp_to_ns
+from msg_adapters.validation import VALID, Reason, ValidationResult, quote, validate_stamp
 
 __all__ = [
     "LoopClosure",

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .path_cdr import CDR_LE_HEADER, _sec_nanosec
+from msg_adapters.path_cdr import CDR_LE_HEADER, _sec_nanosec
 
 __all__ = ["ListMarker", "marker_array_cdr"]
 

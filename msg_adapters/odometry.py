@@ -14,9 +14,9 @@ import numpy as np
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Header
 
-from .poses import read_pose_with_covariance, rt_to_pose_with_covariance
-from .stamps import ns_to_stamp, stamp_to_ns
-from .validation import ValidationResult, validate_stamp
+from msg_adapters.poses import read_pose_with_covariance, rt_to_pose_with_covariance
+from msg_adapters.stamps import ns_to_stamp, stamp_to_ns
+from msg_adapters.validation import ValidationResult, validate_stamp
 
 __all__ = ["OdometrySample", "odometry_message", "odometry_to_pose"]
 

@@ -2,7 +2,7 @@
 
 Inputs are the library's arrays: rotations ``(N, 3, 3)``, translations ``(N, 3)``,
 integer nanosecond stamps, edges as vertex *indices* ``edge_i -> edge_j`` with kinds
-from :mod:`pgo_chordal.graph`. Quaternions are computed for all poses in one batched
+from :mod:`pgo_chordal.core.graph`. Quaternions are computed for all poses in one batched
 call; the per-element work left is building the message objects themselves.
 """
 
@@ -26,12 +26,11 @@ from nav_msgs.msg import Path
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
-from pgo_chordal import se3
-from pgo_chordal.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY
-
-from .marker_cdr import ListMarker, marker_array_cdr
-from .poses import rt_to_pose_with_covariance
-from .stamps import ns_to_stamp, stamp_to_ns
+from msg_adapters.marker_cdr import ListMarker, marker_array_cdr
+from msg_adapters.poses import rt_to_pose_with_covariance
+from msg_adapters.stamps import ns_to_stamp, stamp_to_ns
+from pgo_chordal.core import se3
+from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY
 
 __all__ = [
     "MARKER_NAMESPACES",

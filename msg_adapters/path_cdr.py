@@ -15,7 +15,7 @@ the end of the encapsulation header, padding zero, as rosbags and Fast CDR write
              float64 position x y z, float64 orientation x y z w
 
 Every pose carries the path's ``frame_id`` and its own stamp, as ``path_message`` does;
-quaternions come from the same :func:`pgo_chordal.se3.rotmat_to_quat`.
+quaternions come from the same :func:`pgo_chordal.core.se3.rotmat_to_quat`.
 """
 
 from __future__ import annotations
@@ -24,9 +24,8 @@ import struct
 
 import numpy as np
 
-from pgo_chordal import se3
-
-from .stamps import NS_PER_S
+from msg_adapters.stamps import NS_PER_S
+from pgo_chordal.core import se3
 
 __all__ = ["CDR_LE_HEADER", "path_cdr"]
 

@@ -1,7 +1,7 @@
 """``geometry_msgs/Pose`` and ``PoseWithCovariance`` <-> ``(R, t)`` and a standard covariance.
 
 A ``Pose`` maps body coordinates into its frame: ``p_frame = R p_body + t`` with ``R``
-the rotation of ``orientation`` (Hamilton, ``(x, y, z, w)``, :mod:`pgo_chordal.se3`).
+the rotation of ``orientation`` (Hamilton, ``(x, y, z, w)``, :mod:`pgo_chordal.core.se3`).
 Written quaternions have ``w >= 0``; read ones are normalised (after validation).
 """
 
@@ -10,10 +10,9 @@ from __future__ import annotations
 import numpy as np
 from geometry_msgs.msg import Point, Pose, PoseWithCovariance, Quaternion
 
-from pgo_chordal import se3
-
-from .covariance import ros_covariance_to_standard, standard_covariance_to_ros
-from .validation import Reason, ValidationResult, validate_covariance, validate_pose
+from msg_adapters.covariance import ros_covariance_to_standard, standard_covariance_to_ros
+from msg_adapters.validation import Reason, ValidationResult, validate_covariance, validate_pose
+from pgo_chordal.core import se3
 
 __all__ = ["rt_to_pose", "pose_to_rt", "rt_to_pose_with_covariance", "read_pose_with_covariance"]
 

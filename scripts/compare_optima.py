@@ -16,10 +16,10 @@ import os
 import time
 from pathlib import Path
 
-from pgo_chordal.g2o_io import read_g2o
-from pgo_chordal.initialization import chordal_initialization, odometry_initialization
-from pgo_chordal.metrics import absolute_trajectory_error, standard_chi2
-from pgo_chordal.solver import Optimizer, SolverOptions
+from pgo_chordal.core.initialization import chordal_initialization, odometry_initialization
+from pgo_chordal.core.metrics import absolute_trajectory_error, standard_chi2
+from pgo_chordal.core.solver import Optimizer, SolverOptions
+from pgo_chordal.io.g2o import read_g2o
 
 NAMES = ["tinyGrid3D", "smallGrid3D", "parking-garage", "sphere2500", "torus3D"]
 

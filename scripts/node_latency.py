@@ -2,7 +2,7 @@
 
 ``python scripts/node_latency.py --out DIR [--extra-laps 2] [--py-spy SECONDS]``
 
-1. Bag: the default simulated garage drive (:class:`pgo_chordal.sim.SimConfig`, seed 7) with
+1. Bag: the default simulated garage drive (:class:`pgo_chordal.sim.simulator.SimConfig`, seed 7) with
    ``--extra-laps`` ground-floor laps appended to its route, so that the node's keyframe policy
    (``config/pgo.yaml``: 0.3 m) makes about 2500 keyframes; written to ``DIR`` (not the repository).
 2. Replays it with ``pgo-chordal replay --rate 1.0`` (real time) and ``--fast``
@@ -37,8 +37,8 @@ TARGET_P95_MS = 150.0
 
 
 def make_latency_bag(out: Path, extra_laps: int, seed: int = 7) -> tuple[Path, dict]:
-    from pgo_chordal.commands.make_bag import write_run_bag
-    from pgo_chordal.sim import SimConfig, simulate
+    from pgo_chordal.cli.make_bag import write_run_bag
+    from pgo_chordal.sim.simulator import SimConfig, simulate
 
     base = SimConfig()
     run = simulate(replace(base, route=tuple(base.route) + ("lap",) * extra_laps), seed)

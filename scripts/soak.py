@@ -2,9 +2,9 @@
 
 ``python scripts/soak.py --repeats R --out DIR [--rate X | --fast] [--figures DIR]``
 
-1. **Bag.** :func:`pgo_chordal.sim.simulate` of the default garage with its route repeated
+1. **Bag.** :func:`pgo_chordal.sim.simulator.simulate` of the default garage with its route repeated
    ``R`` times (the route ends on the ground floor where it starts, so repeats join up), written
-   with :func:`pgo_chordal.commands.make_bag.write_run_bag` to ``DIR/soak_R<R>_s<seed>.mcap``
+   with :func:`pgo_chordal.cli.make_bag.write_run_bag` to ``DIR/soak_R<R>_s<seed>.mcap``
    (kept out of the repository). The simulator's own keyframes, the candidates of its loop-closure
    detection, are ``--sim-keyframe-spacing`` (3 m) apart: its detection builds dense keyframe x
    keyframe matrices, so the default 1 m would need ~N^2 * 40 bytes on long drives. The closures
@@ -48,15 +48,15 @@ if str(REPO) not in sys.path:
 
 DOMAIN_RANGE = (221, 233)
 """Private domains of this script (replay draws from 120..219, the tests use 100..199)."""
-NODE_MODULE = "pgo_chordal.node"
+NODE_MODULE = "pgo_chordal.node.pgo_node"
 
 
 # =============================================================================== bag
 def make_soak_bag(out: Path, repeats: int, seed: int, sim_keyframe_spacing: float = 3.0,
                   tiny: bool = False) -> tuple[Path, dict]:
     """Simulate the garage route ``repeats`` times and write the bag; returns its path and figures."""
-    from pgo_chordal.commands.make_bag import write_run_bag
-    from pgo_chordal.sim import TINY_CONFIG, SimConfig, simulate
+    from pgo_chordal.cli.make_bag import write_run_bag
+    from pgo_chordal.sim.simulator import TINY_CONFIG, SimConfig, simulate
 
     base = TINY_CONFIG if tiny else SimConfig()
     config = replace(base, route=tuple(base.route) * repeats, keyframe_spacing=sim_keyframe_spacing)

@@ -3,7 +3,7 @@
 g2o's ``EdgeSE3`` / ``VertexSE3`` define the standard error function this project
 reproduces. Everything here goes through g2o's own code: either its file loader
 (``SparseOptimizer.load``, independent of our reader) or a graph built vertex by
-vertex from a :class:`~pgo_chordal.graph.PoseGraph`. Per-element Python loops are
+vertex from a :class:`~pgo_chordal.core.graph.PoseGraph`. Per-element Python loops are
 fine here: this is reference code, not a hot path.
 """
 
@@ -14,7 +14,7 @@ from pathlib import Path
 import g2opy
 import numpy as np
 
-from pgo_chordal.graph import PoseGraph
+from pgo_chordal.core.graph import PoseGraph
 
 __all__ = [
     "build_optimizer",
@@ -77,7 +77,7 @@ def optimizer_for(path_or_graph: str | Path | PoseGraph, rotations: np.ndarray |
         return build_optimizer(path_or_graph, rotations, translations)
     if rotations is None and translations is None:
         return load_optimizer(path_or_graph)
-    from pgo_chordal.g2o_io import read_g2o
+    from pgo_chordal.io.g2o import read_g2o
 
     return build_optimizer(read_g2o(path_or_graph), rotations, translations)
 

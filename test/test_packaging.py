@@ -48,7 +48,7 @@ def test_colcon_installs_executables_where_ros2_run_looks(colcon_install):
         assert lines[0] == f"#!{sys.executable}" and f"'console_scripts','{name}'" in "".join(lines)
     entry_points = next((colcon_install / PACKAGE / "lib").glob("python3.*/site-packages/*.egg-info/entry_points.txt"))
     text = entry_points.read_text()
-    assert "pgo_node = pgo_chordal.node:main" in text and "pgo-chordal = pgo_chordal.cli:main" in text
+    assert "pgo_node = pgo_chordal.node.pgo_node:main" in text and "pgo-chordal = pgo_chordal.cli:main" in text
 
 
 def test_colcon_installs_package_xml_resource_marker_and_data(colcon_install):
@@ -65,20 +65,21 @@ def test_colcon_installs_package_xml_resource_marker_and_data(colcon_install):
 
 def test_colcon_installs_the_python_packages_and_the_cli_runs_from_them(colcon_install, tmp_path):
     site = next((colcon_install / PACKAGE / "lib").glob("python3.*/site-packages"))
-    assert (site / "pgo_chordal" / "se3.py").is_file()
-    assert (site / "pgo_chordal" / "commands" / "__init__.py").is_file()
+    assert (site / "pgo_chordal" / "core" / "se3.py").is_file()
+    assert (site / "pgo_chordal" / "cli" / "__init__.py").is_file()
     assert (site / "msg_adapters" / "covariance.py").is_file()
     assert not (site / "test").exists()
     env = isolated_env(tmp_path) | {"PYTHONPATH": str(site)}
     env.pop("PGO_CHORDAL_KERNELS", None)
-    where = subprocess.run([sys.executable, "-c", "import pgo_chordal, msg_adapters; from pgo_chordal import kernels; "
-                            "print(pgo_chordal.__file__); print(msg_adapters.__file__); print(kernels.ACTIVE)"],
+    where = subprocess.run([sys.executable, "-c", "import pgo_chordal, msg_adapters; "
+                            "from pgo_chordal.core import kernels; print(pgo_chordal.__file__); "
+                            "print(msg_adapters.__file__); print(kernels.ACTIVE)"],
                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
     assert where.returncode == 0, where.stderr
     *paths, kernels_active = where.stdout.split()
     assert all(Path(line).is_relative_to(site) for line in paths)
     # the C extension is built and installed beside the modules (the numpy fallback would also run, slower)
-    assert kernels_active == "compiled" and next((site / "pgo_chordal").glob("_kernels*.so"), None) is not None
+    assert kernels_active == "compiled" and next((site / "pgo_chordal" / "core").glob("_kernels*.so"), None) is not None
     cli = subprocess.run([str(colcon_install / PACKAGE / "lib" / PACKAGE / "pgo-chordal"), "--help"],
                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
     assert cli.returncode == 0, cli.stderr
@@ -101,7 +102,7 @@ def test_egg_info_metadata_lists_packages_entry_points_and_requirements(tmp_path
     info = tmp_path / "pgo_chordal.egg-info"
     assert set(info.joinpath("top_level.txt").read_text().split()) == {"msg_adapters", "pgo_chordal"}
     sources = info.joinpath("SOURCES.txt").read_text().split()
-    assert "pgo_chordal/commands/__init__.py" in sources and "msg_adapters/__init__.py" in sources
+    assert "pgo_chordal/cli/__init__.py" in sources and "msg_adapters/__init__.py" in sources
     requires = set(info.joinpath("requires.txt").read_text().split())
     assert requires == {"numpy", "scipy", "mcap", "mcap-ros2-support", "rerun-sdk", "pyyaml", "rosbags"}
 

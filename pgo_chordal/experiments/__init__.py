@@ -7,5 +7,5 @@
 * :mod:`.grid`      the sweep over runs: local process pool or Dask, cached per run;
 * :mod:`.report`    Table II (Markdown + CSV) and Figs. 2-4 + the V-D comparison (PNG).
 
-The command line is ``pgo-chordal experiment`` (:mod:`pgo_chordal.commands.experiment`).
+The command line is ``pgo-chordal experiment`` (:mod:`pgo_chordal.cli.experiment`).
 """

@@ -3,7 +3,7 @@
 A :class:`GroundTruth` is a topology -- edges ``i -> j`` between vertex *indices* -- and the
 true poses ``(R (N,3,3), t (N,3))``. Its measurements are never used: :func:`noisy_graph`
 re-draws every edge's measurement from the ground truth with one Table I configuration,
-``Z = perturb(X_i^-1 X_j)`` (:func:`pgo_chordal.noise.perturb_measurements`), and gives every
+``Z = perturb(X_i^-1 X_j)`` (:func:`pgo_chordal.core.noise.perturb_measurements`), and gives every
 edge the information ``information_6d_for(config)`` (the inverse noise covariance in the
 standard parametrisation). Vertex 0 is FIX-marked and sits at its true pose, so every initial
 guess and every optimum share the ground truth's gauge.
@@ -21,7 +21,7 @@ Datasets (:data:`DATASETS`, Table II's names on the left):
 * ``sph-gt`` -- gtsam's ``Data/sphere2500_groundtruth.txt`` from the ``gtsam`` wheel: the
   sphere2500 graph with noise-free ``EDGE3`` measurements and **no vertex lines**. Vertices are
   built by composing the odometry chain ``X_{k+1} = X_k Z_{k,k+1}`` from ``X_0 = I``
-  (:func:`pgo_chordal.initialization.odometry_initialization`); the loop closures agree with
+  (:func:`pgo_chordal.core.initialization.odometry_initialization`); the loop closures agree with
   that composition to the file's printed precision (checked in the tests), so it is a true
   ground truth.
 * ``sph-b`` -- generated :func:`sphere`: the geometry and topology of g2o's ``create_sphere``
@@ -59,13 +59,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import se3
-from ..errors import PgoError
-from ..g2o_io import parse_g2o_lines, read_g2o
-from ..graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, PoseGraph
-from ..initialization import chordal_initialization, odometry_initialization
-from ..noise import NoiseConfig, information_6d_for, perturb_measurements
-from ..solver import Optimizer, SolverOptions
+from pgo_chordal.core import se3
+from pgo_chordal.core.errors import PgoError
+from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, PoseGraph
+from pgo_chordal.core.initialization import chordal_initialization, odometry_initialization
+from pgo_chordal.core.noise import NoiseConfig, information_6d_for, perturb_measurements
+from pgo_chordal.core.solver import Optimizer, SolverOptions
+from pgo_chordal.io.g2o import parse_g2o_lines, read_g2o
 
 __all__ = [
     "DATASETS",
@@ -350,7 +350,7 @@ def gtsam_sphere_ground_truth(path: Path) -> tuple[Topology, dict]:
                                   graph.ids[graph.edge_j], graph.measurement_rotations,
                                   graph.measurement_translations, graph.information, graph.edge_kinds)
     R, t = odometry_initialization(graph)
-    from .. import standard_error
+    from pgo_chordal.core import standard_error
 
     residual = standard_error.residuals(R[graph.edge_i], t[graph.edge_i], R[graph.edge_j], t[graph.edge_j],
                                         graph.measurement_rotations, graph.measurement_translations)
@@ -444,7 +444,7 @@ def noisy_graph(ground_truth: GroundTruth, config: NoiseConfig, seed: int) -> Po
     """A :class:`PoseGraph` with every measurement re-drawn from the ground truth with ``config``.
 
     ``Z_ij = (X_i^-1 X_j) (exp(dw), dt)`` with ``(dt, dw)`` from ``default_rng(seed)``
-    (:func:`pgo_chordal.noise.perturb_measurements`), information ``information_6d_for(config)``
+    (:func:`pgo_chordal.core.noise.perturb_measurements`), information ``information_6d_for(config)``
     on every edge. Vertex poses are the ground truth; vertex 0 is fixed (the gauge). Edge kinds:
     odometry for ``j == i + 1``, else loop closure.
     """

@@ -33,11 +33,11 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from ..errors import PgoError
-from ..linear_solver import set_mkl_threads
-from . import datasets
-from .runs import INITIALISATIONS, RunContext, RunSpec, execute_run
-from .variants import VARIANTS
+from pgo_chordal.core.errors import PgoError
+from pgo_chordal.core.linear_solver import set_mkl_threads
+from pgo_chordal.experiments import datasets
+from pgo_chordal.experiments.runs import INITIALISATIONS, RunContext, RunSpec, execute_run
+from pgo_chordal.experiments.variants import VARIANTS
 
 __all__ = ["ExperimentConfig", "QUICK_CONFIG", "plan", "run_sweep"]
 

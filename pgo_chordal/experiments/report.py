@@ -29,8 +29,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .runs import CONVERGED_RTOL, RunSpec, outcome
-from .variants import VARIANTS
+from pgo_chordal.experiments.runs import CONVERGED_RTOL, RunSpec, outcome
+from pgo_chordal.experiments.variants import VARIANTS
 
 __all__ = ["PAPER_TABLE_II", "FIGURES", "write_report"]
 

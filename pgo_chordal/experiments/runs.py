@@ -17,7 +17,7 @@ Choices where the paper leaves room (all the same for every dataset):
   paper runs 100 iterations flat, a stopped run simply keeps its last value.
 * Initial guesses (:data:`INITIALISATIONS`): ``ground-truth`` (the paper's baseline and its
   "optimum"), ``odometry``, ``spanning-tree``, ``chordal`` (c-init), all from
-  :mod:`pgo_chordal.initialization` on the noisy graph, vertex 0 held at its true pose.
+  :mod:`pgo_chordal.core.initialization` on the noisy graph, vertex 0 held at its true pose.
 
 **Outcome** (:func:`outcome`), decided against the run of the same dataset, noise,
 realisation and error function started from the ground truth (its final chi2 is the
@@ -38,13 +38,17 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..errors import PgoError
-from ..initialization import chordal_initialization, odometry_initialization, spanning_tree_initialization
-from ..metrics import absolute_trajectory_error
-from ..noise import TABLE_I
-from ..solver import Optimizer, SolverOptions
-from . import datasets
-from .variants import SOLVER_NATIVE, VARIANTS
+from pgo_chordal.core.errors import PgoError
+from pgo_chordal.core.initialization import (
+    chordal_initialization,
+    odometry_initialization,
+    spanning_tree_initialization,
+)
+from pgo_chordal.core.metrics import absolute_trajectory_error
+from pgo_chordal.core.noise import TABLE_I
+from pgo_chordal.core.solver import Optimizer, SolverOptions
+from pgo_chordal.experiments import datasets
+from pgo_chordal.experiments.variants import SOLVER_NATIVE, VARIANTS
 
 __all__ = [
     "CONVERGED_RTOL",

@@ -1,9 +1,9 @@
 """Section V-D: the error functions with other parametrisations of the error vector and the increment.
 
 Each variant is an :class:`ErrorFunction` with the interface of the modules
-:mod:`pgo_chordal.standard_error` / :mod:`pgo_chordal.chordal_error` (``NAME``, ``DIM``,
+:mod:`pgo_chordal.core.standard_error` / :mod:`pgo_chordal.core.chordal_error` (``NAME``, ``DIM``,
 ``residuals``, ``linearize``, ``retract``, all batched over edges) plus ``information(graph,
-epsilon)``: the information matrix of *its* error vector. :class:`pgo_chordal.solver.Optimizer`
+epsilon)``: the information matrix of *its* error vector. :class:`pgo_chordal.core.solver.Optimizer`
 takes one through its ``error_module`` argument. The two originals are in :data:`VARIANTS` too,
 under their solver names (they run through the solver's own paths).
 
@@ -44,9 +44,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import chordal_error, se3, standard_error
-from ..graph import PoseGraph
-from ..information import project_information_12d
+from pgo_chordal.core import chordal_error, se3, standard_error
+from pgo_chordal.core.graph import PoseGraph
+from pgo_chordal.core.information import project_information_12d
 
 __all__ = ["VARIANTS", "ErrorFunction", "euler_rate_from_body_rate", "variant"]
 
@@ -56,7 +56,7 @@ _EULER_TO_QUAT_ERROR = np.array([1.0, 1.0, 1.0, 0.5, 0.5, 0.5])  # e_quat ~ S e_
 
 @dataclass(frozen=True)
 class ErrorFunction:
-    """An error function with the interface of :mod:`pgo_chordal.standard_error` (module-like attributes)."""
+    """An error function with the interface of :mod:`pgo_chordal.core.standard_error` (module-like attributes)."""
 
     NAME: str
     DIM: int

@@ -1,0 +1,208 @@
+"""The node's bookkeeping around :class:`~pgo_chordal.backend.pose_graph_backend.PoseGraphBackend`, ROS-free.
+
+* :class:`InputCounters`: messages received / taken per input, rejections per reason
+  (validation reasons of :mod:`msg_adapters.validation` found before the back-end, plus
+  the back-end's own reasons, such as ``unmatched_stamp_i``), all-zero covariances.
+* :class:`WarningLimiter`: rate limit of the warnings about rejected messages, **per
+  reason** (rclpy's ``throttle_duration_sec`` throttles per call site, so one frequent
+  reason would hide every other one): the first message of each ``(input, reason)`` is
+  always warned about, later ones at most once per period, with the number suppressed.
+* :class:`LatencyTracker`: per accepted loop closure, the time from its arrival (callback
+  entry, ``time.monotonic``) to the publication of the path of the optimisation that
+  included it. Loop closures accepted while a run is going are coalesced into the next
+  run, so their latency includes the wait for the running one.
+* :func:`node_statistics`, :func:`diagnostic_values`: the merged, JSON-ready statistics
+  and their flat ``key -> str`` form for ``diagnostic_msgs/KeyValue``.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import Counter
+
+import numpy as np
+
+__all__ = [
+    "INPUTS",
+    "InputCounters",
+    "LatencyTracker",
+    "WarningLimiter",
+    "diagnostic_values",
+    "node_statistics",
+    "percentile",
+]
+
+INPUTS = ("odometry", "loop_closure")
+
+
+class WarningLimiter:
+    """Per-key rate limit: :meth:`check` says whether to warn now and how many were suppressed."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = float(period_s)
+        self._last: dict[object, float] = {}
+        self._suppressed: Counter = Counter()
+        self._lock = threading.Lock()
+
+    def check(self, key, now_s: float) -> tuple[bool, int]:
+        """``(emit, suppressed_since_last)``; the first call for a key always emits."""
+        with self._lock:
+            last = self._last.get(key)
+            if last is not None and now_s - last < self.period_s:
+                self._suppressed[key] += 1
+                return False, 0
+            self._last[key] = now_s
+            return True, self._suppressed.pop(key, 0)
+
+
+class InputCounters:
+    """Counts of what arrived on each input and why messages were rejected before the back-end."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.received: Counter = Counter()
+        self.rejected: dict[str, Counter] = {name: Counter() for name in INPUTS}
+        self.all_zero_covariance: Counter = Counter()
+        self.taken = 0
+        """Messages fully processed (any input, valid or not): what a replayer paces itself by."""
+
+    def count_received(self, name: str) -> None:
+        with self._lock:
+            self.received[name] += 1
+
+    def count_rejected(self, name: str, reason: str) -> None:
+        with self._lock:
+            self.rejected[name][reason] += 1
+
+    def count_all_zero_covariance(self, name: str) -> None:
+        with self._lock:
+            self.all_zero_covariance[name] += 1
+
+    def count_taken(self) -> None:
+        with self._lock:
+            self.taken += 1
+
+    def snapshot(self) -> dict:
+        with self._lock:
+            return {
+                "received": dict(self.received),
+                "rejected": {name: dict(c) for name, c in self.rejected.items()},
+                "all_zero_covariance": dict(self.all_zero_covariance),
+                "taken": self.taken,
+            }
+
+    def restore(self, snapshot: dict) -> None:
+        """Continue the counts of a :meth:`snapshot` (a resumed node), except ``taken``.
+
+        ``taken`` stays this process's own: a replayer paces itself by it against what *it*
+        has published, so it starts from zero in every process.
+        """
+        with self._lock:
+            self.received = Counter(snapshot.get("received", {}))
+            for name in INPUTS:
+                self.rejected[name] = Counter(snapshot.get("rejected", {}).get(name, {}))
+            self.all_zero_covariance = Counter(snapshot.get("all_zero_covariance", {}))
+
+
+def percentile(values, q: float) -> float | None:
+    """``numpy.percentile`` (linear) of ``values``, ``None`` when empty."""
+    return None if len(values) == 0 else float(np.percentile(np.asarray(values, dtype=float), q))
+
+
+class LatencyTracker:
+    """Arrival times of accepted loop closures until the path of their optimisation is published."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._waiting: list[float] = []
+        self.latencies_s: list[float] = []
+
+    def loop_closure_accepted(self, arrival_s: float) -> None:
+        """Call under the same lock as the back-end insertion, so a snapshot never misses it."""
+        with self._lock:
+            self._waiting.append(arrival_s)
+
+    def take_for_job(self) -> list[float]:
+        """Arrivals the job being snapshotted now includes (call atomically with ``start_optimization``)."""
+        with self._lock:
+            taken, self._waiting = self._waiting, []
+            return taken
+
+    def give_back(self, arrivals: list[float]) -> None:
+        """Arrivals of a job that did not start (they wait for the next one)."""
+        with self._lock:
+            self._waiting = arrivals + self._waiting
+
+    def published(self, arrivals: list[float], now_s: float) -> list[float]:
+        """Record the latencies of ``arrivals`` whose corrected path was published at ``now_s``."""
+        latencies = [now_s - a for a in arrivals]
+        with self._lock:
+            self.latencies_s.extend(latencies)
+        return latencies
+
+    def summary(self) -> dict:
+        with self._lock:
+            values = list(self.latencies_s)
+
+        def to_ms(value: float | None) -> float | None:
+            return None if value is None else 1e3 * value
+
+        return {
+            "latency_seconds": values,
+            "latency_ms_p50": to_ms(percentile(values, 50)),
+            "latency_ms_p95": to_ms(percentile(values, 95)),
+            "latency_ms_max": to_ms(max(values) if values else None),
+        }
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = Counter(a)
+    out.update(b)
+    return dict(sorted(out.items()))
+
+
+def node_statistics(backend_stats: dict, inputs: dict, latency: dict, idle: bool) -> dict:
+    """Back-end statistics with the node's own counts folded in (JSON-ready).
+
+    ``*_received`` counts every message of that input; ``*_rejected_by_reason`` merges the
+    validation reasons (before the back-end) with the back-end's reasons.
+    """
+    stats = {k: v for k, v in backend_stats.items() if k != "config"}
+    for name, prefix in (("odometry", "odometry"), ("loop_closure", "loop_closures")):
+        by_reason = _merge(inputs["rejected"][name], backend_stats[f"{prefix}_rejected_by_reason"])
+        stats[f"{prefix}_received"] = inputs["received"].get(name, 0)
+        stats[f"{prefix}_rejected_by_reason"] = by_reason
+        stats[f"{prefix}_rejected"] = sum(by_reason.values())
+    stats["all_zero_covariances"] = {name: inputs["all_zero_covariance"].get(name, 0) for name in INPUTS}
+    stats["input_messages_taken"] = inputs["taken"]
+    last_seconds = backend_stats.get("last_seconds")
+    stats["last_optimization_ms"] = None if last_seconds is None else 1e3 * last_seconds
+    stats.update({k: v for k, v in latency.items() if k != "latency_seconds"})
+    stats["idle"] = bool(idle)
+    return stats
+
+
+def _text(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def diagnostic_values(stats: dict) -> dict[str, str]:
+    """Flat ``key -> text`` of :func:`node_statistics` (nested reason counts as ``key.reason``)."""
+    out: dict[str, str] = {}
+    for key, value in stats.items():
+        if key in ("last_optimization", "optimization_seconds"):
+            continue
+        if isinstance(value, dict):
+            for sub, v in value.items():
+                out[f"{key}.{sub}"] = _text(v)
+        else:
+            out[key] = _text(value)
+    seconds = stats.get("optimization_seconds") or []
+    out["optimization_seconds_total"] = repr(float(sum(seconds)))
+    return out

@@ -1,0 +1,86 @@
+"""``pgo-chordal optimize IN.g2o``: initialise and optimise a g2o pose graph.
+
+Prints a per-iteration table like g2o's (iteration, chi2, time, cumulative time); the
+chi2 column is always the standard chi2 (for chordal runs: the chordal reprojected chi2),
+the optimised error's own chi2 is shown beside it. ``--json`` prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+from pgo_chordal.core.initialization import (
+    chordal_initialization,
+    odometry_initialization,
+    spanning_tree_initialization,
+)
+from pgo_chordal.core.solver import ALGORITHMS, ERRORS, Optimizer, SolverOptions
+from pgo_chordal.io.g2o import read_g2o, write_g2o
+
+INITIALIZATIONS = {
+    "none": None,
+    "odometry": odometry_initialization,
+    "spanning-tree": spanning_tree_initialization,
+    "chordal": chordal_initialization,
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("input", help="input .g2o file")
+    parser.add_argument("-o", "--output", help="write the optimised graph to this .g2o file")
+    parser.add_argument("--error", choices=ERRORS, default="chordal", help="error function (default: chordal)")
+    parser.add_argument("--solver", choices=ALGORITHMS, default="gn", help="gn or lm (default: gn)")
+    parser.add_argument("--init", choices=list(INITIALIZATIONS), default="none",
+                        help="initial guess (default: none = the file's vertex estimates)")
+    parser.add_argument("--iterations", type=int, default=30, help="maximum iterations (default: 30)")
+    parser.add_argument("--epsilon", type=float, default=0.1,
+                        help="conditioning of the projected 12x12 information (default: 0.1)")
+    parser.add_argument("--finish-iterations", type=int, default=5,
+                        help="standard iterations after the chordal ones for --error chordal-then-standard")
+    parser.add_argument("--linear-solver", choices=["auto", "pardiso", "cholmod", "splu"], default="auto")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+
+
+def run(args: argparse.Namespace) -> int:
+    options = SolverOptions(error=args.error, algorithm=args.solver, max_iterations=args.iterations,
+                            epsilon=args.epsilon, finish_iterations=args.finish_iterations,
+                            linear_solver=args.linear_solver)
+    optimizer = Optimizer(options)
+    t_load = time.perf_counter()
+    graph = read_g2o(args.input)
+    load_seconds = time.perf_counter() - t_load
+    init_seconds = 0.0
+    init = INITIALIZATIONS[args.init]
+    if init is not None:
+        t0 = time.perf_counter()
+        graph.set_poses(*init(graph))
+        init_seconds = time.perf_counter() - t0
+    if not args.json:
+        print(f"# {args.input}: {graph.num_vertices} vertices, {graph.num_edges} edges "
+              f"(loaded in {load_seconds:.3f} s); init={args.init} ({init_seconds:.3f} s), "
+              f"error={args.error}, solver={args.solver}")
+        print(f"{'iteration':>9} {'chi2':>16} {'error chi2':>16} {'time':>10} {'cumTime':>10}")
+        cumulative = [0.0]
+
+        def show(record) -> None:
+            cumulative[0] += record.seconds
+            print(f"{record.iteration:>9d} {record.chi2:>16.8e} {record.error_chi2:>16.8e} "
+                  f"{record.seconds:>10.4f} {cumulative[0]:>10.4f}", flush=True)
+    else:
+        show = None
+    result = optimizer.optimize(graph, callback=show)
+    if args.output:
+        write_g2o(graph.with_poses(result.rotations, result.translations), args.output)
+    if args.json:
+        summary = result.to_dict()
+        summary.update({"input": args.input, "vertices": graph.num_vertices, "edges": graph.num_edges,
+                        "init": args.init, "init_seconds": init_seconds, "load_seconds": load_seconds})
+        json.dump(summary, sys.stdout)
+        print()
+    else:
+        print(f"# status: {result.status} ({result.message}); initial chi2 {result.initial_chi2:.8e}, "
+              f"final chi2 {result.final_chi2:.8e}, linear solver {result.backend}")
+    return 0 if result.status != "fatal" else 3

@@ -1,1 +1,0 @@
-"""Sub-commands of ``pgo-chordal`` (see :mod:`pgo_chordal.cli`)."""

@@ -1,0 +1,491 @@
+"""Compiled per-edge kernels of the Gauss-Newton inner loop, with the numpy reference as fallback.
+
+``_kernels.c`` (built by ``setup.py`` as the extension ``pgo_chordal._kernels``, loaded here with
+:mod:`ctypes`) fuses batched numpy expressions of the solver's hot path and set-up:
+
+* :func:`relative_poses`: ``X_i^-1 X_j`` per edge, gathered from the vertex arrays (``se3.relative``);
+* :func:`quadratic_sum`: ``sum_k e_k^T Omega_k e_k`` (the chi2);
+* :func:`chordal_normal_blocks`: ``A = J^T Omega J``, ``g = J^T Omega e`` of the chordal error
+  (:func:`pgo_chordal.core.chordal_error.normal_blocks`), without forming ``J`` in memory;
+* :func:`chordal_retract`: the chordal error's retraction with its re-orthonormalisation
+  (:func:`pgo_chordal.core.chordal_error.retract`);
+* :func:`standard_chi2_of_relative`: the standard chi2 from the relative poses (what a chordal
+  run reports every iteration);
+* :func:`chordal_evaluate`: the three above and the chordal residual in one pass (a chordal
+  iteration's evaluation of its new estimate);
+* :func:`standard_evaluate`: the same for the standard error (relative poses, residual, error
+  rotation and quaternion, chi2);
+* :func:`rotate_information`: the 12x12 information in each measurement's frame
+  (``information._rotate_blocks``, set-up);
+* :func:`standard_normal_blocks`: the five per-edge blocks of the standard error
+  (``solver._Problem.linear_system_at`` with :func:`pgo_chordal.core.standard_error.jacobians`);
+* :func:`assemble_blocks`: the assembly of per-edge blocks into ``H`` and the gradient (what
+  ``normal_equations``' sparse scatter operators do, without building them);
+* :func:`chordal_normal_assemble`: the chordal blocks and their assembly in one pass;
+* :func:`project_information`: the 12x12 information of every edge (``information.py``, set-up).
+
+Threads: from :data:`PARALLEL_FROM_EDGES` edges both evaluations, the chordal and standard blocks
+and the assembly run on two threads of MKL's own OpenMP runtime (:func:`share_openmp_runtime`, set up by
+the PARDISO backend): the edges in two halves, the assembly split into diagonal and off-diagonal
+blocks. Each entry of ``H`` is summed in the same order as serially (the same bits); the chi2 is the
+sum of the two halves' sums whether or not a second thread runs them.
+
+Why: on a graph of a few thousand edges each numpy call costs little arithmetic but a pass over
+MB-sized temporaries (``Omega`` alone is 1.2 kB an edge); fused, an edge's data is read once. The
+numpy expressions stay the definition: every function here computes the same thing in numpy when
+the extension is not built or ``PGO_CHORDAL_KERNELS=numpy`` is set (``test_kernels.py`` holds the
+two to rounding). ``ACTIVE`` says which one runs.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import importlib.machinery
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["ACTIVE", "PARALLEL_FROM_EDGES", "assemble_blocks", "chordal_evaluate", "chordal_normal_assemble",
+           "chordal_normal_blocks", "chordal_retract", "project_information", "quadratic_sum", "relative_poses",
+           "rotate_information", "share_openmp_runtime", "standard_chi2_of_relative", "standard_evaluate",
+           "standard_normal_blocks"]
+
+
+def _load() -> ctypes.CDLL | None:
+    if os.environ.get("PGO_CHORDAL_KERNELS", "").lower() == "numpy":
+        return None
+    here = Path(__file__).resolve().parent
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        path = here / f"_kernels{suffix}"
+        if path.is_file():
+            break
+    else:
+        return None
+    rebuild = "rebuild them (pip install -e . or python setup.py build_ext --inplace). Using the numpy kernels."
+    try:
+        lib = _bind(ctypes.CDLL(str(path)))
+    except (OSError, AttributeError) as exc:
+        # a build left over from an older source tree (a missing entry point) would otherwise make the
+        # package unimportable; the numpy definitions compute the same
+        warnings.warn(f"{path}: compiled kernels not usable ({exc}); {rebuild}", RuntimeWarning, stacklevel=2)
+        return None
+    source = here / "_kernels.c"
+    if source.is_file():  # a source tree or an editable install (an installed package ships the library only)
+        built, current = lib.pgo_source_stamp().decode(), source_stamp(source)
+        if built != current:
+            # same entry points, older code: it would run without complaint and compute what the source no
+            # longer says
+            warnings.warn(f"{path}: built from another version of {source.name} (stamp {built}, source {current}); "
+                          f"{rebuild}", RuntimeWarning, stacklevel=2)
+            return None
+    return lib
+
+
+def source_stamp(source: Path) -> str:
+    """The first 16 hex digits of the file's sha256: what ``setup.py`` compiles into the library."""
+    return hashlib.sha256(source.read_bytes()).hexdigest()[:16]
+
+
+def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
+    """``lib`` with the signatures of every entry point declared (AttributeError: one is missing)."""
+    i64, ptr = ctypes.c_int64, ctypes.c_void_p
+    lib.pgo_relative_poses.argtypes = [i64, ptr, ptr, ptr, ptr, ptr, ptr]
+    lib.pgo_relative_poses.restype = None
+    lib.pgo_quadratic_sum.argtypes = [i64, i64, ptr, ptr]
+    lib.pgo_quadratic_sum.restype = ctypes.c_double
+    lib.pgo_chordal_normal_blocks.argtypes = [i64, ptr, ptr, ptr, ptr, ptr, ptr, ptr, ptr]
+    lib.pgo_chordal_normal_blocks.restype = None
+    lib.pgo_chordal_retract.argtypes = [i64, ptr, ptr, ptr, i64, ptr, ptr, ptr]
+    lib.pgo_chordal_retract.restype = i64
+    lib.pgo_standard_chi2.argtypes = [i64, ptr, ptr, ptr, ptr, ptr, ptr]
+    lib.pgo_standard_chi2.restype = ctypes.c_double
+    lib.pgo_chordal_evaluate.argtypes = [i64] + [ptr] * 14 + [i64]
+    lib.pgo_chordal_evaluate.restype = ctypes.c_double
+    lib.pgo_standard_evaluate.argtypes = [i64] + [ptr] * 13 + [i64]
+    lib.pgo_standard_evaluate.restype = ctypes.c_double
+    lib.pgo_rotate_information.argtypes = [i64, ptr, ptr, ptr, ptr]
+    lib.pgo_rotate_information.restype = None
+    dbl = ctypes.c_double
+    lib.pgo_canonical_information.argtypes = [i64, ptr, dbl, dbl, dbl, dbl, dbl, ptr, ptr]
+    lib.pgo_canonical_information.restype = i64
+    lib.pgo_project_information.argtypes = [i64, ptr, ptr, dbl, dbl, dbl, dbl, dbl, ptr, ptr]
+    lib.pgo_project_information.restype = i64
+    lib.pgo_assemble_blocks.argtypes = [i64] + [ptr] * 14 + [i64]
+    lib.pgo_assemble_blocks.restype = None
+    lib.pgo_chordal_normal_assemble.argtypes = [i64] + [ptr] * 16 + [i64]
+    lib.pgo_chordal_normal_assemble.restype = None
+    lib.pgo_set_parallel.argtypes = [ptr, ptr, ptr]
+    lib.pgo_set_parallel.restype = None
+    lib.pgo_standard_normal_blocks.argtypes = [i64] + [ptr] * 11 + [i64]
+    lib.pgo_standard_normal_blocks.restype = None
+    lib.pgo_source_stamp.argtypes = []
+    lib.pgo_source_stamp.restype = ctypes.c_char_p
+    return lib
+
+
+_LIB = _load()
+ACTIVE = "compiled" if _LIB is not None else "numpy"
+"""``"compiled"`` when ``_kernels.c`` is used, ``"numpy"`` when the fallback is."""
+
+
+# Edges from which the parallel kernels (module docstring) use two threads: a parallel region costs a few
+# microseconds, and below this the halves are too short to gain
+PARALLEL_FROM_EDGES = 1000
+_THREADS_LIBRARY: ctypes.CDLL | None = None  # MKL's runtime, asked how many threads it may use
+
+
+def share_openmp_runtime(mkl: ctypes.CDLL) -> bool:
+    """Run the parallel kernels' two halves on the OpenMP runtime of ``mkl`` (``mkl_rt``) when it is libiomp5.
+
+    After every PARDISO call MKL's worker thread spins on the other core (``KMP_BLOCKTIME``) waiting for its
+    next parallel region; a thread of our own would share that core with it, a region on the same runtime
+    starts on it at once. The kernels use two threads while MKL may use two or more (``MKL_NUM_THREADS``,
+    ``set_mkl_threads``: one thread keeps them serial). Returns whether the runtime was found (not with MKL's
+    GNU or sequential threading layers: the kernels then run serially, with the same results). Idempotent.
+    """
+    global _THREADS_LIBRARY
+    if _LIB is None:
+        return False
+    if _THREADS_LIBRARY is not None:
+        return True
+    mkl.MKL_Get_Max_Threads.restype = ctypes.c_int
+    mkl.MKL_Get_Max_Threads()  # loads MKL's threading layer
+    try:
+        omp = ctypes.CDLL("libiomp5.so", mode=os.RTLD_NOLOAD)
+        entry = [ctypes.cast(getattr(omp, name), ctypes.c_void_p).value
+                 for name in ("GOMP_parallel", "omp_get_thread_num", "omp_get_num_threads")]
+    except (OSError, AttributeError):
+        return False
+    _LIB.pgo_set_parallel(*entry)
+    _THREADS_LIBRARY = mkl
+    return True
+
+
+def _parallel(m: int) -> int:
+    """1 when an ``m``-edge kernel should run its halves on two threads."""
+    return int(m >= PARALLEL_FROM_EDGES and _THREADS_LIBRARY is not None
+               and _THREADS_LIBRARY.MKL_Get_Max_Threads() >= 2)
+
+
+def _f64(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _i64(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def _shapes(name: str, **arrays: tuple[np.ndarray, tuple]) -> None:
+    """Raise ValueError unless every array has its shape (``-1``: any): C reads past a wrong one, numpy would raise."""
+    for label, (array, shape) in arrays.items():
+        if array.ndim != len(shape) or any(want not in (-1, got) for want, got in zip(shape, array.shape)):
+            raise ValueError(f"kernels.{name}: {label} has shape {array.shape}, expected {shape}")
+
+
+def _indices(name: str, n: int, *indices: np.ndarray) -> None:
+    for index in indices:
+        if index.size and (int(index.min()) < 0 or int(index.max()) >= n):
+            raise ValueError(f"kernels.{name}: an index is outside [0, {n})")
+
+
+def relative_poses(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray,
+                   use_compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """``(R_i^T R_j (M,3,3), R_i^T (t_j - t_i) (M,3))`` of vertex poses ``R (N,3,3)``, ``t (N,3)``."""
+    m = len(edge_i)
+    if _LIB is None or not use_compiled:
+        Rit = np.swapaxes(R[edge_i], -1, -2)
+        return Rit @ R[edge_j], (Rit @ (t[edge_j] - t[edge_i])[..., None])[..., 0]
+    R, t, edge_i, edge_j = _f64(R), _f64(t), _i64(edge_i), _i64(edge_j)
+    _shapes("relative_poses", R=(R, (-1, 3, 3)), t=(t, (R.shape[0], 3)), edge_j=(edge_j, (m,)))
+    _indices("relative_poses", R.shape[0], edge_i, edge_j)
+    RA, tA = np.empty((m, 3, 3)), np.empty((m, 3))
+    _LIB.pgo_relative_poses(m, edge_i.ctypes.data, edge_j.ctypes.data, R.ctypes.data, t.ctypes.data,
+                            RA.ctypes.data, tA.ctypes.data)
+    return RA, tA
+
+
+def quadratic_sum(e: np.ndarray, information: np.ndarray, use_compiled: bool = True) -> float:
+    """``sum_k e_k^T Omega_k e_k`` of ``e (M,D)``, ``information (M,D,D)``."""
+    if _LIB is None or not use_compiled:
+        # batched mat-vecs, no BLAS dot: OpenBLAS threads a long ddot, and its spinning threads then slow a
+        # loaded 2-core machine
+        return float(np.sum((information @ e[..., None])[..., 0] * e))
+    e, information = _f64(e), _f64(information)
+    _shapes("quadratic_sum", e=(e, (-1, -1)), information=(information, (e.shape[0], e.shape[1], e.shape[1])))
+    return float(_LIB.pgo_quadratic_sum(e.shape[0], e.shape[1], e.ctypes.data, information.ctypes.data))
+
+
+def chordal_normal_blocks(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray, e: np.ndarray,
+                          information: np.ndarray, use_compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pgo_chordal.core.chordal_error.normal_blocks` at ``X_i = (R, t)[edge_i]``, ``X_j = (R, t)[edge_j]``.
+
+    ``A (M,6,6)`` is exactly symmetric here (its upper triangle mirrored), the numpy product only up to
+    rounding.
+    """
+    m = len(edge_i)
+    if _LIB is None or not use_compiled:
+        from pgo_chordal.core.chordal_error import normal_blocks
+
+        return normal_blocks(R[edge_i], R[edge_j], t[edge_j], e, information)
+    R, t, edge_i, edge_j, e, information = _f64(R), _f64(t), _i64(edge_i), _i64(edge_j), _f64(e), _f64(information)
+    _shapes("chordal_normal_blocks", R=(R, (-1, 3, 3)), t=(t, (R.shape[0], 3)), edge_j=(edge_j, (m,)),
+            e=(e, (m, 12)), information=(information, (m, 12, 12)))
+    _indices("chordal_normal_blocks", R.shape[0], edge_i, edge_j)
+    A, g = np.empty((m, 6, 6)), np.empty((m, 6))
+    _LIB.pgo_chordal_normal_blocks(m, edge_i.ctypes.data, edge_j.ctypes.data, R.ctypes.data, t.ctypes.data,
+                                   e.ctypes.data, information.ctypes.data, A.ctypes.data, g.ctypes.data)
+    return A, g
+
+
+def chordal_retract(R: np.ndarray, t: np.ndarray, dx: np.ndarray, max_iterations: int = 3,
+                    use_compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pgo_chordal.core.chordal_error.retract`; a matrix the Newton steps do not make orthonormal (or
+    with ``det <= 0``) is projected with the SVD, as there."""
+    from pgo_chordal.core.chordal_error import retract
+    from pgo_chordal.core.se3 import ev2t, project_to_so3
+
+    if _LIB is None or not use_compiled:
+        return retract(R, t, dx)
+    R, t, dx = _f64(R), _f64(t), _f64(dx)
+    n = R.shape[0]
+    _shapes("chordal_retract", R=(R, (-1, 3, 3)), t=(t, (n, 3)), dx=(dx, (n, 6)))
+    R_out, t_out, bad = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty(n, dtype=np.uint8)
+    flagged = _LIB.pgo_chordal_retract(n, R.ctypes.data, t.ctypes.data, dx.ctypes.data, max_iterations,
+                                       R_out.ctypes.data, t_out.ctypes.data, bad.ctypes.data)
+    if flagged:
+        bad = bad.astype(bool)
+        R_out[bad] = project_to_so3(ev2t(dx[bad])[0] @ R[bad])
+    return R_out, t_out
+
+
+def standard_chi2_of_relative(RA: np.ndarray, tA: np.ndarray, ZR: np.ndarray, Zt: np.ndarray,
+                              information: np.ndarray, use_compiled: bool = True) -> float:
+    """The standard chi2 ``sum e^T Omega e``, ``e = standard_error.relative_residuals(RA, tA, ZR^T, Zt)[0]``."""
+    from pgo_chordal.core.standard_error import relative_residuals
+
+    if _LIB is None or not use_compiled:
+        e = relative_residuals(RA, tA, np.swapaxes(ZR, -1, -2), Zt)[0]
+        return quadratic_sum(e, information, use_compiled=False)
+    RA, tA, ZR, Zt, information = _f64(RA), _f64(tA), _f64(ZR), _f64(Zt), _f64(information)
+    m = RA.shape[0]
+    _shapes("standard_chi2_of_relative", RA=(RA, (-1, 3, 3)), tA=(tA, (m, 3)), ZR=(ZR, (m, 3, 3)), Zt=(Zt, (m, 3)),
+            information=(information, (m, 6, 6)))
+    slow = np.empty(RA.shape[0], dtype=np.uint8)
+    total = _LIB.pgo_standard_chi2(RA.shape[0], RA.ctypes.data, tA.ctypes.data, ZR.ctypes.data, Zt.ctypes.data,
+                                   information.ctypes.data, slow.ctypes.data)
+    return total + _slow_standard_chi2(slow, RA, tA, ZR, Zt, information)
+
+
+def _slow_standard_chi2(slow: np.ndarray, RA, tA, ZR, Zt, information) -> float:
+    """The standard chi2 of the edges the C code flagged (error rotations of 120 degrees or more): the
+    general quaternion routine."""
+    from pgo_chordal.core.standard_error import relative_residuals
+
+    if not slow.any():
+        return 0.0
+    k = slow.astype(bool)
+    e = relative_residuals(RA[k], tA[k], np.swapaxes(ZR[k], -1, -2), Zt[k])[0]
+    return quadratic_sum(e, information[k], use_compiled=False)
+
+
+def chordal_evaluate(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray, Z_flat: np.ndarray,
+                     information_12d: np.ndarray, ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray,
+                     use_compiled: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """``(RA, tA, e, chordal chi2, standard chi2)`` at the vertex poses ``R (N,3,3)``, ``t (N,3)``.
+
+    :func:`relative_poses`, the chordal residual ``flatten(RA, tA) - Z_flat``
+    (:func:`pgo_chordal.core.chordal_error.relative_residuals`), its chi2 with ``information_12d`` and
+    :func:`standard_chi2_of_relative` with ``information_6d``: what a chordal iteration evaluates at a new
+    estimate, compiled as one pass over the edges.
+    """
+    from pgo_chordal.core.chordal_error import relative_residuals
+
+    if _LIB is None or not use_compiled:
+        RA, tA = relative_poses(R, t, edge_i, edge_j, use_compiled=False)
+        e = relative_residuals(RA, tA, Z_flat)
+        return (RA, tA, e, quadratic_sum(e, information_12d, use_compiled=False),
+                standard_chi2_of_relative(RA, tA, ZR, Zt, information_6d, use_compiled=False))
+    R, t, edge_i, edge_j, Z_flat = _f64(R), _f64(t), _i64(edge_i), _i64(edge_j), _f64(Z_flat)
+    information_12d, ZR, Zt, information_6d = _f64(information_12d), _f64(ZR), _f64(Zt), _f64(information_6d)
+    m = edge_i.shape[0]
+    _shapes("chordal_evaluate", R=(R, (-1, 3, 3)), t=(t, (R.shape[0], 3)), edge_j=(edge_j, (m,)),
+            Z_flat=(Z_flat, (m, 12)), information_12d=(information_12d, (m, 12, 12)), ZR=(ZR, (m, 3, 3)),
+            Zt=(Zt, (m, 3)), information_6d=(information_6d, (m, 6, 6)))
+    _indices("chordal_evaluate", R.shape[0], edge_i, edge_j)
+    RA, tA, e, slow = np.empty((m, 3, 3)), np.empty((m, 3)), np.empty((m, 12)), np.empty(m, dtype=np.uint8)
+    standard = np.zeros(1)
+    chordal = _LIB.pgo_chordal_evaluate(m, *(x.ctypes.data for x in (edge_i, edge_j, R, t, Z_flat, information_12d,
+                                                                      ZR, Zt, information_6d, RA, tA, e, slow,
+                                                                      standard)), _parallel(m))
+    return RA, tA, e, float(chordal), float(standard[0] + _slow_standard_chi2(slow, RA, tA, ZR, Zt, information_6d))
+
+
+def standard_evaluate(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray, ZR: np.ndarray,
+                      Zt: np.ndarray, information: np.ndarray, use_compiled: bool = True) -> tuple:
+    """``(RA, tA, e, R_E, q_E, chi2)`` of the standard error at the vertex poses ``R (N,3,3)``, ``t (N,3)``.
+
+    :func:`relative_poses`, :func:`pgo_chordal.core.standard_error.relative_residuals` (with ``Z_R^T``) and the
+    chi2 ``sum e^T Omega e``: what a standard iteration evaluates at a new estimate, compiled as one pass.
+    Error rotations of 120 degrees or more (``trace(R_E) <= 0``) get their quaternion from the general
+    routine, as in numpy.
+    """
+    from pgo_chordal.core.standard_error import relative_residuals
+
+    m = len(edge_i)
+    if _LIB is None or not use_compiled:
+        RA, tA = relative_poses(R, t, edge_i, edge_j, use_compiled=False)
+        e, RE, q = relative_residuals(RA, tA, np.swapaxes(ZR, -1, -2), Zt)
+        return RA, tA, e, RE, q, quadratic_sum(e, information, use_compiled=False)
+    R, t, edge_i, edge_j, ZR, Zt, information = (_f64(R), _f64(t), _i64(edge_i), _i64(edge_j), _f64(ZR), _f64(Zt),
+                                                 _f64(information))
+    _shapes("standard_evaluate", R=(R, (-1, 3, 3)), t=(t, (R.shape[0], 3)), edge_j=(edge_j, (m,)),
+            ZR=(ZR, (m, 3, 3)), Zt=(Zt, (m, 3)), information=(information, (m, 6, 6)))
+    _indices("standard_evaluate", R.shape[0], edge_i, edge_j)
+    RA, tA, e, RE, q = np.empty((m, 3, 3)), np.empty((m, 3)), np.empty((m, 6)), np.empty((m, 3, 3)), np.empty((m, 4))
+    slow = np.empty(m, dtype=np.uint8)
+    chi2 = _LIB.pgo_standard_evaluate(m, *(x.ctypes.data for x in (edge_i, edge_j, R, t, ZR, Zt, information, RA, tA,
+                                                                    e, RE, q, slow)), _parallel(m))
+    if slow.any():
+        k = slow.astype(bool)
+        e[k], RE[k], q[k] = relative_residuals(RA[k], tA[k], np.swapaxes(ZR[k], -1, -2), Zt[k])
+        chi2 += quadratic_sum(e[k], information[k], use_compiled=False)
+    return RA, tA, e, RE, q, float(chi2)
+
+
+def rotate_information(omega0: np.ndarray, index: np.ndarray, R: np.ndarray, use_compiled: bool = True) -> np.ndarray:
+    """``K_k omega0[index_k] K_k^T``, ``K_k = blockdiag(R_k x4)``; ``omega0 (U,12,12)``, ``R (M,3,3)``."""
+    if _LIB is None or not use_compiled:
+        from pgo_chordal.core.information import _rotate_blocks
+
+        return _rotate_blocks(omega0[index], R)
+    omega0, index, R = _f64(omega0), _i64(index), _f64(R)
+    _shapes("rotate_information", omega0=(omega0, (-1, 12, 12)), index=(index, (-1,)), R=(R, (index.shape[0], 3, 3)))
+    _indices("rotate_information", omega0.shape[0], index)
+    out = np.empty((R.shape[0], 12, 12))
+    _LIB.pgo_rotate_information(R.shape[0], index.ctypes.data, omega0.ctypes.data, R.ctypes.data, out.ctypes.data)
+    return out
+
+
+def project_information(distinct: np.ndarray, index: np.ndarray, R: np.ndarray, epsilon: float,
+                        use_compiled: bool = True) -> np.ndarray:
+    """``K_k Omega_bar(I; distinct[index_k]) K_k^T`` ``(M,12,12)``: the 12x12 information of every edge.
+
+    ``distinct (U,6,6)`` standard informations, ``index (M,)`` into them, ``R (M,3,3)`` the measurements'
+    rotations (``K_k = blockdiag(R_k x4)``). numpy: :func:`pgo_chordal.core.information.canonical_information_12d`
+    once per distinct information, then the rotation. Compiled: the same per information, with the two
+    6x6 eigendecompositions by Jacobi rotations; when most edges have their own information it runs per
+    edge, so no ``(M,12,12)`` canonical stack is allocated (page faults are the set-up's main cost). A
+    covariance the C code finds not positive definite sends the call down the numpy path, which names it.
+    """
+    from pgo_chordal.core import information as info
+
+    if _LIB is not None and use_compiled:
+        distinct, index, R = _f64(distinct), _i64(index), _f64(R)
+        m = index.shape[0]
+        _shapes("project_information", distinct=(distinct, (-1, 6, 6)), R=(R, (m, 3, 3)))
+        _indices("project_information", distinct.shape[0], index)
+        n = 6
+        lam = info.UNSCENTED_ALPHA**2 * n
+        _, w_c = info.unscented_weights(n)
+        constants = (float(epsilon), info._FLOOR_RELATIVE_TOLERANCE, n + lam, float(w_c[0]), float(w_c[1]))
+        out = np.empty((m, 12, 12))
+        if 2 * distinct.shape[0] > m:
+            per_edge = np.ascontiguousarray(distinct[index])
+            failed = np.empty(m, dtype=np.uint8)
+            failures = _LIB.pgo_project_information(m, per_edge.ctypes.data, R.ctypes.data, *constants,
+                                                    out.ctypes.data, failed.ctypes.data)
+        else:
+            omega0 = np.empty((distinct.shape[0], 12, 12))
+            failed = np.empty(distinct.shape[0], dtype=np.uint8)
+            failures = _LIB.pgo_canonical_information(distinct.shape[0], distinct.ctypes.data, *constants,
+                                                      omega0.ctypes.data, failed.ctypes.data)
+            if not failures:
+                _LIB.pgo_rotate_information(m, index.ctypes.data, omega0.ctypes.data, R.ctypes.data, out.ctypes.data)
+        if not failures:
+            return out
+    return rotate_information(info.canonical_information_12d(distinct, epsilon), index, R, use_compiled=False)
+
+
+def assemble_blocks(a: np.ndarray, b: np.ndarray, off: np.ndarray, transposed: np.ndarray, diag_start: np.ndarray,
+                    off_start: np.ndarray, H_ii: np.ndarray, H_jj: np.ndarray, H_ij: np.ndarray, g_i: np.ndarray,
+                    g_j: np.ndarray, signs: np.ndarray, values: np.ndarray, gradient: np.ndarray) -> None:
+    """Add the per-edge blocks into ``H``'s lower CSC ``values`` and the ``gradient``; compiled path only.
+
+    What :class:`pgo_chordal.core.normal_equations.NormalEquationsPattern`'s sparse operators do on the numpy path,
+    from its per-edge block indices ``a``, ``b``, ``off``, ``transposed`` and per-block column starts (its
+    ``_edge_*``, ``_diag_start``, ``_off_start``: in range by construction, not scanned on every call) instead
+    of 108 per-entry targets an edge. ``signs``: of ``H_ii, H_jj, H_ij, g_i, g_j``.
+    """
+    if _LIB is None:
+        raise RuntimeError("assemble_blocks needs the compiled kernels (the numpy path uses sparse operators)")
+    m = a.shape[0]
+    indices = _block_index_arguments("assemble_blocks", (a, b, off, transposed, diag_start, off_start), m)
+    H_ii, H_jj, H_ij, g_i, g_j, signs = _f64(H_ii), _f64(H_jj), _f64(H_ij), _f64(g_i), _f64(g_j), _f64(signs)
+    _shapes("assemble_blocks", H_ii=(H_ii, (m, 6, 6)), H_jj=(H_jj, (m, 6, 6)), H_ij=(H_ij, (m, 6, 6)),
+            g_i=(g_i, (m, 6)), g_j=(g_j, (m, 6)), signs=(signs, (5,)))
+    for label, out in (("values", values), ("gradient", gradient)):
+        if not (out.flags.c_contiguous and out.dtype == np.float64):
+            raise ValueError(f"assemble_blocks: {label} must be a contiguous float64 array")
+    _LIB.pgo_assemble_blocks(m, *(x.ctypes.data for x in (*indices, H_ii, H_jj, H_ij, g_i, g_j, signs, values,
+                                                           gradient)), _parallel(m))
+
+
+def _block_index_arguments(name: str, block_indices: tuple, m: int) -> tuple[np.ndarray, ...]:
+    """``NormalEquationsPattern.block_indices`` as the C assembly reads them, shapes checked."""
+    a, b, off, transposed, diag_start, off_start = block_indices
+    a, b, off, diag_start, off_start = _i64(a), _i64(b), _i64(off), _i64(diag_start), _i64(off_start)
+    transposed = np.ascontiguousarray(transposed, dtype=np.uint8)
+    _shapes(name, a=(a, (m,)), b=(b, (m,)), off=(off, (m,)), transposed=(transposed, (m,)),
+            diag_start=(diag_start, (-1, 6)), off_start=(off_start, (-1, 6)))
+    return a, b, off, transposed, diag_start, off_start
+
+
+def chordal_normal_assemble(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray, e: np.ndarray,
+                            information: np.ndarray, block_indices: tuple, nnz: int, dim: int
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """``(H lower CSC values, gradient)`` of the chordal error: :func:`chordal_normal_blocks` and
+    :func:`assemble_blocks` in one compiled pass (the same bits), without the ``(M,6,6)`` stack of ``A``.
+
+    ``block_indices``: :attr:`pgo_chordal.core.normal_equations.NormalEquationsPattern.block_indices`; ``nnz``,
+    ``dim``: its ``nnz_lower`` and ``dim``. Compiled path only (the numpy path assembles with the pattern's
+    sparse operators).
+    """
+    if _LIB is None:
+        raise RuntimeError("chordal_normal_assemble needs the compiled kernels")
+    m = len(edge_i)
+    R, t, edge_i, edge_j, e, information = _f64(R), _f64(t), _i64(edge_i), _i64(edge_j), _f64(e), _f64(information)
+    _shapes("chordal_normal_assemble", R=(R, (-1, 3, 3)), t=(t, (R.shape[0], 3)), edge_j=(edge_j, (m,)),
+            e=(e, (m, 12)), information=(information, (m, 12, 12)))
+    _indices("chordal_normal_assemble", R.shape[0], edge_i, edge_j)
+    indices = _block_index_arguments("chordal_normal_assemble", block_indices, m)
+    _shapes("chordal_normal_assemble", diag_start=(indices[4], (dim // 6, 6)))
+    values, gradient = np.zeros(nnz), np.zeros(dim)
+    parallel = _parallel(m)
+    # the per-edge blocks between the two parallel steps (serially they go straight into H)
+    A, g = (np.empty((m, 6, 6)), np.empty((m, 6))) if parallel else (np.empty(0), np.empty(0))
+    _LIB.pgo_chordal_normal_assemble(m, *(x.ctypes.data for x in (edge_i, edge_j, R, t, e, information, *indices,
+                                                                   values, gradient, A, g)), parallel)
+    return values, gradient
+
+
+def standard_normal_blocks(tA: np.ndarray, RE: np.ndarray, q: np.ndarray, ZR: np.ndarray, information: np.ndarray,
+                           e: np.ndarray, use_compiled: bool = True) -> tuple[np.ndarray, ...]:
+    """``(H_ii, H_jj, H_ij (M,6,6), g_i, g_j (M,6))`` of the standard error at ``t_A``, ``R_E``, ``q_E``."""
+    if _LIB is None or not use_compiled:
+        from pgo_chordal.core.standard_error import jacobians
+
+        Ji, Jj = jacobians(tA, RE, q, np.swapaxes(ZR, -1, -2))
+        OJi, OJj = information @ Ji, information @ Jj
+        Jit, Jjt = np.swapaxes(Ji, 1, 2), np.swapaxes(Jj, 1, 2)
+        return (Jit @ OJi, Jjt @ OJj, Jit @ OJj, (e[:, None, :] @ OJi)[:, 0], (e[:, None, :] @ OJj)[:, 0])
+    tA, RE, q, ZR, information, e = _f64(tA), _f64(RE), _f64(q), _f64(ZR), _f64(information), _f64(e)
+    m = tA.shape[0]
+    _shapes("standard_normal_blocks", tA=(tA, (-1, 3)), RE=(RE, (m, 3, 3)), q=(q, (m, 4)), ZR=(ZR, (m, 3, 3)),
+            information=(information, (m, 6, 6)), e=(e, (m, 6)))
+    out = [np.empty((m, 6, 6)) for _ in range(3)] + [np.empty((m, 6)) for _ in range(2)]
+    _LIB.pgo_standard_normal_blocks(m, tA.ctypes.data, RE.ctypes.data, q.ctypes.data, ZR.ctypes.data,
+                                    information.ctypes.data, e.ctypes.data, *(a.ctypes.data for a in out), _parallel(m))
+    return tuple(out)

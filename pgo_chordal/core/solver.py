@@ -1,0 +1,537 @@
+"""Gauss-Newton and Levenberg-Marquardt over the chordal or the standard error.
+
+Conventions:
+
+* The gauge is fixed by holding the FIX-marked vertices (else the first vertex)
+  constant: they have no unknowns in the normal equations.
+* ``standard``: g2o ``EDGE_SE3:QUAT`` error, increments on the right
+  (``X <- X v2t(dx)``); ``chordal``: paper eq. 13 with the 12x12 information
+  projected by the unscented transform (:mod:`pgo_chordal.core.information`), Euler
+  increments on the left (``X <- ev2t(dx) X``); ``chordal-then-standard``: the chordal
+  run (stopped at a relative chi2 change of ``chordal_phase_tolerance``, or as soon as the
+  step's quadratic model predicted the new chi2 to within that tolerance), then up to
+  ``finish_iterations`` standard iterations from its result.
+* Every iteration records the **standard chi2** (for chordal runs: the paper's
+  "chordal reprojected chi2") besides the optimised error's own chi2.
+* A step that produces non-finite numbers, or a system matrix that is not positive
+  definite, ends the run with status ``fatal``; the result then holds the last
+  finite estimate. Nothing numerical raises.
+
+Memory: the first :class:`Optimizer` asks glibc (``mallopt``) to keep freed blocks
+up to 32 MiB in the heap instead of returning them to the kernel
+(:func:`keep_freed_memory`). Every iteration allocates the same few MB-sized numpy
+temporaries; unmapped and re-faulted each time they cost as much as the arithmetic.
+
+Stopping: ``max_iterations``, relative change of the optimised chi2 below
+``relative_chi2_tolerance``, or step norm below ``step_tolerance`` (status ``converged``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from pgo_chordal.core import chordal_error, kernels, standard_error
+from pgo_chordal.core.errors import PgoError, SolverError
+from pgo_chordal.core.graph import PoseGraph
+from pgo_chordal.core.information import project_information_12d
+from pgo_chordal.core.linear_solver import NotPositiveDefiniteError, make_solver
+from pgo_chordal.core.normal_equations import NormalEquationsPattern
+from pgo_chordal.core.robust import RobustProblem
+from pgo_chordal.core.robust import validate_options as validate_robust_options
+from pgo_chordal.core.robust import wrap_problem as robust_problem
+from pgo_chordal.core.se3 import flatten
+
+__all__ = ["ERRORS", "IterationRecord", "OptimizationResult", "Optimizer", "SolverOptions", "keep_freed_memory",
+           "optimize"]
+
+ERRORS = ("chordal", "standard", "chordal-then-standard")
+ALGORITHMS = ("gn", "lm")
+STATUS_CONVERGED = "converged"
+STATUS_MAX_ITERATIONS = "max_iterations"
+STATUS_FATAL = "fatal"
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_ALLOCATOR_TUNED: bool | None = None
+
+
+def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 256 << 20) -> bool:
+    """Make glibc serve blocks below ``mmap_threshold`` from the heap and keep up to ``trim_threshold`` freed.
+
+    By default glibc maps large blocks fresh and unmaps them on free (its adaptive
+    threshold only grows slowly), so every MB-sized numpy temporary of an iteration
+    page-faults again. Process-wide and idempotent; returns whether it took effect
+    (False off glibc).
+    """
+    global _ALLOCATOR_TUNED
+    if _ALLOCATOR_TUNED is None:
+        _ALLOCATOR_TUNED = False
+        if sys.platform.startswith("linux"):
+            try:
+                libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+                _ALLOCATOR_TUNED = bool(libc.mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold))
+                                        and libc.mallopt(_M_TRIM_THRESHOLD, int(trim_threshold)))
+            except (OSError, AttributeError):
+                pass
+    return _ALLOCATOR_TUNED
+
+
+@dataclass
+class SolverOptions:
+    """Options of one optimisation run."""
+
+    error: str = "chordal"
+    algorithm: str = "gn"
+    max_iterations: int = 30
+    epsilon: float = 0.1
+    relative_chi2_tolerance: float = 1e-9
+    step_tolerance: float = 1e-9
+    linear_solver: str = "auto"
+    finish_iterations: int = 5
+    # chordal-then-standard: the chordal phase only has to bring the estimate into the standard
+    # optimum's basin, so it stops at this relative change of the chordal chi2 (its own optimum
+    # is not the target: DESIGN.md section 3), or once the step's quadratic model predicted the
+    # chi2 it reached to within it (the step landed where the model's minimum is, and the model was
+    # right: the next step would confirm the change only); the standard phase then converges as
+    # usual. 1e-2: docs/performance.md (round 3) for the iterations it takes on each dataset
+    chordal_phase_tolerance: float = 1e-2
+    lm_initial_lambda_factor: float = 1e-5
+    lm_max_trials: int = 10
+    # robust kernel and edge weights: pgo_chordal.core.robust (delta None: the kernel's documented default)
+    robust_kernel: str = "none"
+    robust_delta: float | None = None
+    robust_edges: str = "loop_closures"
+
+    def validate(self) -> None:
+        if self.error not in ERRORS:
+            raise SolverError(f"error must be one of {', '.join(ERRORS)}, got {self.error!r}")
+        if self.algorithm not in ALGORITHMS:
+            raise SolverError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
+        if self.max_iterations < 0 or self.finish_iterations < 0:
+            raise SolverError("iteration counts must be >= 0")
+        if not (self.epsilon > 0 and np.isfinite(self.epsilon)):
+            raise SolverError(f"epsilon must be a positive finite number, got {self.epsilon!r}")
+        validate_robust_options(self.robust_kernel, self.robust_delta, self.robust_edges)
+
+
+@dataclass
+class IterationRecord:
+    iteration: int
+    error: str
+    chi2: float
+    error_chi2: float
+    seconds: float
+    linearize_seconds: float
+    factorize_seconds: float
+    solve_seconds: float
+    step_norm: float
+    lm_lambda: float | None = None
+
+
+@dataclass
+class OptimizationResult:
+    status: str
+    message: str
+    error: str
+    algorithm: str
+    backend: str
+    initial_chi2: float
+    final_chi2: float
+    initial_error_chi2: float
+    final_error_chi2: float
+    rotations: np.ndarray = field(repr=False)
+    translations: np.ndarray = field(repr=False)
+    iterations: list[IterationRecord] = field(default_factory=list)
+
+    @property
+    def num_iterations(self) -> int:
+        return len(self.iterations)
+
+    @property
+    def seconds_per_iteration(self) -> list[float]:
+        return [it.seconds for it in self.iterations]
+
+    @property
+    def total_seconds(self) -> float:
+        return float(sum(self.seconds_per_iteration))
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary (no pose arrays)."""
+        return {
+            "status": self.status,
+            "message": self.message,
+            "error": self.error,
+            "algorithm": self.algorithm,
+            "linear_solver": self.backend,
+            "iterations": self.num_iterations,
+            "initial_chi2": self.initial_chi2,
+            "final_chi2": self.final_chi2,
+            "initial_error_chi2": self.initial_error_chi2,
+            "final_error_chi2": self.final_error_chi2,
+            "seconds_per_iteration": self.seconds_per_iteration,
+            "per_iteration": [asdict(it) for it in self.iterations],
+        }
+
+
+def _chi2(e: np.ndarray, information: np.ndarray) -> float:
+    return kernels.quadratic_sum(e, information)
+
+
+@dataclass
+class _State:
+    """Everything the solver needs of one estimate ``(R, t)``, computed once.
+
+    The residuals found while scoring a step are the ones the next iteration
+    linearises at, and the relative poses ``X_i^-1 X_j`` serve both the optimised
+    error and the standard chi2.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    Ri: np.ndarray | None  # the per-edge gathers: only the generic path (_ModuleProblem) keeps them
+    Rj: np.ndarray | None
+    tj: np.ndarray | None
+    RA: np.ndarray
+    tA: np.ndarray
+    e: np.ndarray
+    error_chi2: float
+    standard: tuple | None = None  # standard (e, R_E, q_E) once computed
+    standard_chi2: float | None = None  # the plain standard chi2, when the evaluation computed it on the way
+
+
+class _Problem:
+    """One error function bound to a graph: chi2, linearisation, assembly, retraction."""
+
+    def __init__(self, error: str, graph: PoseGraph, information: np.ndarray) -> None:
+        self.error = error
+        self.graph = graph
+        self.information = information
+        self.module = chordal_error if error == "chordal" else standard_error
+        self._ZRt = np.ascontiguousarray(np.swapaxes(graph.measurement_rotations, -1, -2))
+        self._Zt = graph.measurement_translations
+        self._Z_flat = flatten(graph.measurement_rotations, graph.measurement_translations)
+        self._edge_i = np.ascontiguousarray(graph.edge_i, dtype=np.int64)
+        self._edge_j = np.ascontiguousarray(graph.edge_j, dtype=np.int64)
+
+    def evaluate(self, R, t) -> _State:
+        """Residuals and chi2 of the optimised error at ``(R, t)``."""
+        if self.error == "chordal":
+            RA, tA, e, chi2, standard_chi2 = kernels.chordal_evaluate(
+                R, t, self._edge_i, self._edge_j, self._Z_flat, self.information, self.graph.measurement_rotations,
+                self._Zt, self.graph.information)
+            return _State(R, t, None, None, None, RA, tA, e, chi2, standard_chi2=standard_chi2)
+        RA, tA, e, RE, q, chi2 = kernels.standard_evaluate(R, t, self._edge_i, self._edge_j,
+                                                           self.graph.measurement_rotations, self._Zt,
+                                                           self.information)
+        return _State(R, t, None, None, None, RA, tA, e, chi2, (e, RE, q))
+
+    def state_standard_chi2(self, state: _State) -> float:
+        if self.error == "standard":
+            return state.error_chi2
+        if state.standard_chi2 is not None:
+            return state.standard_chi2
+        if state.standard is None:  # the residuals themselves are not needed: fused
+            return kernels.standard_chi2_of_relative(state.RA, state.tA, self.graph.measurement_rotations,
+                                                     self._Zt, self.graph.information)
+        return _chi2(state.standard[0], self.graph.information)
+
+    def standard_residuals(self, state: _State) -> tuple:
+        """``state.standard``, ``(e, R_E, q_E)`` of the standard error, computed on first use."""
+        if state.standard is None:
+            state.standard = standard_error.relative_residuals(state.RA, state.tA, self._ZRt, self._Zt)
+        return state.standard
+
+    def error_chi2(self, R, t) -> float:
+        return self.evaluate(R, t).error_chi2
+
+    def standard_chi2(self, R, t) -> float:
+        return self.state_standard_chi2(self.evaluate(R, t))
+
+    def linear_system(self, R, t, pattern: NormalEquationsPattern):
+        """``((H lower CSC values, gradient), e)`` at ``(R, t)``."""
+        state = self.evaluate(R, t)
+        return self.linear_system_at(state, pattern), state.e
+
+    def linear_system_at(self, state: _State, pattern: NormalEquationsPattern):
+        """``(H lower CSC values, gradient)`` linearised at an evaluated state."""
+        Omega = self.information
+        if self.error == "chordal":
+            if kernels.ACTIVE == "compiled":
+                return kernels.chordal_normal_assemble(state.R, state.t, self._edge_i, self._edge_j, state.e, Omega,
+                                                       pattern.block_indices, pattern.nnz_lower, pattern.dim)
+            A, g = kernels.chordal_normal_blocks(state.R, state.t, self._edge_i, self._edge_j, state.e, Omega)
+            return pattern.assemble_symmetric_pair(A, g)
+        e, RE, q = state.standard
+        return pattern.assemble(*kernels.standard_normal_blocks(state.tA, RE, q, self.graph.measurement_rotations,
+                                                                Omega, e))
+
+    def retract(self, R, t, dx):
+        if self.error == "chordal":
+            return kernels.chordal_retract(R, t, dx)
+        return self.module.retract(R, t, dx)
+
+
+class _ModuleProblem(_Problem):
+    """A caller-supplied error function (``Optimizer(error_module=...)``) through the generic path.
+
+    ``module`` has the error-function interface (``NAME``, ``residuals``, ``linearize``,
+    ``retract``); the assembly is the standard error's (separate ``J_i``, ``J_j``), any ``DIM``.
+    """
+
+    def __init__(self, module, graph: PoseGraph, information: np.ndarray) -> None:
+        super().__init__(module.NAME, graph, information)
+        self.module = module
+
+    def evaluate(self, R, t) -> _State:
+        i, j = self.graph.edge_i, self.graph.edge_j
+        Ri, ti, Rj, tj = R[i], t[i], R[j], t[j]
+        # X_i^-1 X_j as se3.relative, with batched mat-vecs instead of einsum
+        Rit = np.swapaxes(Ri, -1, -2)
+        RA, tA = Rit @ Rj, (Rit @ (tj - ti)[..., None])[..., 0]
+        e = self.module.residuals(Ri, ti, Rj, tj, self.graph.measurement_rotations, self._Zt)
+        return _State(R, t, Ri, Rj, tj, RA, tA, e, _chi2(e, self.information))
+
+    def linear_system_at(self, state: _State, pattern: NormalEquationsPattern):
+        ti = state.t[self.graph.edge_i]
+        e, Ji, Jj = self.module.linearize(state.Ri, ti, state.Rj, state.tj, self.graph.measurement_rotations,
+                                          self._Zt)
+        Omega = self.information
+        OJi, OJj = Omega @ Ji, Omega @ Jj
+        Jit, Jjt = np.swapaxes(Ji, 1, 2), np.swapaxes(Jj, 1, 2)
+        return pattern.assemble(Jit @ OJi, Jjt @ OJj, Jit @ OJj, (e[:, None, :] @ OJi)[:, 0],
+                                (e[:, None, :] @ OJj)[:, 0])
+
+
+class Optimizer:
+    """Runs optimisations and caches what depends only on the graph.
+
+    Cached across calls: the normal-equation pattern and linear solver (symbolic
+    factorisation, ordering) while the topology is unchanged, and the projected 12x12
+    information of every edge already seen (edges are immutable once added, so a
+    growing graph only projects its new edges).
+    """
+
+    def __init__(self, options: SolverOptions | None = None, error_module=None) -> None:
+        self.options = options or SolverOptions()
+        self.options.validate()
+        # experiments (Section V-D variants): an error-function object used instead of options.error,
+        # with an information(graph, epsilon) method; it is always scored with the standard chi2 too
+        if error_module is not None and error_module.NAME in ERRORS:
+            raise SolverError(f"error_module must not reuse a built-in error name: {error_module.NAME!r}")
+        self.error_module = error_module
+        keep_freed_memory()
+        self._pattern_key = None
+        self._pattern: NormalEquationsPattern | None = None
+        self._linear_solver = None
+        self._info12_key = None
+        self._info12 = np.zeros((0, 12, 12))
+
+    # ----------------------------------------------------------------- caches
+    def information_12d(self, graph: PoseGraph) -> np.ndarray:
+        key = (id(graph), self.options.epsilon)
+        if key != self._info12_key:
+            self._info12_key, self._info12 = key, np.zeros((0, 12, 12))
+        done, m = self._info12.shape[0], graph.num_edges
+        if done < m:
+            new = project_information_12d(graph.measurement_rotations[done:], graph.measurement_translations[done:],
+                                          graph.information[done:], epsilon=self.options.epsilon)
+            self._info12 = np.concatenate([self._info12, new]) if done else new
+        return self._info12[:m]
+
+    def _pattern_for(self, graph: PoseGraph) -> tuple[NormalEquationsPattern, object]:
+        gauge = graph.gauge_indices()
+        key = (id(graph), graph.num_vertices, graph.num_edges, tuple(gauge.tolist()))
+        if key != self._pattern_key:
+            pattern = NormalEquationsPattern(graph.num_vertices, graph.edge_i, graph.edge_j, gauge)
+            self._linear_solver = make_solver(self.options.linear_solver, pattern.dim, pattern.rows,
+                                              pattern.indptr)
+            self._pattern, self._pattern_key = pattern, key
+        return self._pattern, self._linear_solver
+
+    def robust_weights(self, graph: PoseGraph, rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:
+        """``(M,)`` IRLS weights of the options' robust kernel at an estimate (1: edge not robustified).
+
+        In the metric of the error a run ends with (``chordal-then-standard``: the standard
+        one). All 1 means the robust cost equals the plain one around the estimate
+        (Huber, DCS: every robustified edge within the kernel's width), so a robust optimum
+        there is also the plain optimum.
+        """
+        opts = self.options
+        if self.error_module is not None:
+            raise SolverError("robust_weights is not available with an error_module")
+        error = "standard" if opts.error == "chordal-then-standard" else opts.error
+        information = self.information_12d(graph) if error == "chordal" else graph.information
+        problem = robust_problem(_Problem(error, graph, information), graph, opts.robust_kernel, opts.robust_delta,
+                                 opts.robust_edges)
+        if not isinstance(problem, RobustProblem) or problem.kernel == "none":
+            return np.ones(graph.num_edges)
+        R, t = np.asarray(rotations, dtype=float), np.asarray(translations, dtype=float)
+        with np.errstate(all="ignore"):
+            return problem.irls_weights(problem.evaluate(R, t))
+
+    # ------------------------------------------------------------------- runs
+    def optimize(self, graph: PoseGraph, rotations: np.ndarray | None = None,
+                 translations: np.ndarray | None = None,
+                 callback: Callable[[IterationRecord], None] | None = None) -> OptimizationResult:
+        """Optimise from the graph's poses (or the given ones); the graph is not modified."""
+        opts = self.options
+        R = np.array(graph.rotations if rotations is None else rotations, dtype=float)
+        t = np.array(graph.translations if translations is None else translations, dtype=float)
+        if opts.error == "chordal-then-standard":
+            phase_tolerance = max(opts.chordal_phase_tolerance, opts.relative_chi2_tolerance)
+            first = self._run("chordal", graph, R, t, opts.max_iterations, callback,
+                              relative_tolerance=phase_tolerance, model_tolerance=phase_tolerance)
+            if first.status == STATUS_FATAL:
+                first.error = opts.error
+                return first
+            second = self._run("standard", graph, first.rotations, first.translations,
+                               opts.finish_iterations, callback, offset=first.num_iterations)
+            second.iterations = first.iterations + second.iterations
+            second.initial_chi2, second.initial_error_chi2 = first.initial_chi2, first.initial_error_chi2
+            second.error = opts.error
+            return second
+        return self._run(opts.error, graph, R, t, opts.max_iterations, callback)
+
+    def _run(self, error: str, graph: PoseGraph, R: np.ndarray, t: np.ndarray, max_iterations: int,
+             callback, offset: int = 0, relative_tolerance: float | None = None,
+             model_tolerance: float | None = None) -> OptimizationResult:
+        opts = self.options
+        if relative_tolerance is None:
+            relative_tolerance = opts.relative_chi2_tolerance
+        pattern, linear_solver = self._pattern_for(graph)
+        result = OptimizationResult(
+            status=STATUS_MAX_ITERATIONS, message="", error=error, algorithm=opts.algorithm,
+            backend=linear_solver.name, initial_chi2=np.nan, final_chi2=np.nan,
+            initial_error_chi2=np.nan, final_error_chi2=np.nan, rotations=R, translations=t)
+        try:
+            if self.error_module is not None:
+                information = self.error_module.information(graph, opts.epsilon)
+            else:
+                information = self.information_12d(graph) if error == "chordal" else graph.information
+        except (np.linalg.LinAlgError, PgoError) as exc:
+            # a non-finite or degenerate edge cannot be projected: a numerical failure like any other
+            return self._fatal(result, f"information projection failed (non-finite or degenerate edge?): {exc}")
+        problem = (_Problem(error, graph, information) if self.error_module is None
+                   else _ModuleProblem(self.error_module, graph, information))
+        problem = robust_problem(problem, graph, opts.robust_kernel, opts.robust_delta, opts.robust_edges)
+        with np.errstate(all="ignore"):
+            state = problem.evaluate(R, t)
+            error_chi2 = state.error_chi2
+            result.initial_chi2 = result.final_chi2 = problem.state_standard_chi2(state)
+        result.initial_error_chi2 = result.final_error_chi2 = error_chi2
+        if not (np.isfinite(error_chi2) and np.isfinite(result.initial_chi2)):
+            return self._fatal(result, "initial chi2 is not finite")
+        if pattern.dim == 0:
+            result.status, result.message = STATUS_CONVERGED, "no free vertices"
+            return result
+        lm_lambda = None
+        lm_nu = 2.0
+        for iteration in range(max_iterations):
+            t0 = time.perf_counter()
+            with np.errstate(all="ignore"):
+                H_values, gradient = problem.linear_system_at(state, pattern)
+            t1 = time.perf_counter()
+            if not (np.all(np.isfinite(H_values)) and np.all(np.isfinite(gradient))):
+                return self._fatal(result, f"iteration {offset + iteration}: non-finite linear system")
+            factorize_s = solve_s = 0.0
+            if opts.algorithm == "gn":
+                try:
+                    ta = time.perf_counter()
+                    linear_solver.factorize(H_values)
+                    tb = time.perf_counter()
+                    dx = linear_solver.solve(-gradient)
+                    solve_s, factorize_s = time.perf_counter() - tb, tb - ta
+                except NotPositiveDefiniteError as exc:
+                    return self._fatal(result, f"iteration {offset + iteration}: {exc}")
+                # the quadratic model's value at the step (H dx = -b: chi2 + 2 b.dx + dx.H dx = chi2 + b.dx)
+                model_chi2 = error_chi2 + float(np.sum(gradient * dx))
+                with np.errstate(all="ignore"):
+                    new_state = problem.evaluate(*problem.retract(R, t, pattern.expand_step(dx)))
+                    new_error_chi2 = new_state.error_chi2
+                if not (np.all(np.isfinite(dx)) and np.isfinite(new_error_chi2)):
+                    return self._fatal(result, f"iteration {offset + iteration}: non-finite step")
+            else:
+                if lm_lambda is None:
+                    lm_lambda = opts.lm_initial_lambda_factor * float(np.max(H_values[pattern.diagonal_positions]))
+                accepted = False
+                for _trial in range(opts.lm_max_trials):
+                    damped = H_values.copy()
+                    damped[pattern.diagonal_positions] += lm_lambda
+                    try:
+                        ta = time.perf_counter()
+                        linear_solver.factorize(damped)
+                        tb = time.perf_counter()
+                        dx = linear_solver.solve(-gradient)
+                        solve_s += time.perf_counter() - tb
+                        factorize_s += tb - ta
+                    except NotPositiveDefiniteError:
+                        lm_lambda *= lm_nu
+                        lm_nu *= 2.0
+                        continue
+                    with np.errstate(all="ignore"):
+                        new_state = problem.evaluate(*problem.retract(R, t, pattern.expand_step(dx)))
+                        new_error_chi2 = new_state.error_chi2
+                    # g2o's gain ratio: actual / predicted decrease of the optimised chi2
+                    predicted = float(np.sum(dx * (lm_lambda * dx - gradient)))
+                    rho = (error_chi2 - new_error_chi2) / predicted if predicted > 0 else -1.0
+                    # (H + lambda I) dx = -b: the undamped model's value is chi2 + b.dx - lambda |dx|^2
+                    model_chi2 = error_chi2 + float(np.sum(gradient * dx)) - lm_lambda * float(np.sum(dx * dx))
+                    if np.isfinite(new_error_chi2) and rho > 0:
+                        lm_lambda *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                        lm_nu = 2.0
+                        accepted = True
+                        break
+                    lm_lambda *= lm_nu
+                    lm_nu *= 2.0
+                if not accepted:
+                    # no damping improves the cost: the current estimate is a minimum for LM
+                    result.status, result.message = STATUS_CONVERGED, "LM: no improving step found"
+                    return result
+            step_norm = float(np.sqrt(np.sum(dx * dx)))  # not BLAS nrm2 (see _chi2)
+            state = new_state
+            R, t = state.R, state.t
+            with np.errstate(all="ignore"):
+                std_chi2 = problem.state_standard_chi2(state)
+            seconds = time.perf_counter() - t0
+            record = IterationRecord(
+                iteration=offset + iteration, error=error, chi2=float(std_chi2), error_chi2=float(new_error_chi2),
+                seconds=seconds, linearize_seconds=t1 - t0, factorize_seconds=factorize_s,
+                solve_seconds=solve_s, step_norm=step_norm, lm_lambda=lm_lambda)
+            result.iterations.append(record)
+            result.rotations, result.translations = R, t
+            result.final_chi2, result.final_error_chi2 = float(std_chi2), float(new_error_chi2)
+            if callback is not None:
+                callback(record)
+            relative_change = abs(error_chi2 - new_error_chi2) / max(error_chi2, 1e-300)
+            error_chi2 = new_error_chi2
+            if relative_change < relative_tolerance:
+                result.status, result.message = STATUS_CONVERGED, "relative chi2 change below tolerance"
+                return result
+            if model_tolerance is not None and abs(new_error_chi2 - model_chi2) < model_tolerance * new_error_chi2:
+                result.status, result.message = STATUS_CONVERGED, "the step's model predicted the chi2 to tolerance"
+                return result
+            if step_norm < opts.step_tolerance:
+                result.status, result.message = STATUS_CONVERGED, "step norm below tolerance"
+                return result
+        result.message = f"stopped after {max_iterations} iterations"
+        return result
+
+    @staticmethod
+    def _fatal(result: OptimizationResult, message: str) -> OptimizationResult:
+        result.status, result.message = STATUS_FATAL, message
+        return result
+
+
+def optimize(graph: PoseGraph, options: SolverOptions | None = None, **kwargs) -> OptimizationResult:
+    """One-shot :class:`Optimizer` run; keyword arguments override ``options`` fields."""
+    opts = options or SolverOptions()
+    if kwargs:
+        opts = SolverOptions(**{**asdict(opts), **kwargs})
+    return Optimizer(opts).optimize(graph)
