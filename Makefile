@@ -44,7 +44,7 @@ clean:
 	rm -rf $(VENV) build install log $(OUT) *.egg-info
 
 # docs/optima.md: chordal vs standard optimum on the public benchmarks
-# docs/performance.md, run D: ours vs g2o vs GTSAM on the public benchmarks (~15 min)
+# docs/performance.md: ours vs g2o vs GTSAM on the public benchmarks (~15 min)
 bench: setup
 	$(VENV)/bin/pgo-chordal bench --datasets smallGrid3D,parking-garage,sphere2500,torus3D --repeats 5 --tts-repeats 3 --out $(OUT)/bench
 

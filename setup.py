@@ -46,8 +46,9 @@ def tree_data_files(source: str, destination: str) -> list[tuple[str, list[str]]
 
 
 def kernels_source_stamp() -> str:
-    """The first 16 hex digits of ``_kernels.c``'s sha256, compiled in: ``kernels.py`` tells a stale build by it."""
-    source = HERE / PACKAGE / "core" / "_kernels.c"
+    """The first 16 hex digits of ``_kernels.c``'s sha256, compiled in: ``pgo_chordal.core.accel`` tells a stale
+    build by it."""
+    source = HERE / PACKAGE / "core" / "accel" / "_kernels.c"
     return hashlib.sha256(source.read_bytes()).hexdigest()[:16] if source.is_file() else "unstamped"
 
 
@@ -68,9 +69,10 @@ setup(
         *tree_data_files("bags", f"share/{PACKAGE}/bags"),
     ],
     install_requires=["numpy", "scipy", "mcap", "mcap-ros2-support", "rerun-sdk", "pyyaml", "rosbags"],
-    # the inner loop's per-edge kernels (pgo_chordal/kernels.py); optional: without a C compiler the
+    # the inner loop's per-edge kernels (pgo_chordal/core/accel/__init__.py); optional: without a C compiler the
     # package installs and runs on its numpy fallback
-    ext_modules=[Extension(f"{PACKAGE}.core._kernels", [f"{PACKAGE}/core/_kernels.c"], extra_compile_args=["-O3"],
+    ext_modules=[Extension(f"{PACKAGE}.core.accel._kernels", [f"{PACKAGE}/core/accel/_kernels.c"],
+                           extra_compile_args=["-O3"],
                            define_macros=[("PGO_KERNELS_SOURCE_STAMP", f'"{kernels_source_stamp()}"')],
                            optional=True)],
     zip_safe=False,

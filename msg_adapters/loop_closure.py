@@ -1,6 +1,6 @@
 """Loop closures: ``geometry_msgs/PoseWithCovarianceStamped`` <-> :class:`LoopClosure`.
 
-Message convention (DESIGN §4): the pose is that of the robot at ``header.stamp``
+Message convention (docs/design.md §4): the pose is that of the robot at ``header.stamp``
 (``t_j``) expressed in the robot's own frame at an earlier time ``t_i``, and
 ``header.frame_id`` names that frame as ``"<base_frame>@<sec>.<nanosec>"``, e.g.
 ``"base_link@1700000123.045000000"``. So the measurement is ``Z_ij = X_i^-1 X_j``,

@@ -1,7 +1,9 @@
 """pgo_chordal: 3D pose-graph optimisation on the chordal error function.
 
-The library (everything but :mod:`pgo_chordal.node.pgo_node`) needs only numpy and scipy and
-never imports ROS. See ``DESIGN`` conventions in :mod:`pgo_chordal.core.se3`.
+Sub-packages (README "Layout"): ``core`` (the maths, numpy/scipy only), ``io`` (files), ``backend``
+(the node's logic without ROS), ``node`` (rclpy wiring), ``cli``, ``sim``, ``experiments``, ``bench``.
+Only ``node``, ``cli`` and :mod:`msg_adapters` import ROS (test/test_architecture.py). Conventions:
+docs/design.md.
 """
 
 __version__ = "0.1.0"

@@ -53,7 +53,7 @@ def main() -> None:
         "# Chordal optimum vs standard optimum",
         "",
         "The chordal cost is a different function from the standard (g2o `EDGE_SE3:QUAT`) cost, so its",
-        "minimiser, scored with the standard chi2, lies above the standard optimum (DESIGN.md section 3,",
+        "minimiser, scored with the standard chi2, lies above the standard optimum (docs/design.md §3.4,",
         "the paper's Table II \"OPTIMUM\" columns). Produced by `python scripts/compare_optima.py`",
         "(`make optima`).",
         "",

@@ -1,4 +1,4 @@
-"""Node latency (issue 5): loop-closure-to-published-path latency of ``pgo_node`` on a ~2500-keyframe replay.
+"""Node latency: loop-closure-to-published-path latency of ``pgo_node`` on a ~2500-keyframe replay.
 
 ``python scripts/node_latency.py --out DIR [--extra-laps 2] [--py-spy SECONDS]``
 

@@ -72,14 +72,15 @@ def test_colcon_installs_the_python_packages_and_the_cli_runs_from_them(colcon_i
     env = isolated_env(tmp_path) | {"PYTHONPATH": str(site)}
     env.pop("PGO_CHORDAL_KERNELS", None)
     where = subprocess.run([sys.executable, "-c", "import pgo_chordal, msg_adapters; "
-                            "from pgo_chordal.core import kernels; print(pgo_chordal.__file__); "
+                            "from pgo_chordal.core import accel as kernels; print(pgo_chordal.__file__); "
                             "print(msg_adapters.__file__); print(kernels.ACTIVE)"],
                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
     assert where.returncode == 0, where.stderr
     *paths, kernels_active = where.stdout.split()
     assert all(Path(line).is_relative_to(site) for line in paths)
     # the C extension is built and installed beside the modules (the numpy fallback would also run, slower)
-    assert kernels_active == "compiled" and next((site / "pgo_chordal" / "core").glob("_kernels*.so"), None) is not None
+    built = next((site / "pgo_chordal" / "core" / "accel").glob("_kernels*.so"), None)
+    assert kernels_active == "compiled" and built is not None
     cli = subprocess.run([str(colcon_install / PACKAGE / "lib" / PACKAGE / "pgo-chordal"), "--help"],
                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
     assert cli.returncode == 0, cli.stderr

@@ -165,15 +165,20 @@ import bisect
 import threading
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import chi2 as chi2_distribution
 
 from pgo_chordal.backend.odometry_history import OdometryHistory, OdometryPose, interpolate_pose
 from pgo_chordal.core import se3
-from pgo_chordal.core.consistency import DEFAULT_MAX_RATIO, DEFAULT_QUANTILE, GateResult, normalized_residual_gate
+from pgo_chordal.core.consistency import (
+    DEFAULT_MAX_RATIO,
+    DEFAULT_QUANTILE,
+    GateOptions,
+    GateResult,
+    optimize_with_gate,
+)
 from pgo_chordal.core.errors import PgoError, SolverError
 from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, PoseGraph
 from pgo_chordal.core.solver import STATUS_FATAL, OptimizationResult, Optimizer, SolverOptions
@@ -206,7 +211,7 @@ REASON_SAME_KEYFRAME = "same_keyframe"
 REASON_INCONSISTENT = "inconsistent"
 
 _ROTATION_TOLERANCE = 1e-6
-CHECKPOINT_FORMAT = "pgo_chordal.backend.pose_graph_backend"
+CHECKPOINT_FORMAT = "pgo_chordal.backend"
 CHECKPOINT_VERSION = 1
 
 
@@ -815,66 +820,26 @@ class PoseGraphBackend:
     def run_job(self, job: OptimizationJob) -> OptimizationResult:
         """Optimise the job's snapshot (no lock: call from any thread). Never raises."""
         start = time.perf_counter()
+        config = self.config
         try:
-            if not self.config.consistency_gate:
-                return self._optimize(job.graph, self.config.solver_options(), job.rotations, job.translations)
-            final_options = replace(self.config.solver_options(), robust_kernel="none")
-            if job.gate_candidates.size == 0:
-                return self._optimize(job.graph, final_options, job.rotations, job.translations)
-            return self._optimize_gated(job, final_options)
+            if not config.consistency_gate:
+                return self._optimizer.optimize(job.graph, job.rotations, job.translations,
+                                                options=config.solver_options())
+            gated = optimize_with_gate(
+                job.graph, config.solver_options(), job.gate_candidates, optimizer=self._optimizer,
+                rotations=job.rotations, translations=job.translations,
+                gate_options=GateOptions(robust_kernel=config.robust_kernel, robust_delta=config.robust_delta,
+                                         quantile=config.gate_quantile, max_ratio=config.gate_max_ratio))
+            job.gate = gated.gate
+            return gated.result
         except Exception as exc:  # a worker thread must report, not die
             return OptimizationResult(
                 status=STATUS_FATAL, message=f"optimiser raised {type(exc).__name__}: {exc}",
-                error=self.config.solver_error, algorithm=self.config.solver_algorithm, backend="",
+                error=config.solver_error, algorithm=config.solver_algorithm, backend="",
                 initial_chi2=float("nan"), final_chi2=float("nan"), initial_error_chi2=float("nan"),
                 final_error_chi2=float("nan"), rotations=job.rotations, translations=job.translations)
         finally:
             job.run_seconds = time.perf_counter() - start
-
-    def _optimize(self, graph: PoseGraph, options: SolverOptions, R: np.ndarray, t: np.ndarray) -> OptimizationResult:
-        self._optimizer.options = options
-        return self._optimizer.optimize(graph, R, t)
-
-    def _optimize_gated(self, job: OptimizationJob, final_options: SolverOptions) -> OptimizationResult:
-        """Robust run, gate, (plain run, second gate), weight 0 on the rejected, final run (module docstring)."""
-        graph, candidates, config = job.graph, job.gate_candidates, self.config
-        robust_options = replace(final_options, robust_kernel=config.robust_kernel)
-        robust = self._optimize(graph, robust_options, job.rotations, job.translations)
-        if robust.status == STATUS_FATAL:
-            return robust
-        gate = normalized_residual_gate(graph, robust.rotations, robust.translations, candidates,
-                                        quantile=config.gate_quantile, max_ratio=config.gate_max_ratio)
-        self._optimizer.options = robust_options  # robust_weights reads the kernel from the options
-        if not gate.rejected_indices.size and np.all(
-                self._optimizer.robust_weights(graph, robust.rotations, robust.translations) == 1.0):
-            # every closure is inside the kernel's width at the robust optimum: there the robust cost is the
-            # plain one, so the plain re-optimisation would start at its own optimum (one wasted run)
-            job.gate = gate
-            return robust
-        stages = [robust]
-        start_R, start_t = robust.rotations, robust.translations
-        if gate.rejected_indices.size:
-            # a correct closure after a large drift: the kernel, started from the odometry, gives it almost no
-            # weight, so its residual stays large. Second opinion: what the new closures cost the map, the
-            # increase of the optimum's chi2 with them (the innovation's chi2 for a linear problem), against
-            # the chi2 quantile with 6 dof per closure. A wrong closure strains the odometry; a correct one not.
-            plain = self._optimize(graph, final_options, job.rotations, job.translations)
-            graph.set_edge_weight(candidates, 0.0)
-            without = self._optimize(graph, final_options, job.rotations, job.translations)
-            graph.set_edge_weight(candidates, 1.0)
-            stages += [plain, without]
-            if STATUS_FATAL not in (plain.status, without.status):
-                increase = plain.final_chi2 - without.final_chi2
-                threshold = config.gate_max_ratio * float(chi2_distribution.ppf(config.gate_quantile,
-                                                                                 6 * candidates.size))
-                if increase <= threshold:
-                    job.gate = replace(gate, accepted=np.ones_like(gate.accepted))
-                    return _merged([robust, without, plain])
-        job.gate = gate
-        if gate.rejected_indices.size:
-            graph.set_edge_weight(gate.rejected_indices, 0.0)
-        stages.append(self._optimize(graph, final_options, start_R, start_t))
-        return _merged(stages)
 
     def finish_optimization(self, job: OptimizationJob, result: OptimizationResult) -> dict:
         """Apply ``result`` to the live estimate (carrying over newer keyframes); returns the run record."""
@@ -1186,13 +1151,6 @@ class PoseGraphBackend:
         path = Path(path)
         path.write_text("".join(line + "\n" for line in lines))
         return path
-
-
-def _merged(stages: list[OptimizationResult]) -> OptimizationResult:
-    """The last stage's result with the first's initial chi2 and the iterations of all (one record per job)."""
-    first, last = stages[0], stages[-1]
-    return replace(last, initial_chi2=first.initial_chi2, initial_error_chi2=first.initial_error_chi2,
-                   iterations=[it for stage in stages for it in stage.iterations])
 
 
 def _json_ready(value):

@@ -153,9 +153,9 @@ def blas_report() -> dict:
     report["cvxopt"] = _openblas_of("cvxopt", "libopenblas*", "openblas_get_corename", "openblas_get_num_threads")
     report["MKL_NUM_THREADS"] = os.environ.get("MKL_NUM_THREADS")
     report["KMP_BLOCKTIME"] = os.environ.get("KMP_BLOCKTIME")
-    from pgo_chordal.core.linear_solver import _mkl_runtime
+    from pgo_chordal.core.linear_solver import mkl_runtime
 
-    mkl = _mkl_runtime()
+    mkl = mkl_runtime()
     report["mkl"] = None if mkl is None else {"max_threads": int(mkl.MKL_Get_Max_Threads())}
     return report
 
@@ -193,10 +193,10 @@ def machine_report() -> dict:
             versions[name] = version(name)
         except Exception:  # a missing package is just not reported
             versions[name] = None
-    from pgo_chordal.core import kernels as per_edge
-    from pgo_chordal.core.linear_solver import _mkl_runtime
+    from pgo_chordal.core import accel as per_edge
+    from pgo_chordal.core.linear_solver import mkl_runtime
 
-    mkl = _mkl_runtime()
+    mkl = mkl_runtime()
     threads = (f"two threads from {per_edge.PARALLEL_FROM_EDGES} edges (MKL's OpenMP runtime)"
                if mkl is not None and per_edge.share_openmp_runtime(mkl) and mkl.MKL_Get_Max_Threads() >= 2
                else "one thread")
@@ -331,9 +331,10 @@ def _initial_estimate(graph, init: str):
 
 
 def _worker_ours(spec: dict) -> dict:
-    from pgo_chordal.core.solver import Optimizer, SolverOptions
+    from pgo_chordal.core.solver import Optimizer, SolverOptions, keep_freed_memory
     from pgo_chordal.io.g2o import read_g2o
 
+    keep_freed_memory()
     graph = read_g2o(spec["path"])
     rss_before = _rss_mib()
     kind = spec["solver"].removeprefix("ours-")
@@ -809,7 +810,7 @@ def render_markdown(header: dict, tables: dict) -> str:
         f"Machine: nproc={machine['nproc']}; " + "; ".join(machine["lscpu"]) + f"; Python {machine['python']}; "
         f"load average at start {', '.join(f'{x:.2f}' for x in machine['load_average'])}.",
         "Versions: " + ", ".join(f"{k} {v}" for k, v in machine["versions"].items())
-        + f"; our per-edge kernels: {machine.get('kernels', 'numpy')} (pgo_chordal/kernels.py).",
+        + f"; our per-edge kernels: {machine.get('kernels', 'numpy')} (pgo_chordal/core/accel).",
         f"BLAS: `{json.dumps(header['blas'])}`.", "",
         "The machine is shared and noisy: compare the ratios within this run, not absolute times.", "",
         "## ms per GN iteration (median over repeats [min–max]); ratios to GTSAM GN and g2o GN", "",

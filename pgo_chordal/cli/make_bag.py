@@ -12,7 +12,7 @@ Bags written (rosbag2-compatible MCAP files, :mod:`msg_adapters.bag`):
   (``SimConfig.wrong_loop_closure_fraction = 0.1``: random keyframe pairs, metres and tens of
   degrees off, with the normal loop-closure covariance).
 
-Topics (DESIGN §4):
+Topics (docs/design.md §4):
 
 * ``/odom`` ``nav_msgs/Odometry`` at the simulation rate (20 Hz): the cumulative
   odometry pose of ``base_link`` in ``odom``; its pose covariance is the sum of the
@@ -27,7 +27,7 @@ Topics (DESIGN §4):
   (``world`` and ``odom`` coincide at the first sample), no covariance.
 
 Every stamp comes from the simulation's fixed epoch and nothing else varies. Each bag also
-carries an MCAP metadata record ``pgo_chordal.sim.simulator`` with the seed and configuration it was made
+carries an MCAP metadata record ``pgo_chordal.sim`` with the seed and configuration it was made
 from.
 
 Reproducibility: numpy's SIMD loops and OpenBLAS's kernels are chosen by the CPU at run time
@@ -112,7 +112,7 @@ def write_run_bag(run: SimulatedRun, path: str | Path) -> int:
     loop_at = np.searchsorted(run.stamps_ns, loops.publish_stamp_ns[order], side="right")  # after sample k-1
     odom_cov = run.odom_pose_covariance
     with BagWriter(path) as bag:
-        bag.add_metadata("pgo_chordal.sim.simulator", config_summary(run))
+        bag.add_metadata("pgo_chordal.sim", config_summary(run))
         bag.register_topic(ODOM_TOPIC, "nav_msgs/msg/Odometry")
         bag.register_topic(LOOP_CLOSURE_TOPIC, "geometry_msgs/msg/PoseWithCovarianceStamped")
         bag.register_topic(GROUND_TRUTH_TOPIC, "nav_msgs/msg/Odometry")

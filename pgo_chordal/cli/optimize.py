@@ -17,7 +17,7 @@ from pgo_chordal.core.initialization import (
     odometry_initialization,
     spanning_tree_initialization,
 )
-from pgo_chordal.core.solver import ALGORITHMS, ERRORS, Optimizer, SolverOptions
+from pgo_chordal.core.solver import ALGORITHMS, ERRORS, Optimizer, SolverOptions, keep_freed_memory
 from pgo_chordal.io.g2o import read_g2o, write_g2o
 
 INITIALIZATIONS = {
@@ -48,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
     options = SolverOptions(error=args.error, algorithm=args.solver, max_iterations=args.iterations,
                             epsilon=args.epsilon, finish_iterations=args.finish_iterations,
                             linear_solver=args.linear_solver)
+    keep_freed_memory()
     optimizer = Optimizer(options)
     t_load = time.perf_counter()
     graph = read_g2o(args.input)

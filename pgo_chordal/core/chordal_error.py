@@ -12,7 +12,7 @@ Conventions:
   projection of the 6x6 standard one, see ``pgo_chordal.core.information``).
 
 At ``dx = 0`` the Euler increment is ``I + sum_a dphi_a G_a`` to first order, so
-with ``G_a`` the so(3) generators (DESIGN.md §3):
+with ``G_a`` the so(3) generators (docs/design.md §3.1):
 
 * ``d e / d dphi_a`` (rows 0..8) ``= flatten_R(R_i^T G_a R_j)``, i.e. the block of
   column ``c`` of the rotation is ``-R_i^T [r_j,c]_x``;

@@ -16,18 +16,25 @@ Defaults: ``quantile = 0.99`` (``chi2_6 = 16.81``), ``max_ratio = 1``: a correct
 closure is rejected with probability <= 1%; a wrong one of the kind front-ends produce
 (metres and tens of degrees off, centimetre covariance) has ``s`` in the thousands.
 
-Procedure (:func:`optimize_with_gate`), what the back-end runs when new loop closures
-arrived since the last optimisation:
+Procedure (:func:`optimize_with_gate`, the one the back-end runs when new loop closures arrived since
+the last optimisation; the graph is append-only, a rejected edge stays with weight 0):
 
 1. optimise with a robust kernel on the loop closures (default DCS, :mod:`pgo_chordal.core.robust`),
    so a wrong loop closure cannot drag the map onto itself and its residual stays large;
-2. gate the new loop closures at that optimum;
-3. ``graph.set_edge_weight(k, 0)`` for every rejected one (the graph is append-only: the
-   edge stays, disabled);
-4. re-optimise from the robust optimum with the final options (default: no kernel, i.e.
-   the maximum-likelihood estimate over the accepted measurements).
+2. gate the candidates at that optimum. When none is rejected and every closure is inside the
+   kernel's width there (all IRLS weights 1), the robust cost equals the plain one around it: the
+   robust optimum is the result (a plain re-optimisation would start at its own optimum);
+3. second opinion when some are rejected: a correct closure after a large drift gets almost no
+   weight from the kernel started at the odometry, so its residual stays large. What the new
+   closures cost the map -- the increase of the plain optimum's chi2 with them over the optimum
+   without them (the innovation's chi2 for a linear problem) -- is compared with ``max_ratio``
+   times the ``quantile`` of chi2 with ``6 K`` dof (``K`` candidates): a wrong closure strains the
+   odometry, a correct one does not. Within it, all candidates are accepted and the plain optimum
+   with them is the result;
+4. otherwise weight 0 on every rejected candidate and a plain re-optimisation from the robust
+   optimum (the maximum-likelihood estimate over the accepted measurements).
 
-Measured (test/test_robust.py, simulated garage, 717 keyframes, 44 loop closures plus 5
+Measured (test/core/test_robust.py, simulated garage, 717 keyframes, 44 loop closures plus 5
 wrong ones, from odometry): position ATE 0.152 m without the wrong ones, 12.1 m (standard)
 / 11.2 m (chordal, ``epsilon = 1e-6``) with them and no robust handling, 0.152 m with
 DCS + gate (exactly the 5 wrong ones rejected). The chordal error with ``epsilon = 0.1``
@@ -47,7 +54,8 @@ from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, PoseGraph
 from pgo_chordal.core.robust import per_edge_chi2
 from pgo_chordal.core.solver import STATUS_FATAL, OptimizationResult, Optimizer, SolverOptions
 
-__all__ = ["GateResult", "GatedOptimization", "edge_standard_chi2", "normalized_residual_gate", "optimize_with_gate"]
+__all__ = ["GateOptions", "GateResult", "GatedOptimization", "edge_standard_chi2", "normalized_residual_gate",
+           "optimize_with_gate"]
 
 STANDARD_DOF = 6
 DEFAULT_QUANTILE = 0.99
@@ -101,47 +109,92 @@ def normalized_residual_gate(graph: PoseGraph, R: np.ndarray, t: np.ndarray, edg
     return GateResult(k, s, ratio, accepted, max_ratio * reference)
 
 
+@dataclass(frozen=True)
+class GateOptions:
+    """The gate's settings: the kernel of the robust stage, the test, whether the second opinion runs."""
+
+    robust_kernel: str = "dcs"
+    robust_delta: float | None = None
+    quantile: float = DEFAULT_QUANTILE
+    max_ratio: float = DEFAULT_MAX_RATIO
+    second_opinion: bool = True
+
+
 @dataclass
 class GatedOptimization:
-    """What :func:`optimize_with_gate` did: the robust run, the gate, the final run."""
+    """What :func:`optimize_with_gate` did.
 
-    robust: OptimizationResult
-    gate: GateResult
-    final: OptimizationResult
+    ``result``: the estimate it ends with (the last stage's), with the first stage's initial chi2 and
+    the iterations of every stage; ``gate``: the decisions on the candidates (``None`` when there were
+    none, or the robust stage was fatal); ``stages``: every optimisation run, in order.
+    """
+
+    result: OptimizationResult
+    gate: GateResult | None
+    stages: list[OptimizationResult]
+
+    @property
+    def rejected_indices(self) -> np.ndarray:
+        return self.gate.rejected_indices if self.gate is not None else np.zeros(0, dtype=np.int64)
+
+
+def _merged(stages: list[OptimizationResult]) -> OptimizationResult:
+    first, last = stages[0], stages[-1]
+    return replace(last, initial_chi2=first.initial_chi2, initial_error_chi2=first.initial_error_chi2,
+                   iterations=[it for stage in stages for it in stage.iterations])
 
 
 def optimize_with_gate(graph: PoseGraph, options: SolverOptions | None = None, candidates=None, *,
-                       robust_kernel: str = "dcs", robust_delta: float | None = None,
-                       final_kernel: str = "none", quantile: float = DEFAULT_QUANTILE,
-                       max_ratio: float = DEFAULT_MAX_RATIO, optimizer: Optimizer | None = None,
+                       gate_options: GateOptions | None = None, optimizer: Optimizer | None = None,
                        rotations: np.ndarray | None = None,
                        translations: np.ndarray | None = None) -> GatedOptimization:
-    """The module's procedure: robust optimisation, gate, weight 0 on the rejected, re-optimisation.
+    """The module's procedure: robust stage, gate, second opinion, weight 0 on the rejected, plain stage.
 
-    ``candidates``: edge indices to gate (default: every loop closure with a non-zero
-    weight). ``options`` supplies everything but the kernel (``robust_kernel`` /
-    ``robust_delta`` for step 1, ``final_kernel`` for step 4; ``robust_edges`` is kept).
-    The graph's edge weights are modified in place; its poses are not. A fatal robust
-    run is returned as is (gate on its last finite estimate, no re-optimisation).
-    ``optimizer``: reuse one (its caches) -- its options are replaced per step.
+    ``options``: everything but the kernel (the robust stage uses ``gate_options.robust_kernel``, the
+    others none; ``robust_edges`` is kept). ``candidates``: edge indices to gate (default: every loop
+    closure with a non-zero weight); none gives one plain run. The weights of the rejected candidates
+    are set to 0 in ``graph`` (its poses are not modified). A fatal robust stage is returned as it is.
+    ``optimizer``: reuse one (its caches); its own options are never changed.
     """
+    gate_options = gate_options or GateOptions()
     base = options or (optimizer.options if optimizer is not None else SolverOptions())
     if candidates is None:
         candidates = np.flatnonzero((graph.edge_kinds == EDGE_KIND_LOOP_CLOSURE) & (graph.edge_weights > 0))
-    robust_options = replace(base, robust_kernel=robust_kernel, robust_delta=robust_delta)
-    final_options = replace(base, robust_kernel=final_kernel, robust_delta=robust_delta)
-    optimizer = optimizer or Optimizer(robust_options)
-    optimizer.options = robust_options
+    candidates = np.asarray(candidates, dtype=np.int64).reshape(-1)
+    plain_options = replace(base, robust_kernel="none", robust_delta=gate_options.robust_delta)
+    robust_options = replace(base, robust_kernel=gate_options.robust_kernel, robust_delta=gate_options.robust_delta)
+    plain_options.validate()
     robust_options.validate()
-    final_options.validate()
-    robust = optimizer.optimize(graph, rotations, translations)
-    gate = normalized_residual_gate(graph, robust.rotations, robust.translations, candidates,
-                                    quantile=quantile, max_ratio=max_ratio)
+    optimizer = optimizer or Optimizer(plain_options)
+    if candidates.size == 0:
+        only = optimizer.optimize(graph, rotations, translations, options=plain_options)
+        return GatedOptimization(only, None, [only])
+    robust = optimizer.optimize(graph, rotations, translations, options=robust_options)
     if robust.status == STATUS_FATAL:
-        return GatedOptimization(robust, gate, robust)
+        return GatedOptimization(robust, None, [robust])
+    gate = normalized_residual_gate(graph, robust.rotations, robust.translations, candidates,
+                                    quantile=gate_options.quantile, max_ratio=gate_options.max_ratio)
+    stages = [robust]
+    if not gate.rejected_indices.size:
+        weights = optimizer.robust_weights(graph, robust.rotations, robust.translations, options=robust_options)
+        if np.all(weights == 1.0):
+            return GatedOptimization(robust, gate, stages)
+    elif gate_options.second_opinion:
+        plain = optimizer.optimize(graph, rotations, translations, options=plain_options)
+        saved = graph.edge_weights[candidates].copy()
+        graph.set_edge_weight(candidates, 0.0)
+        without = optimizer.optimize(graph, rotations, translations, options=plain_options)
+        for w in np.unique(saved):
+            graph.set_edge_weight(candidates[saved == w], float(w))
+        stages += [plain, without]
+        if STATUS_FATAL not in (plain.status, without.status):
+            increase = plain.final_chi2 - without.final_chi2
+            threshold = gate_options.max_ratio * float(chi2_distribution.ppf(gate_options.quantile,
+                                                                              STANDARD_DOF * candidates.size))
+            if increase <= threshold:
+                accepted_all = replace(gate, accepted=np.ones_like(gate.accepted))
+                return GatedOptimization(_merged([robust, without, plain]), accepted_all, [robust, without, plain])
     if gate.rejected_indices.size:
         graph.set_edge_weight(gate.rejected_indices, 0.0)
-    optimizer.options = final_options
-    final = optimizer.optimize(graph, robust.rotations, robust.translations)
-    optimizer.options = base
-    return GatedOptimization(robust, gate, final)
+    stages.append(optimizer.optimize(graph, robust.rotations, robust.translations, options=plain_options))
+    return GatedOptimization(_merged(stages), gate, stages)

@@ -26,7 +26,7 @@ used by the g2o_chordal_plugin's ``_remapInformationMatrix``):
   projecting the 3x3 block onto SO(3), and the 6-D covariance is reconstructed and
   inverted.
 
-Deliberate differences from the plugin's code (which DESIGN.md §3 overrides): the
+Deliberate differences from the plugin's code (which docs/design.md §3.2 overrides): the
 plugin drops the centre sigma point when it builds the 12-D point set (so the centre's
 covariance weight ``~3`` never enters), and its inverse tool maps back with
 ``t2v_quat(unflatten(y))`` in the parent frame instead of ``Z^-1 unflatten(y)``.
@@ -35,8 +35,9 @@ Here the centre point is kept and the inverse is taken in the measurement's fram
 Everything is batched over ``M`` edges: ``ZR (M,3,3)``, ``Zt (M,3)``, information
 ``(M,6,6)`` / ``(M,12,12)``; stacks of Cholesky / SVD factorisations, no loop per
 edge. The projection is a deterministic function of ``(Z, Omega, epsilon)``. The numpy code
-here is the definition; :func:`project_information_12d` runs the compiled
-:func:`pgo_chordal.core.kernels.project_information` when it is built (the same to rounding).
+here is the definition and imports nothing compiled; the solver projects with
+:func:`pgo_chordal.core.accel.project_information_12d`, the compiled path when it is built (the
+same to rounding).
 """
 
 from __future__ import annotations
@@ -47,19 +48,21 @@ import numpy as np
 
 from pgo_chordal.core import se3
 from pgo_chordal.core.errors import PgoError
-from pgo_chordal.core.kernels import project_information
 
 __all__ = [
+    "DEFAULT_EPSILON",
+    "FLOOR_RELATIVE_TOLERANCE",
     "UNSCENTED_ALPHA",
     "UNSCENTED_BETA",
-    "DEFAULT_EPSILON",
     "canonical_information_12d",
     "condition_covariance",
     "covariance_12d",
     "covariance_6d",
+    "distinct_informations",
     "project_information_12d",
     "project_information_6d",
     "reconstruct_gaussian",
+    "rotate_blocks",
     "sigma_point_offsets",
     "unscented_weights",
 ]
@@ -70,7 +73,7 @@ DEFAULT_EPSILON = 0.1
 """The reference implementation's default; the paper uses 1e-6 for strongly anisotropic noise."""
 
 
-_FLOOR_RELATIVE_TOLERANCE = 1e-10
+FLOOR_RELATIVE_TOLERANCE = 1e-10
 
 
 def unscented_weights(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -188,7 +191,7 @@ def _canonical_covariance_blocks(information_6d: np.ndarray) -> np.ndarray:
     return 0.5 * (blocks + np.swapaxes(blocks, -1, -2))
 
 
-def _rotate_blocks(A: np.ndarray, R: np.ndarray) -> np.ndarray:
+def rotate_blocks(A: np.ndarray, R: np.ndarray) -> np.ndarray:
     """``K A K^T`` for ``K = blockdiag(R, R, R, R)``: ``A (M,12,12)``, ``R (M,3,3)``."""
     m = A.shape[0]
     Rt = np.ascontiguousarray(np.swapaxes(R, -1, -2))
@@ -239,7 +242,7 @@ def _floor_singular_values(s: np.ndarray, epsilon: float) -> np.ndarray:
     """``s + epsilon`` where ``s`` is below ``epsilon`` by more than rounding, else ``s``; ``s (M, D)``."""
     # a value equal to epsilon in exact arithmetic (sphere2500's translation variance is exactly the default
     # epsilon) would otherwise be floored or not at the whim of the last bit
-    tolerance = _FLOOR_RELATIVE_TOLERANCE * np.maximum(epsilon, s.max(axis=-1, keepdims=True))
+    tolerance = FLOOR_RELATIVE_TOLERANCE * np.maximum(epsilon, s.max(axis=-1, keepdims=True))
     return np.where(s < epsilon - tolerance, s + epsilon, s)
 
 
@@ -266,15 +269,25 @@ def project_information_12d(
     ``Sigma_bar(I)`` depends on the 6x6 information alone, so the unscented transform and the
     decomposition run once per distinct information matrix (one for all of torus3D's edges).
     """
+    ZR, distinct, index = distinct_informations(ZR, Zt, information_6d, epsilon)
+    return rotate_blocks(canonical_information_12d(distinct, epsilon)[index], ZR)
+
+
+def distinct_informations(ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray, epsilon: float):
+    """``(ZR, distinct (U,6,6), index (M,))`` of a checked batch, ``information_6d == distinct[index]``.
+
+    The projection's input checks and its one-decomposition-per-distinct-information split, shared by
+    :func:`project_information_12d` and the compiled path (:func:`pgo_chordal.core.accel.project_information_12d`).
+    """
     ZR, Zt, information_6d = _check_batch(ZR, Zt, information_6d, 6)
     _check_epsilon(epsilon)
     distinct, index = _distinct_rows(information_6d.reshape(-1, 36))
-    return project_information(distinct.reshape(-1, 6, 6), index, ZR, epsilon)
+    return ZR, distinct.reshape(-1, 6, 6), index
 
 
 def canonical_information_12d(information_6d: np.ndarray, epsilon: float) -> np.ndarray:
     """``Omega_bar(I)`` ``(U,12,12)`` of ``(U,6,6)`` standard informations: the chordal information of a
-    measurement ``Z = I`` (numpy; :func:`pgo_chordal.core.kernels.project_information` computes the same per edge)."""
+    measurement ``Z = I`` (numpy; :func:`pgo_chordal.core.accel.project_information` computes the same per edge)."""
     blocks = _canonical_covariance_blocks(information_6d)
     eigenvalues, U = _threaded_eigh(blocks.reshape(-1, 6, 6))
     s = np.abs(eigenvalues).reshape(-1, 12)  # the 12 singular values of each covariance

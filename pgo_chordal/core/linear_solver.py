@@ -13,7 +13,8 @@ Backends (``auto`` takes the first available, in this order):
   graph via pymetis, else PARDISO's own METIS; symbolic factorisation) once per pattern,
   then numeric factorisations only.
   In ``pgo-chordal bench`` it factorises 2-3.5x faster than CHOLMOD on the public datasets.
-  Its OpenMP runtime also runs the per-edge kernels' second thread (``kernels.share_openmp_runtime``).
+  Its OpenMP runtime also runs the per-edge kernels' second thread
+  (:func:`pgo_chordal.core.accel.share_openmp_runtime`, which asks :func:`pardiso_runtime`).
 * ``cholmod`` -- supernodal CHOLMOD through ``cvxopt`` (used when installed): the
   symbolic factorisation (AMD ordering) is computed once and reused.
 * ``splu`` -- scipy's SuperLU, the fallback. The ``MMD_AT_PLUS_A`` column ordering of
@@ -39,8 +40,6 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from pgo_chordal.core import kernels
-
 __all__ = ["NotPositiveDefiniteError", "PardisoSolver", "SparseSPDSolver", "available_backends",
            "block_nested_dissection", "make_solver", "set_mkl_threads"]
 
@@ -59,7 +58,7 @@ def _importable(module: str) -> bool:
 
 
 @cache
-def _mkl_runtime() -> ctypes.CDLL | None:
+def mkl_runtime() -> ctypes.CDLL | None:
     """MKL's single dynamic library ``mkl_rt``, or None.
 
     ``PGO_MKL_RT`` names it explicitly; otherwise the ``lib`` directory of this Python's
@@ -81,9 +80,20 @@ def _mkl_runtime() -> ctypes.CDLL | None:
     return None
 
 
+_PARDISO_RUNTIME: ctypes.CDLL | None = None
+
+
+def pardiso_runtime() -> ctypes.CDLL | None:
+    """MKL's runtime once a PARDISO solver exists in this process (its OpenMP workers are then live), else None.
+
+    The per-edge kernels (:mod:`pgo_chordal.core.accel`) run their two halves on that runtime's threads.
+    """
+    return _PARDISO_RUNTIME
+
+
 def set_mkl_threads(threads: int) -> bool:
     """Threads MKL (PARDISO) may use in this process, like ``MKL_NUM_THREADS``; False without MKL."""
-    library = _mkl_runtime()
+    library = mkl_runtime()
     if library is None:
         return False
     library.MKL_Set_Num_Threads(ctypes.c_int(int(threads)))
@@ -91,7 +101,7 @@ def set_mkl_threads(threads: int) -> bool:
 
 
 def available_backends() -> list[str]:
-    return ((["pardiso"] if _mkl_runtime() is not None else []) + (["cholmod"] if _importable("cvxopt.cholmod") else [])
+    return ((["pardiso"] if mkl_runtime() is not None else []) + (["cholmod"] if _importable("cvxopt.cholmod") else [])
             + ["splu"])
 
 
@@ -174,7 +184,7 @@ _PARDISO_ERRORS = {
 # 60 000 unknowns, 86.9 vs 178.7 Gflop at 1.2 million: the factorisation twice as fast). The switch sits
 # between the two sizes measured. "metis-blocks" is METIS nested dissection of the graph of 6x6 blocks
 # (pymetis), handed to PARDISO as its ordering: a graph 6x smaller than the one PARDISO's own METIS
-# orders, so a faster analysis, and 3-15% fewer flops (docs/performance.md, round 6); the default from
+# orders, so a faster analysis, and 3-15% fewer flops (docs/performance.md); the default from
 # the same size when pymetis is installed.
 _PARDISO_ORDERINGS = {"minimum-degree": 0, "metis": 2, "metis-blocks": 2}
 METIS_FROM_UNKNOWNS = 50_000
@@ -231,12 +241,13 @@ class PardisoSolver(SparseSPDSolver):
             raise ValueError(f"unknown PARDISO ordering {ordering!r} "
                              "(expected auto, minimum-degree, metis or metis-blocks)")
         self.ordering = ordering
-        library = _mkl_runtime()
+        library = mkl_runtime()
         if library is None:
             raise ImportError("backend 'pardiso' needs Intel MKL (pip install mkl)")
         self._pardiso = library.pardiso
         self._pardiso.restype = None
-        kernels.share_openmp_runtime(library)
+        global _PARDISO_RUNTIME
+        _PARDISO_RUNTIME = library
         self._ia = np.ascontiguousarray(self.indptr, dtype=np.int32)
         self._ja = np.ascontiguousarray(self.rows, dtype=np.int32)
         if self._ia[-1] != self.rows.size:
@@ -275,8 +286,8 @@ class PardisoSolver(SparseSPDSolver):
         self._factorized = False
         if not self._analysed:
             if self.ordering == "metis-blocks":
-                # PARDISO reads the elimination order from perm (round 5's inverse order was legal but
-                # near-random: its fill kept the analysis busy for minutes)
+                # PARDISO reads the elimination order from perm (the inverse order is legal but near-random:
+                # its fill keeps the analysis busy for minutes)
                 self._perm = block_nested_dissection(self.n, self.rows, self.indptr).astype(np.int32)
                 self._iparm[4] = 1
             code = self._call(11, self._values, self._dummy, self._dummy)
@@ -377,7 +388,7 @@ def make_solver(backend: str, n: int, rows: np.ndarray, indptr: np.ndarray) -> S
     """A solver for a lower-triangular CSC pattern; ``backend``: ``auto``, ``pardiso``, ``cholmod`` or ``splu``."""
     if backend == "auto":
         # the first of available_backends(), without importing cvxopt (10 ms) when MKL is there
-        backend = "pardiso" if _mkl_runtime() is not None else available_backends()[0]
+        backend = "pardiso" if mkl_runtime() is not None else available_backends()[0]
     if backend == "pardiso":
         return PardisoSolver(n, rows, indptr)
     if backend == "cholmod":

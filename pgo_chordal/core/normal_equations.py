@@ -13,7 +13,7 @@ the lower triangle. :class:`NormalEquationsPattern` fixes, once per topology:
   sparse mat-vec per block kind replaces a scatter-add and a gather, and only the
   lower triangle of a diagonal block is ever read. They are stored by column (one
   column per block entry, at most three rows each), which builds without a sort. With the
-  compiled kernels (:mod:`pgo_chordal.core.kernels`) the assembly reads per-edge block indices and
+  compiled kernels (:mod:`pgo_chordal.core.accel`) the assembly reads per-edge block indices and
   per-block column starts instead (:attr:`NormalEquationsPattern.block_indices`), and neither
   the operators nor their per-entry targets are built.
 
@@ -34,8 +34,6 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from pgo_chordal.core import kernels
-
 __all__ = ["NormalEquationsPattern"]
 
 _ENTRIES = np.arange(36)
@@ -44,8 +42,6 @@ _LOWER = _R6 >= _C6
 # entry (r, c) of a 6x6 block read as entry (c, r): adds a block's transpose in place
 _TRANSPOSED_ENTRIES = (np.arange(36) % 6) * 6 + np.arange(36) // 6
 # signs of (H_ii, H_jj, H_ij, g_i, g_j) in the compiled assembly
-_PLUS_SIGNS = np.ones(5)
-_PAIR_SIGNS = np.array([1.0, 1.0, -1.0, -1.0, 1.0])  # H_ii = H_jj = A, H_ij = -A, b_i = -g, b_j = g
 
 
 class NormalEquationsPattern:
@@ -160,8 +156,6 @@ class NormalEquationsPattern:
         ``H_ii``, ``H_jj``, ``H_ij``: ``(M, 6, 6)``; ``g_i``, ``g_j``: ``(M, 6)``, over *all*
         edges in graph order (the operators drop the parts that touch gauge vertices).
         """
-        if kernels.ACTIVE == "compiled":
-            return self._assemble_compiled(H_ii, H_jj, H_ij, g_i, g_j, _PLUS_SIGNS)
         op_ii, op_jj, op_ij = self._block_operators
         values = op_ii @ _flat(H_ii)
         values += op_jj @ _flat(H_jj)
@@ -178,8 +172,6 @@ class NormalEquationsPattern:
         mat-vec over ``A`` and one over ``g`` (``A`` must be symmetric: the off-diagonal
         block may be read transposed).
         """
-        if kernels.ACTIVE == "compiled":
-            return self._assemble_compiled(A, A, A, g, g, _PAIR_SIGNS)
         return self._pair_operator @ _flat(A), self._pair_gradient_operator @ _flat(g)
 
     @property
@@ -189,11 +181,6 @@ class NormalEquationsPattern:
         of its 6 columns in the value array (diagonal blocks, off-diagonal blocks)."""
         return (self._edge_a, self._edge_b, self._edge_off, self._edge_transposed, self._diag_start,
                 self._off_start)
-
-    def _assemble_compiled(self, H_ii, H_jj, H_ij, g_i, g_j, signs) -> tuple[np.ndarray, np.ndarray]:
-        values, gradient = np.zeros(self.nnz_lower), np.zeros(self.dim)
-        kernels.assemble_blocks(*self.block_indices, H_ii, H_jj, H_ij, g_i, g_j, signs, values, gradient)
-        return values, gradient
 
     def expand_step(self, dx_free: np.ndarray) -> np.ndarray:
         """Per-vertex ``(N, 6)`` increments from the solution over free vertices (gauge: zero)."""

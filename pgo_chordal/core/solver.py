@@ -37,10 +37,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from pgo_chordal.core import chordal_error, kernels, standard_error
+from pgo_chordal.core import accel, chordal_error, standard_error
 from pgo_chordal.core.errors import PgoError, SolverError
 from pgo_chordal.core.graph import PoseGraph
-from pgo_chordal.core.information import project_information_12d
 from pgo_chordal.core.linear_solver import NotPositiveDefiniteError, make_solver
 from pgo_chordal.core.normal_equations import NormalEquationsPattern
 from pgo_chordal.core.robust import RobustProblem
@@ -83,7 +82,7 @@ def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 256 
     return _ALLOCATOR_TUNED
 
 
-@dataclass
+@dataclass(frozen=True)
 class SolverOptions:
     """Options of one optimisation run."""
 
@@ -97,10 +96,10 @@ class SolverOptions:
     finish_iterations: int = 5
     # chordal-then-standard: the chordal phase only has to bring the estimate into the standard
     # optimum's basin, so it stops at this relative change of the chordal chi2 (its own optimum
-    # is not the target: DESIGN.md section 3), or once the step's quadratic model predicted the
+    # is not the target: docs/design.md §3.4), or once the step's quadratic model predicted the
     # chi2 it reached to within it (the step landed where the model's minimum is, and the model was
     # right: the next step would confirm the change only); the standard phase then converges as
-    # usual. 1e-2: docs/performance.md (round 3) for the iterations it takes on each dataset
+    # usual. 1e-2: docs/performance.md gives the iterations it takes on each dataset
     chordal_phase_tolerance: float = 1e-2
     lm_initial_lambda_factor: float = 1e-5
     lm_max_trials: int = 10
@@ -181,7 +180,7 @@ class OptimizationResult:
 
 
 def _chi2(e: np.ndarray, information: np.ndarray) -> float:
-    return kernels.quadratic_sum(e, information)
+    return accel.quadratic_sum(e, information)
 
 
 @dataclass
@@ -223,11 +222,11 @@ class _Problem:
     def evaluate(self, R, t) -> _State:
         """Residuals and chi2 of the optimised error at ``(R, t)``."""
         if self.error == "chordal":
-            RA, tA, e, chi2, standard_chi2 = kernels.chordal_evaluate(
+            RA, tA, e, chi2, standard_chi2 = accel.chordal_evaluate(
                 R, t, self._edge_i, self._edge_j, self._Z_flat, self.information, self.graph.measurement_rotations,
                 self._Zt, self.graph.information)
             return _State(R, t, None, None, None, RA, tA, e, chi2, standard_chi2=standard_chi2)
-        RA, tA, e, RE, q, chi2 = kernels.standard_evaluate(R, t, self._edge_i, self._edge_j,
+        RA, tA, e, RE, q, chi2 = accel.standard_evaluate(R, t, self._edge_i, self._edge_j,
                                                            self.graph.measurement_rotations, self._Zt,
                                                            self.information)
         return _State(R, t, None, None, None, RA, tA, e, chi2, (e, RE, q))
@@ -238,7 +237,7 @@ class _Problem:
         if state.standard_chi2 is not None:
             return state.standard_chi2
         if state.standard is None:  # the residuals themselves are not needed: fused
-            return kernels.standard_chi2_of_relative(state.RA, state.tA, self.graph.measurement_rotations,
+            return accel.standard_chi2_of_relative(state.RA, state.tA, self.graph.measurement_rotations,
                                                      self._Zt, self.graph.information)
         return _chi2(state.standard[0], self.graph.information)
 
@@ -263,18 +262,14 @@ class _Problem:
         """``(H lower CSC values, gradient)`` linearised at an evaluated state."""
         Omega = self.information
         if self.error == "chordal":
-            if kernels.ACTIVE == "compiled":
-                return kernels.chordal_normal_assemble(state.R, state.t, self._edge_i, self._edge_j, state.e, Omega,
-                                                       pattern.block_indices, pattern.nnz_lower, pattern.dim)
-            A, g = kernels.chordal_normal_blocks(state.R, state.t, self._edge_i, self._edge_j, state.e, Omega)
-            return pattern.assemble_symmetric_pair(A, g)
+            return accel.chordal_linear_system(pattern, state.R, state.t, self._edge_i, self._edge_j, state.e, Omega)
         e, RE, q = state.standard
-        return pattern.assemble(*kernels.standard_normal_blocks(state.tA, RE, q, self.graph.measurement_rotations,
+        return accel.assemble(pattern, *accel.standard_normal_blocks(state.tA, RE, q, self.graph.measurement_rotations,
                                                                 Omega, e))
 
     def retract(self, R, t, dx):
         if self.error == "chordal":
-            return kernels.chordal_retract(R, t, dx)
+            return accel.chordal_retract(R, t, dx)
         return self.module.retract(R, t, dx)
 
 
@@ -305,7 +300,7 @@ class _ModuleProblem(_Problem):
         Omega = self.information
         OJi, OJj = Omega @ Ji, Omega @ Jj
         Jit, Jjt = np.swapaxes(Ji, 1, 2), np.swapaxes(Jj, 1, 2)
-        return pattern.assemble(Jit @ OJi, Jjt @ OJj, Jit @ OJj, (e[:, None, :] @ OJi)[:, 0],
+        return accel.assemble(pattern, Jit @ OJi, Jjt @ OJj, Jit @ OJj, (e[:, None, :] @ OJi)[:, 0],
                                 (e[:, None, :] @ OJj)[:, 0])
 
 
@@ -319,43 +314,57 @@ class Optimizer:
     """
 
     def __init__(self, options: SolverOptions | None = None, error_module=None) -> None:
-        self.options = options or SolverOptions()
-        self.options.validate()
+        self._options = options or SolverOptions()
+        self._options.validate()
         # experiments (Section V-D variants): an error-function object used instead of options.error,
         # with an information(graph, epsilon) method; it is always scored with the standard chi2 too
         if error_module is not None and error_module.NAME in ERRORS:
             raise SolverError(f"error_module must not reuse a built-in error name: {error_module.NAME!r}")
         self.error_module = error_module
-        keep_freed_memory()
         self._pattern_key = None
         self._pattern: NormalEquationsPattern | None = None
         self._linear_solver = None
         self._info12_key = None
         self._info12 = np.zeros((0, 12, 12))
 
+    @property
+    def options(self) -> SolverOptions:
+        """The default options of :meth:`optimize` (immutable: a run with others passes ``options=``)."""
+        return self._options
+
+    def _resolved(self, options: SolverOptions | None) -> SolverOptions:
+        if options is None or options is self._options:
+            return self._options
+        options.validate()
+        return options
+
     # ----------------------------------------------------------------- caches
-    def information_12d(self, graph: PoseGraph) -> np.ndarray:
-        key = (id(graph), self.options.epsilon)
+    def information_12d(self, graph: PoseGraph, epsilon: float | None = None) -> np.ndarray:
+        """The projected 12x12 information of every edge (cached per graph and ``epsilon``)."""
+        epsilon = self._options.epsilon if epsilon is None else float(epsilon)
+        key = (id(graph), epsilon)
         if key != self._info12_key:
             self._info12_key, self._info12 = key, np.zeros((0, 12, 12))
         done, m = self._info12.shape[0], graph.num_edges
         if done < m:
-            new = project_information_12d(graph.measurement_rotations[done:], graph.measurement_translations[done:],
-                                          graph.information[done:], epsilon=self.options.epsilon)
+            new = accel.project_information_12d(graph.measurement_rotations[done:],
+                                                graph.measurement_translations[done:], graph.information[done:],
+                                                epsilon=epsilon)
             self._info12 = np.concatenate([self._info12, new]) if done else new
         return self._info12[:m]
 
-    def _pattern_for(self, graph: PoseGraph) -> tuple[NormalEquationsPattern, object]:
+    def _pattern_for(self, graph: PoseGraph, linear_solver: str) -> tuple[NormalEquationsPattern, object]:
         gauge = graph.gauge_indices()
-        key = (id(graph), graph.num_vertices, graph.num_edges, tuple(gauge.tolist()))
+        key = (id(graph), graph.num_vertices, graph.num_edges, tuple(gauge.tolist()), linear_solver)
         if key != self._pattern_key:
             pattern = NormalEquationsPattern(graph.num_vertices, graph.edge_i, graph.edge_j, gauge)
-            self._linear_solver = make_solver(self.options.linear_solver, pattern.dim, pattern.rows,
+            self._linear_solver = make_solver(linear_solver, pattern.dim, pattern.rows,
                                               pattern.indptr)
             self._pattern, self._pattern_key = pattern, key
         return self._pattern, self._linear_solver
 
-    def robust_weights(self, graph: PoseGraph, rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:
+    def robust_weights(self, graph: PoseGraph, rotations: np.ndarray, translations: np.ndarray, *,
+                       options: SolverOptions | None = None) -> np.ndarray:
         """``(M,)`` IRLS weights of the options' robust kernel at an estimate (1: edge not robustified).
 
         In the metric of the error a run ends with (``chordal-then-standard``: the standard
@@ -363,11 +372,11 @@ class Optimizer:
         (Huber, DCS: every robustified edge within the kernel's width), so a robust optimum
         there is also the plain optimum.
         """
-        opts = self.options
+        opts = self._resolved(options)
         if self.error_module is not None:
             raise SolverError("robust_weights is not available with an error_module")
         error = "standard" if opts.error == "chordal-then-standard" else opts.error
-        information = self.information_12d(graph) if error == "chordal" else graph.information
+        information = self.information_12d(graph, opts.epsilon) if error == "chordal" else graph.information
         problem = robust_problem(_Problem(error, graph, information), graph, opts.robust_kernel, opts.robust_delta,
                                  opts.robust_edges)
         if not isinstance(problem, RobustProblem) or problem.kernel == "none":
@@ -379,33 +388,37 @@ class Optimizer:
     # ------------------------------------------------------------------- runs
     def optimize(self, graph: PoseGraph, rotations: np.ndarray | None = None,
                  translations: np.ndarray | None = None,
-                 callback: Callable[[IterationRecord], None] | None = None) -> OptimizationResult:
-        """Optimise from the graph's poses (or the given ones); the graph is not modified."""
-        opts = self.options
+                 callback: Callable[[IterationRecord], None] | None = None, *,
+                 options: SolverOptions | None = None) -> OptimizationResult:
+        """Optimise from the graph's poses (or the given ones) with ``options`` (default: :attr:`options`).
+
+        The graph is not modified, nor is the optimizer's own options: one optimizer (and its caches) serves
+        runs with different options, as the consistency gate's stages do.
+        """
+        opts = self._resolved(options)
         R = np.array(graph.rotations if rotations is None else rotations, dtype=float)
         t = np.array(graph.translations if translations is None else translations, dtype=float)
         if opts.error == "chordal-then-standard":
             phase_tolerance = max(opts.chordal_phase_tolerance, opts.relative_chi2_tolerance)
-            first = self._run("chordal", graph, R, t, opts.max_iterations, callback,
+            first = self._run(opts, "chordal", graph, R, t, opts.max_iterations, callback,
                               relative_tolerance=phase_tolerance, model_tolerance=phase_tolerance)
             if first.status == STATUS_FATAL:
                 first.error = opts.error
                 return first
-            second = self._run("standard", graph, first.rotations, first.translations,
+            second = self._run(opts, "standard", graph, first.rotations, first.translations,
                                opts.finish_iterations, callback, offset=first.num_iterations)
             second.iterations = first.iterations + second.iterations
             second.initial_chi2, second.initial_error_chi2 = first.initial_chi2, first.initial_error_chi2
             second.error = opts.error
             return second
-        return self._run(opts.error, graph, R, t, opts.max_iterations, callback)
+        return self._run(opts, opts.error, graph, R, t, opts.max_iterations, callback)
 
-    def _run(self, error: str, graph: PoseGraph, R: np.ndarray, t: np.ndarray, max_iterations: int,
-             callback, offset: int = 0, relative_tolerance: float | None = None,
+    def _run(self, opts: SolverOptions, error: str, graph: PoseGraph, R: np.ndarray, t: np.ndarray,
+             max_iterations: int, callback, offset: int = 0, relative_tolerance: float | None = None,
              model_tolerance: float | None = None) -> OptimizationResult:
-        opts = self.options
         if relative_tolerance is None:
             relative_tolerance = opts.relative_chi2_tolerance
-        pattern, linear_solver = self._pattern_for(graph)
+        pattern, linear_solver = self._pattern_for(graph, opts.linear_solver)
         result = OptimizationResult(
             status=STATUS_MAX_ITERATIONS, message="", error=error, algorithm=opts.algorithm,
             backend=linear_solver.name, initial_chi2=np.nan, final_chi2=np.nan,
@@ -414,7 +427,7 @@ class Optimizer:
             if self.error_module is not None:
                 information = self.error_module.information(graph, opts.epsilon)
             else:
-                information = self.information_12d(graph) if error == "chordal" else graph.information
+                information = self.information_12d(graph, opts.epsilon) if error == "chordal" else graph.information
         except (np.linalg.LinAlgError, PgoError) as exc:
             # a non-finite or degenerate edge cannot be projected: a numerical failure like any other
             return self._fatal(result, f"information projection failed (non-finite or degenerate edge?): {exc}")

@@ -46,7 +46,7 @@ from pgo_chordal.core.initialization import (
 )
 from pgo_chordal.core.metrics import absolute_trajectory_error
 from pgo_chordal.core.noise import TABLE_I
-from pgo_chordal.core.solver import Optimizer, SolverOptions
+from pgo_chordal.core.solver import Optimizer, SolverOptions, keep_freed_memory
 from pgo_chordal.experiments import datasets
 from pgo_chordal.experiments.variants import SOLVER_NATIVE, VARIANTS
 
@@ -167,6 +167,7 @@ def execute_run(spec: RunSpec, context: RunContext | None = None) -> dict:
     ``ate_position_m``, ``ate_rotation_rad``, ``worker`` (pid). Non-finite numbers are ``None``.
     """
     spec.validate()
+    keep_freed_memory()
     context = context or RunContext()
     gt = datasets.load(spec.dataset, context.data_dir, context.cache_dir)
     graph = datasets.noisy_graph(gt, TABLE_I[spec.noise], spec.seed)

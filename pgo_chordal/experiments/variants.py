@@ -45,8 +45,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from pgo_chordal.core import chordal_error, se3, standard_error
+from pgo_chordal.core.accel import project_information_12d
 from pgo_chordal.core.graph import PoseGraph
-from pgo_chordal.core.information import project_information_12d
 
 __all__ = ["VARIANTS", "ErrorFunction", "euler_rate_from_body_rate", "variant"]
 

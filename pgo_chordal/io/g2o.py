@@ -61,7 +61,7 @@ Conventions of the reader:
   the fields of each tag are converted by one ``loadtxt`` call. Locating a bad row
   after a bulk conversion (or a batched Cholesky) failed halves the failing range
   (``n/2 + n/4 + ... = n`` rows re-parsed), so the error path stays linear too.
-  Measured on the project machine (test/test_hostile_input.py): 25-36 MB/s on valid
+  Measured on the project machine (test/io/test_hostile_input.py): 25-36 MB/s on valid
   files, peak memory ~3.6x the file size (the fields' text, released before the
   meaning pass, and the parsed arrays); garbage of unknown tags ~1 us per line.
 

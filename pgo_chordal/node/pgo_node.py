@@ -4,28 +4,8 @@ All the logic (keyframes, stamp matching, covariance models, optimisation jobs w
 carry-over and coalescing) is the back-end's; messages are converted and validated by
 ``msg_adapters``; this module only connects topics, services, timers and a worker thread.
 
-Interface (names relative to the node, so ``--ros-args -r odom:=/x`` remaps them)
----------------------------------------------------------------------------------
-=========================== ==================================== ==============================================
-``odom``                    sub ``nav_msgs/Odometry``            reliable, keep-last ``qos_depth`` (no drops)
-``loop_closure``            sub ``geometry_msgs/PoseWithCovarianceStamped`` same QoS
-``~/path``                  pub ``nav_msgs/Path`` (``map_frame``)  transient-local, depth 1: the corrected keyframes,
-                                                                  after every optimisation and new keyframe
-``~/pose``                  pub ``PoseWithCovarianceStamped``      corrected current pose (latest odometry on the
-                                                                  corrected last keyframe), per odometry message
-``~/map_to_odom``           pub ``geometry_msgs/TransformStamped`` ``map -> odom`` correction (also on ``/tf``
-                                                                  when ``tf2_ros`` is importable)
-``~/graph_markers``         pub ``visualization_msgs/MarkerArray`` keyframes, odometry and loop-closure edges
-                                                                  (rejected loop closures: ``rejected_edges``)
-``/diagnostics``            pub ``diagnostic_msgs/DiagnosticArray`` every ``diagnostics_period_s`` and after each
-                                                                  optimisation (:func:`node_state.diagnostic_values`)
-``~/optimization``          pub ``DiagnosticArray``                one per optimisation (its statistics)
-``~/input_count``           pub ``std_msgs/UInt64``                input messages taken so far (replay pacing)
-``~/optimize``              srv ``std_srvs/Trigger``               optimise now; answers when the run is published
-``~/save_graph``            srv ``std_srvs/Trigger``               write ``graph.g2o`` (rejected closures as
-                                                                  comments) and ``trajectory.tum`` into
-                                                                  ``output_directory``
-=========================== ==================================== ==============================================
+Interface: topics, services and parameters are documented once, in docs/ros_interface.md (the
+parameters' names, defaults and descriptions come from :mod:`pgo_chordal.node.params`).
 
 Threads. The executor thread runs the callbacks: it validates a message, feeds the
 back-end and publishes the corrected current pose. A worker thread runs the
@@ -90,9 +70,10 @@ from pgo_chordal.backend.bookkeeping import (
     node_statistics,
 )
 from pgo_chordal.backend.pose_graph_backend import PoseGraphBackend
-from pgo_chordal.core import kernels, se3
+from pgo_chordal.core import accel, se3
 from pgo_chordal.core.errors import PgoError
 from pgo_chordal.core.metrics import standard_chi2
+from pgo_chordal.core.solver import keep_freed_memory
 from pgo_chordal.io.checkpoint import read_checkpoint, write_checkpoint
 from pgo_chordal.node.logs import NodeLogs
 from pgo_chordal.node.params import PARAMETERS, PARENT_PID_VARIABLE, NodeSettings, settings_from_values
@@ -199,7 +180,7 @@ class PgoNode(Node):
             f"listening on {self._odom_sub.topic_name} and {self._loop_sub.topic_name}; "
             f"{s.backend.solver_error} {s.backend.solver_algorithm}, log_backend={s.log_backend}"
             # the numpy fallback is several times slower: say so where a user of the node looks
-            + ("" if kernels.ACTIVE == "compiled" else "; per-edge kernels: numpy fallback, several times slower "
+            + ("" if accel.ACTIVE == "compiled" else "; per-edge kernels: numpy fallback, several times slower "
                "(C extension not built or stale, or PGO_CHORDAL_KERNELS=numpy)")
             + ("" if self._tf is not None or not s.publish_tf else "; tf2_ros not importable, no /tf broadcast"))
 
@@ -546,7 +527,7 @@ class PgoNode(Node):
         return path_published
 
     def statistics(self) -> dict:
-        """Merged node + back-end statistics (:func:`node_state.node_statistics`)."""
+        """Merged node + back-end statistics (:func:`~pgo_chordal.backend.bookkeeping.node_statistics`)."""
         # inputs first: a message counted as taken has already marked its work (dirty path, due run),
         # so "taken == sent and idle" read in this order means everything sent is processed and published
         inputs = self._counters.snapshot()
@@ -649,6 +630,7 @@ class PgoNode(Node):
 def main(args: list[str] | None = None) -> int:
     """Run the node until SIGINT / SIGTERM, then shut down cleanly (worker, summary, logs)."""
     rclpy.init(args=sys.argv if args is None else args, signal_handler_options=SignalHandlerOptions.NO)
+    keep_freed_memory()  # a long-lived process re-optimising the same sizes: keep the freed blocks
     try:
         node = PgoNode()
     except PgoError as exc:

@@ -688,8 +688,8 @@ def compensation_ab(drive: Drive) -> dict:
     """Feed a drive through the back-end (node defaults, one batch optimisation at the end, which
     reaches the incremental runs' optimum), then optimise the same graph with its loop closures
     (a) compensated, as built, (b) uncompensated (the measurements and covariances as sent), and
-    both restricted to the closures the previous back-end accepted (no offset beyond the
-    tolerance: it rejected the others, and did not compensate). ATE of each against the truth."""
+    both restricted to the closures exact stamp matching accepts (no offset beyond the
+    tolerance: it rejects the others, and does not compensate). ATE of each against the truth."""
     from pgo_chordal.cli.replay import trajectory_at
     from pgo_chordal.core.graph import PoseGraph
     from pgo_chordal.core.solver import Optimizer
@@ -711,7 +711,7 @@ def compensation_ab(drive: Drive) -> dict:
     assert len(loops) == len(sent)
     offsets = np.array([[abs(si - stamps[g.edge_i[e]]), abs(sj - stamps[g.edge_j[e]])]
                         for e, (si, sj, *_) in zip(loops, sent)])
-    old_accepted = offsets.max(axis=1) <= cfg.stamp_tolerance_ns
+    exact_match_accepted = offsets.max(axis=1) <= cfg.stamp_tolerance_ns
     raw_R, raw_t = g.measurement_rotations.copy(), g.measurement_translations.copy()
     raw_info = g.information.copy()
     for e, (_, _, R, t, cov) in zip(loops, sent):
@@ -733,46 +733,47 @@ def compensation_ab(drive: Drive) -> dict:
     _, odom_R, odom_t = backend.odometry_keyframes()
     everything = np.ones(len(loops), dtype=bool)
     return {
-        "stats": backend.statistics(), "offsets_ns": offsets, "old_accepted": old_accepted,
+        "stats": backend.statistics(), "offsets_ns": offsets, "exact_match_accepted": exact_match_accepted,
         "edge_error_compensated_m": np.linalg.norm(g.measurement_translations[loops] - true_t, axis=1),
         "edge_error_uncompensated_m": np.linalg.norm(raw_t[loops] - true_t, axis=1),
         "ate_odometry": absolute_trajectory_error(odom_R, odom_t, gt_R, gt_t).position_rmse_m,
         "ate_compensated_all": ate(True, everything), "ate_uncompensated_all": ate(False, everything),
-        "ate_compensated_old_set": ate(True, old_accepted), "ate_previous_backend": ate(False, old_accepted),
+        "ate_compensated_exact_set": ate(True, exact_match_accepted),
+        "ate_exact_matching": ate(False, exact_match_accepted),
     }
 
 
 def test_garage_bag_every_loop_closure_accepted_and_compensation_beats_no_compensation():
-    """bags/garage_sim.mcap through the back-end: all 45 closures are accepted (the previous back-end
-    rejected the 3 whose t_i lies 100 ms from the nearest keyframe), compensated edges are nearer to
+    """bags/garage_sim.mcap through the back-end: all 45 closures are accepted (exact stamp matching
+    would reject the 3 whose t_i lies 100 ms from the nearest keyframe), compensated edges are nearer to
     the true keyframe-to-keyframe relative poses than the measurements as sent, and on the same
-    closures compensation lowers the ATE. Measured: ATE odometry 0.697 m; previous back-end (42 closures,
+    closures compensation lowers the ATE. Measured: ATE odometry 0.697 m; exact matching (42 closures,
     uncompensated) 0.189 m; the same 42 compensated 0.158 m; all 45 compensated 0.215 m, uncompensated
     0.594 m. That the 3 extra closures raise the ATE of this realisation is not the compensation: given as
     *exact* ground-truth measurements they raise it too (0.094 -> 0.202 m with the other 42 exact), and on
-    other seeds of the same simulated drive all closures compensated beat the previous back-end
+    other seeds of the same simulated drive all closures compensated beat exact matching
     (test below; seeds 1-6 measured: mean ATE 0.226 m against 0.285 m)."""
     result = compensation_ab(bag_drive(GARAGE_BAG))
     stats = result["stats"]
     print({k: v for k, v in result.items() if k.startswith("ate")})
     assert stats["loop_closures_received"] == stats["loop_closures_accepted"] == 45
     assert stats["loop_closures_rejected"] == 0
-    assert int((~result["old_accepted"]).sum()) == 3  # what the previous back-end rejected
+    assert int((~result["exact_match_accepted"]).sum()) == 3  # what exact stamp matching rejects
     assert stats["loop_closure_stamps_compensated"] >= 30
     comp, raw = result["edge_error_compensated_m"], result["edge_error_uncompensated_m"]
     assert comp.mean() < 0.6 * raw.mean() and np.median(comp) < np.median(raw)
-    assert result["ate_compensated_old_set"] < 0.9 * result["ate_previous_backend"]
+    assert result["ate_compensated_exact_set"] < 0.9 * result["ate_exact_matching"]
     assert result["ate_compensated_all"] < 0.5 * result["ate_uncompensated_all"]
     assert result["ate_compensated_all"] < 0.35 * result["ate_odometry"]
 
 
 @pytest.mark.parametrize("seed", [1, 3])
-def test_simulated_drives_compensation_beats_the_previous_backend(seed):
+def test_simulated_drives_compensation_beats_exact_stamp_matching(seed):
     result = compensation_ab(sim_drive(seed))
     print(seed, {k: v for k, v in result.items() if k.startswith("ate")})
     assert result["stats"]["loop_closures_rejected"] == 0
-    assert (~result["old_accepted"]).sum() >= 1
-    assert result["ate_compensated_all"] < 0.9 * result["ate_previous_backend"]
+    assert (~result["exact_match_accepted"]).sum() >= 1
+    assert result["ate_compensated_all"] < 0.9 * result["ate_exact_matching"]
 
 
 # ---------------------------------------------------------------------------------------- optimisation

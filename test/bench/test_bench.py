@@ -20,7 +20,7 @@ from conftest import REPO, dataset_path
 
 from pgo_chordal.bench.benchmark import gtsam_information, synthetic_graph
 
-REFERENCE_CHI2 = 4.581538e02  # g2o, 30 GN iterations (../shared/datasets/README.md)
+REFERENCE_CHI2 = 4.581538e02  # g2o, 30 GN iterations (the benchmarks' published reference)
 STANDARD_OPTIMISERS = {"ours-standard-gn", "ours-standard-lm", "ours-chordal-then-standard", "g2o-gn", "g2o-lm",
                        "gtsam-gn", "gtsam-lm"}
 
@@ -64,7 +64,7 @@ def test_every_solver_reaches_the_g2o_reference(quick_run):
             assert r["final_chi2"] == pytest.approx(REFERENCE_CHI2, rel=1e-3), (solver, init)
             assert r["tts_s"] is not None and r["tts_s"] > 0
         else:
-            # chordal GN alone stops at the chordal optimum, above the standard one (DESIGN.md section 3)
+            # chordal GN alone stops at the chordal optimum, above the standard one (docs/design.md §3.4)
             assert r["final_chi2"] > REFERENCE_CHI2 * (1 + 1e-3)
     assert tables["tts"][0]["best_chi2"] == pytest.approx(REFERENCE_CHI2, rel=1e-3)
 

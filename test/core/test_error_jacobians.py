@@ -165,7 +165,7 @@ def test_chordal_jacobians_are_exact_negatives(rng):
 
 
 def test_chordal_jacobian_blocks_follow_design_formulas(rng):
-    """DESIGN.md §3 written literally: ``flatten_R(R_i^T G_a R_j)``, ``R_i^T``, ``-R_i^T [t_j]_x``."""
+    """docs/design.md §3.1 written literally: ``flatten_R(R_i^T G_a R_j)``, ``R_i^T``, ``-R_i^T [t_j]_x``."""
     Ri, ti = random_poses(rng, 30)
     Rj, tj = random_poses(rng, 30)
     _, J = chordal_error.linearize_single(Ri, ti, Rj, tj, *random_poses(rng, 30))

@@ -1,6 +1,6 @@
-"""The compiled kernels (pgo_chordal/_kernels.c) against their numpy definitions (pgo_chordal.core.kernels), and the
-solver run on either: same results to rounding. The numpy side is itself checked against finite differences
-and g2o elsewhere (test_error_jacobians.py, test_chi2_vs_g2o.py)."""
+"""The compiled kernels (pgo_chordal/core/accel/_kernels.c) against their numpy definitions (dispatched by
+pgo_chordal.core.accel), and the solver run on either: same results to rounding. The numpy side is itself
+checked against finite differences and g2o elsewhere (test_error_jacobians.py, test_chi2_vs_g2o.py)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from conftest import dataset_path
 
-from pgo_chordal.core import chordal_error, kernels, se3, standard_error
+from pgo_chordal.core import accel as kernels
+from pgo_chordal.core import chordal_error, se3, standard_error
 from pgo_chordal.core.chordal_error import relative_residuals
 from pgo_chordal.core.information import project_information_12d
 from pgo_chordal.core.solver import optimize
@@ -208,7 +209,7 @@ def test_solver_gives_the_same_result_on_either_path(error):
     path = dataset_path("smallGrid3D")
     code = (
         "import json, sys; from pgo_chordal.io.g2o import read_g2o; from pgo_chordal.core.solver import optimize; "
-        "from pgo_chordal.core import kernels; assert kernels.ACTIVE == 'numpy'; "
+        "from pgo_chordal.core import accel as kernels; assert kernels.ACTIVE == 'numpy'; "
         f"r = optimize(read_g2o(sys.argv[1]), error='{error}', max_iterations=8, relative_chi2_tolerance=0); "
         "print(json.dumps([[i.chi2, i.error_chi2] for i in r.iterations] + [r.translations.tolist()]))"
     )
@@ -275,9 +276,9 @@ def test_two_threads_give_the_serial_bits(rng, monkeypatch, m):
     """Both evaluations, the chordal assembly, the standard blocks and the assembly of blocks on MKL's OpenMP runtime
     (two halves of the edges; the diagonal blocks on one thread and the off-diagonal ones on the other) against
     the same calls run serially: the same bits, an odd edge count, gauge vertices and reversed edges included."""
-    from pgo_chordal.core.linear_solver import _mkl_runtime, set_mkl_threads
+    from pgo_chordal.core.linear_solver import mkl_runtime, set_mkl_threads
 
-    mkl = _mkl_runtime()
+    mkl = mkl_runtime()
     assert mkl is not None and kernels.share_openmp_runtime(mkl)
     R, t, i, j, pattern, information = graph_with_gauges_and_reversed_edges(rng, 30, m)
     A6 = rng.normal(size=(m, 6, 6))

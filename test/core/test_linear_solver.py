@@ -112,7 +112,7 @@ def test_block_nested_dissection_orders_a_large_pose_graph_with_less_fill():
 
     graph = synthetic_graph(10_000)
     optimizer = Optimizer(SolverOptions())
-    pattern, solver = optimizer._pattern_for(graph)
+    pattern, solver = optimizer._pattern_for(graph, optimizer.options.linear_solver)
     assert pattern.dim >= METIS_FROM_UNKNOWNS and solver.ordering == "metis-blocks"  # pymetis is a dependency
     problem = _Problem("chordal", graph, optimizer.information_12d(graph))
     H, gradient = problem.linear_system_at(problem.evaluate(graph.rotations, graph.translations), pattern)
@@ -175,9 +175,9 @@ def test_unknown_backend_is_named():
 
 
 def test_set_mkl_threads_changes_what_mkl_reports():
-    from pgo_chordal.core.linear_solver import _mkl_runtime, set_mkl_threads
+    from pgo_chordal.core.linear_solver import mkl_runtime, set_mkl_threads
 
-    library = _mkl_runtime()
+    library = mkl_runtime()
     before = library.MKL_Get_Max_Threads()
     try:
         assert set_mkl_threads(1) and library.MKL_Get_Max_Threads() == 1

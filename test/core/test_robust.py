@@ -377,11 +377,11 @@ def test_wrong_loop_closures_kernel_and_gate_keep_the_map(error, epsilon, record
     plain = position_ate(Optimizer(options).optimize(corrupted), simulated)
     graph = corrupted.copy()
     gated = optimize_with_gate(graph, options)
-    robust_ate = position_ate(gated.final, simulated)
+    robust_ate = position_ate(gated.result, simulated)
     record_property("ate_m", {"clean": clean, "plain_with_wrong": plain, "kernel_and_gate": robust_ate})
     print(f"\n{error}: ATE clean {clean:.4f} m, with wrong loop closures: plain {plain:.4f} m, "
-          f"kernel+gate {robust_ate:.4f} m (robust stage {position_ate(gated.robust, simulated):.4f} m)")
-    assert gated.final.status == "converged"
+          f"kernel+gate {robust_ate:.4f} m (robust stage {position_ate(gated.stages[0], simulated):.4f} m)")
+    assert gated.result.status == "converged"
     assert robust_ate <= 1.5 * clean
     assert plain >= 3.0 * clean
     assert set(gated.gate.rejected_indices.tolist()) == set(wrong.tolist())

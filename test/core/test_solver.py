@@ -32,7 +32,7 @@ from pgo_chordal.core.normal_equations import NormalEquationsPattern
 from pgo_chordal.core.solver import Optimizer, SolverOptions, _Problem, optimize
 from pgo_chordal.io.g2o import read_g2o
 
-# g2o GN, 30 iterations, from the file's state (../shared/datasets/README.md)
+# g2o GN, 30 iterations, from the file's state (the reference chi2 published with the public benchmarks)
 REFERENCE_GN_CHI2 = {
     "tinyGrid3D": 6.727881e00,
     "smallGrid3D": 4.581538e02,
@@ -202,7 +202,7 @@ def test_chordal_gn_never_fatal_and_reaches_chordal_optimum(name, init):
     reference = chordal_optimum(name)
     if init == "chordal":
         assert result.final_chi2 == pytest.approx(reference.final_chi2, rel=1e-2)
-    # the chordal minimum scored with the standard chi2 lies above the standard one (DESIGN.md section 3)
+    # the chordal minimum scored with the standard chi2 lies above the standard one (docs/design.md §3.4)
     assert reference.final_chi2 > standard_optimum(name).final_chi2
 
 

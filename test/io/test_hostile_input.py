@@ -1,4 +1,4 @@
-"""Hostile and fuzzed input: g2o files, ROS message adapters, MCAP bags (issue 6, item 2).
+"""Hostile and fuzzed input: g2o files, ROS message adapters, MCAP bags.
 
 Organised by property:
 

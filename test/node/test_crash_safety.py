@@ -122,7 +122,7 @@ def test_unreadable_checkpoints_are_refused_naming_the_file(tmp_path):
         with pytest.raises(PgoError, match=path.name):
             read_checkpoint(path)
     arrays, meta = read_checkpoint(good)
-    with pytest.raises(PgoError, match="not a pgo_chordal.backend.pose_graph_backend"):
+    with pytest.raises(PgoError, match="not a pgo_chordal.backend"):
         PoseGraphBackend.from_checkpoint(arrays, meta)
 
 

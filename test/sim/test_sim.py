@@ -107,12 +107,23 @@ def _flatten(value, exact: list, floats: list) -> None:
         exact.append(value)
 
 
+def _metadata_records(path: Path) -> dict[str, dict[str, str]]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as stream:
+        return {record.name: dict(record.metadata) for record in make_reader(stream).iter_metadata()}
+
+
 def _bag_differences(committed: Path, fresh: Path) -> list[str]:
     """What differs beyond the tolerance, one short line each (never the messages themselves)."""
     a, b = _decoded_messages(committed), _decoded_messages(fresh)
     if len(a) != len(b):
         return [f"{committed.name}: {len(a)} messages committed, {len(b)} regenerated"]
     problems, worst = [], 0.0
+    meta_a, meta_b = _metadata_records(committed), _metadata_records(fresh)
+    if meta_a != meta_b:
+        problems.append(f"{committed.name}: metadata records {sorted(meta_a)} committed, {sorted(meta_b)} regenerated"
+                        + ("" if sorted(meta_a) != sorted(meta_b) else " (same names, other values)"))
     for k, ((exact_a, floats_a), (exact_b, floats_b)) in enumerate(zip(a, b)):
         if exact_a != exact_b or floats_a.shape != floats_b.shape:
             problems.append(f"{committed.name} message {k}: topic/stamp/frames/layout differ ({exact_a[:2]})")
@@ -143,8 +154,11 @@ def test_bag_comparison_sees_a_change_beyond_the_tolerance(tmp_path):
     source = REPO / "bags" / "garage_tiny.mcap"
     messages = list(read_bag(source))
     odom = next(k for k, m in enumerate(messages) if m.topic == "/odom" and k > 100)
-    shifted = tmp_path / "shifted.mcap"
+    shifted = tmp_path / source.name  # the rosbag2 metadata record names the file
     with BagWriter(shifted) as bag:
+        for name, data in _metadata_records(source).items():
+            if name != "rosbag2":  # the writer's own
+                bag.add_metadata(name, data)
         for topic, type_name in bag_topics(source).items():
             bag.register_topic(topic, type_name)
         for k, m in enumerate(messages):

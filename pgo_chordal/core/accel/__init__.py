@@ -1,6 +1,6 @@
 """Compiled per-edge kernels of the Gauss-Newton inner loop, with the numpy reference as fallback.
 
-``_kernels.c`` (built by ``setup.py`` as the extension ``pgo_chordal._kernels``, loaded here with
+``_kernels.c`` (built by ``setup.py`` as the extension ``pgo_chordal.core.accel._kernels``, loaded here with
 :mod:`ctypes`) fuses batched numpy expressions of the solver's hot path and set-up:
 
 * :func:`relative_poses`: ``X_i^-1 X_j`` per edge, gathered from the vertex arrays (``se3.relative``);
@@ -16,19 +16,26 @@
 * :func:`standard_evaluate`: the same for the standard error (relative poses, residual, error
   rotation and quaternion, chi2);
 * :func:`rotate_information`: the 12x12 information in each measurement's frame
-  (``information._rotate_blocks``, set-up);
+  (``information.rotate_blocks``, set-up);
 * :func:`standard_normal_blocks`: the five per-edge blocks of the standard error
   (``solver._Problem.linear_system_at`` with :func:`pgo_chordal.core.standard_error.jacobians`);
 * :func:`assemble_blocks`: the assembly of per-edge blocks into ``H`` and the gradient (what
   ``normal_equations``' sparse scatter operators do, without building them);
 * :func:`chordal_normal_assemble`: the chordal blocks and their assembly in one pass;
-* :func:`project_information`: the 12x12 information of every edge (``information.py``, set-up).
+* :func:`project_information`: the 12x12 information of every edge (``information.py``, set-up);
+  :func:`project_information_12d` is :func:`pgo_chordal.core.information.project_information_12d` on it.
+
+The one dispatch point: every function here runs the compiled code when it is loaded and the numpy
+definition otherwise, so callers never ask which (:data:`ACTIVE` is for reports). Layering: this
+package imports core's numpy modules (the definitions, and ``linear_solver`` for MKL's runtime);
+none of them imports it -- the solver does.
 
 Threads: from :data:`PARALLEL_FROM_EDGES` edges both evaluations, the chordal and standard blocks
-and the assembly run on two threads of MKL's own OpenMP runtime (:func:`share_openmp_runtime`, set up by
-the PARDISO backend): the edges in two halves, the assembly split into diagonal and off-diagonal
-blocks. Each entry of ``H`` is summed in the same order as serially (the same bits); the chi2 is the
-sum of the two halves' sums whether or not a second thread runs them.
+and the assembly run on two threads of MKL's own OpenMP runtime (:func:`share_openmp_runtime`, once the
+PARDISO backend is in use: :func:`pgo_chordal.core.linear_solver.pardiso_runtime`): the edges in two
+halves, the assembly split into diagonal and off-diagonal blocks. Each entry of ``H`` is summed in the
+same order as serially (the same bits); the chi2 is the sum of the two halves' sums whether or not a
+second thread runs them.
 
 Why: on a graph of a few thousand edges each numpy call costs little arithmetic but a pass over
 MB-sized temporaries (``Omega`` alone is 1.2 kB an edge); fused, an edge's data is read once. The
@@ -135,6 +142,7 @@ ACTIVE = "compiled" if _LIB is not None else "numpy"
 # microseconds, and below this the halves are too short to gain
 PARALLEL_FROM_EDGES = 1000
 _THREADS_LIBRARY: ctypes.CDLL | None = None  # MKL's runtime, asked how many threads it may use
+_THREADS_REFUSED: ctypes.CDLL | None = None  # a runtime that is not libiomp5 (asked once)
 
 
 def share_openmp_runtime(mkl: ctypes.CDLL) -> bool:
@@ -146,7 +154,7 @@ def share_openmp_runtime(mkl: ctypes.CDLL) -> bool:
     ``set_mkl_threads``: one thread keeps them serial). Returns whether the runtime was found (not with MKL's
     GNU or sequential threading layers: the kernels then run serially, with the same results). Idempotent.
     """
-    global _THREADS_LIBRARY
+    global _THREADS_LIBRARY, _THREADS_REFUSED
     if _LIB is None:
         return False
     if _THREADS_LIBRARY is not None:
@@ -158,6 +166,7 @@ def share_openmp_runtime(mkl: ctypes.CDLL) -> bool:
         entry = [ctypes.cast(getattr(omp, name), ctypes.c_void_p).value
                  for name in ("GOMP_parallel", "omp_get_thread_num", "omp_get_num_threads")]
     except (OSError, AttributeError):
+        _THREADS_REFUSED = mkl
         return False
     _LIB.pgo_set_parallel(*entry)
     _THREADS_LIBRARY = mkl
@@ -165,9 +174,16 @@ def share_openmp_runtime(mkl: ctypes.CDLL) -> bool:
 
 
 def _parallel(m: int) -> int:
-    """1 when an ``m``-edge kernel should run its halves on two threads."""
-    return int(m >= PARALLEL_FROM_EDGES and _THREADS_LIBRARY is not None
-               and _THREADS_LIBRARY.MKL_Get_Max_Threads() >= 2)
+    """1 when an ``m``-edge kernel should run its halves on two threads (on PARDISO's runtime, once it is in use)."""
+    if m < PARALLEL_FROM_EDGES:
+        return 0
+    if _THREADS_LIBRARY is None:
+        from pgo_chordal.core.linear_solver import pardiso_runtime
+
+        runtime = pardiso_runtime()
+        if runtime is None or runtime is _THREADS_REFUSED or not share_openmp_runtime(runtime):
+            return 0
+    return int(_THREADS_LIBRARY.MKL_Get_Max_Threads() >= 2)
 
 
 def _f64(a: np.ndarray) -> np.ndarray:
@@ -358,9 +374,9 @@ def standard_evaluate(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: 
 def rotate_information(omega0: np.ndarray, index: np.ndarray, R: np.ndarray, use_compiled: bool = True) -> np.ndarray:
     """``K_k omega0[index_k] K_k^T``, ``K_k = blockdiag(R_k x4)``; ``omega0 (U,12,12)``, ``R (M,3,3)``."""
     if _LIB is None or not use_compiled:
-        from pgo_chordal.core.information import _rotate_blocks
+        from pgo_chordal.core.information import rotate_blocks
 
-        return _rotate_blocks(omega0[index], R)
+        return rotate_blocks(omega0[index], R)
     omega0, index, R = _f64(omega0), _i64(index), _f64(R)
     _shapes("rotate_information", omega0=(omega0, (-1, 12, 12)), index=(index, (-1,)), R=(R, (index.shape[0], 3, 3)))
     _indices("rotate_information", omega0.shape[0], index)
@@ -390,7 +406,7 @@ def project_information(distinct: np.ndarray, index: np.ndarray, R: np.ndarray, 
         n = 6
         lam = info.UNSCENTED_ALPHA**2 * n
         _, w_c = info.unscented_weights(n)
-        constants = (float(epsilon), info._FLOOR_RELATIVE_TOLERANCE, n + lam, float(w_c[0]), float(w_c[1]))
+        constants = (float(epsilon), info.FLOOR_RELATIVE_TOLERANCE, n + lam, float(w_c[0]), float(w_c[1]))
         out = np.empty((m, 12, 12))
         if 2 * distinct.shape[0] > m:
             per_edge = np.ascontiguousarray(distinct[index])
@@ -489,3 +505,44 @@ def standard_normal_blocks(tA: np.ndarray, RE: np.ndarray, q: np.ndarray, ZR: np
     _LIB.pgo_standard_normal_blocks(m, tA.ctypes.data, RE.ctypes.data, q.ctypes.data, ZR.ctypes.data,
                                     information.ctypes.data, e.ctypes.data, *(a.ctypes.data for a in out), _parallel(m))
     return tuple(out)
+
+
+def project_information_12d(ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray, epsilon: float) -> np.ndarray:
+    """:func:`pgo_chordal.core.information.project_information_12d`, compiled when it is built."""
+    from pgo_chordal.core.information import distinct_informations
+
+    ZR, distinct, index = distinct_informations(ZR, Zt, information_6d, epsilon)
+    return project_information(distinct, index, ZR, epsilon)
+
+
+def assemble(pattern, H_ii: np.ndarray, H_jj: np.ndarray, H_ij: np.ndarray, g_i: np.ndarray,
+             g_j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`pgo_chordal.core.normal_equations.NormalEquationsPattern.assemble`, compiled when it is built."""
+    if _LIB is None:
+        return pattern.assemble(H_ii, H_jj, H_ij, g_i, g_j)
+    values, gradient = np.zeros(pattern.nnz_lower), np.zeros(pattern.dim)
+    assemble_blocks(*pattern.block_indices, H_ii, H_jj, H_ij, g_i, g_j, _PLUS_SIGNS, values, gradient)
+    return values, gradient
+
+
+def assemble_symmetric_pair(pattern, A: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`pgo_chordal.core.normal_equations.NormalEquationsPattern.assemble_symmetric_pair`, compiled when built."""
+    if _LIB is None:
+        return pattern.assemble_symmetric_pair(A, g)
+    values, gradient = np.zeros(pattern.nnz_lower), np.zeros(pattern.dim)
+    assemble_blocks(*pattern.block_indices, A, A, A, g, g, _PAIR_SIGNS, values, gradient)
+    return values, gradient
+
+
+def chordal_linear_system(pattern, R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray,
+                          e: np.ndarray, information: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(H lower CSC values, gradient)`` of the chordal error: one fused pass compiled, blocks + assembly in numpy."""
+    if _LIB is None:
+        return pattern.assemble_symmetric_pair(*chordal_normal_blocks(R, t, edge_i, edge_j, e, information))
+    return chordal_normal_assemble(R, t, edge_i, edge_j, e, information, pattern.block_indices, pattern.nnz_lower,
+                                   pattern.dim)
+
+
+# signs of (H_ii, H_jj, H_ij, g_i, g_j) in the assembly: separate blocks; one block A with J_i = -J_j
+_PLUS_SIGNS = np.ones(5)
+_PAIR_SIGNS = np.array([1.0, 1.0, -1.0, -1.0, 1.0])

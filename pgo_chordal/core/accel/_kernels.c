@@ -1,4 +1,4 @@
-/* Per-edge kernels of the Gauss-Newton inner loop and its set-up (loaded with ctypes by pgo_chordal/kernels.py).
+/* Per-edge kernels of the Gauss-Newton inner loop and its set-up (loaded with ctypes by pgo_chordal/core/accel/__init__.py).
  *
  * Each function is the fused form of a batched numpy expression in chordal_error.py, solver.py,
  * information.py or normal_equations.py, which stays the reference and the fallback: kernels.py
