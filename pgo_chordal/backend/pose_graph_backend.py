@@ -189,7 +189,6 @@ __all__ = [
     "OptimizationJob",
     "Outcome",
     "PoseGraphBackend",
-    "adjoint",
     "compensate_loop_closure",
     "interpolate_pose",
     "invert_with_covariance",
@@ -409,16 +408,6 @@ _STANDARD_TO_TWIST = np.diag([1.0, 1.0, 1.0, 2.0, 2.0, 2.0])
 _TWIST_TO_STANDARD = np.diag([1.0, 1.0, 1.0, 0.5, 0.5, 0.5])
 
 
-def adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """``Ad_T`` (..., 6, 6) for twists ``(rho, phi)``: ``T Exp(xi) = Exp(Ad_T xi) T``, ``[[R, [t]x R], [0, R]]``."""
-    R = np.asarray(R, dtype=float)
-    out = np.zeros(R.shape[:-2] + (6, 6))
-    out[..., :3, :3] = R
-    out[..., 3:, 3:] = R
-    out[..., :3, 3:] = se3.skew(t) @ R
-    return out
-
-
 def compensate_loop_closure(ZR: np.ndarray, Zt: np.ndarray, covariance: np.ndarray, before=None, after=None):
     """``Z' = A Z B`` and its covariance, first order; ``before = (A_R, A_t, A_cov)`` / ``after`` or ``None``.
 
@@ -433,12 +422,12 @@ def compensate_loop_closure(ZR: np.ndarray, Zt: np.ndarray, covariance: np.ndarr
     cov = _STANDARD_TO_TWIST @ np.asarray(covariance, dtype=float) @ _STANDARD_TO_TWIST
     if after is not None:
         BR, Bt, Bcov = after
-        J = adjoint(*se3.inverse(BR, Bt))
+        J = se3.adjoint(*se3.inverse(BR, Bt))
         cov = J @ cov @ J.T + _STANDARD_TO_TWIST @ Bcov @ _STANDARD_TO_TWIST
         R, t = se3.compose(R, t, BR, Bt)
     if before is not None:
         AR, At, Acov = before
-        J = adjoint(*se3.inverse(R, t))  # R, t is Z B here
+        J = se3.adjoint(*se3.inverse(R, t))  # R, t is Z B here
         cov = J @ (_STANDARD_TO_TWIST @ Acov @ _STANDARD_TO_TWIST) @ J.T + cov
         R, t = se3.compose(AR, At, R, t)
     cov = _TWIST_TO_STANDARD @ cov @ _TWIST_TO_STANDARD
@@ -450,7 +439,7 @@ def invert_with_covariance(R: np.ndarray, t: np.ndarray, covariance: np.ndarray)
 
     ``(X Exp(x))^-1 = Exp(-x) X^-1 = X^-1 Exp(-Ad_X x)``.
     """
-    J = adjoint(R, t)
+    J = se3.adjoint(R, t)
     cov = _TWIST_TO_STANDARD @ (J @ (_STANDARD_TO_TWIST @ covariance @ _STANDARD_TO_TWIST) @ J.T) @ _TWIST_TO_STANDARD
     Ri, ti = se3.inverse(R, t)
     return Ri, ti, 0.5 * (cov + cov.T)

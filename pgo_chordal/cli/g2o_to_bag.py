@@ -43,7 +43,6 @@ from pgo_chordal.core.graph import PoseGraph
 from pgo_chordal.sim.simulator import (
     DEFAULT_START_STAMP_NS,
     STANDARD_FROM_ROTATION_VECTOR,
-    adjoint,
     cumulative_odom_covariance,
 )
 
@@ -64,7 +63,7 @@ def invert_measurements(R: np.ndarray, t: np.ndarray, cov_standard: np.ndarray):
     """
     Ri, ti = se3.inverse(R, t)
     scale = STANDARD_FROM_ROTATION_VECTOR
-    ad = adjoint(R, t) * (scale[:, None] / scale[None, :])
+    ad = se3.adjoint(R, t) * (scale[:, None] / scale[None, :])
     return Ri, ti, ad @ cov_standard @ np.swapaxes(ad, -1, -2)
 
 

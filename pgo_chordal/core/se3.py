@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "adjoint",
     "compose",
     "euler_to_rotmat",
     "ev2t",
@@ -59,6 +60,19 @@ def skew(v: np.ndarray) -> np.ndarray:
     out[..., 1, 2] = -v[..., 0]
     out[..., 2, 0] = -v[..., 1]
     out[..., 2, 1] = v[..., 0]
+    return out
+
+
+def adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``Ad_T`` ``(..., 6, 6)`` of poses for twists ordered ``(rho, phi)``: ``[[R, [t]x R], [0, R]]``.
+
+    ``T Exp(xi) = Exp(Ad_T xi) T``, so ``X Exp(xi) Y = X Y Exp(Ad_{Y^-1} xi)``.
+    """
+    R = np.asarray(R, dtype=float)
+    out = np.zeros(R.shape[:-2] + (6, 6))
+    out[..., :3, :3] = R
+    out[..., 3:, 3:] = R
+    out[..., :3, 3:] = skew(t) @ R
     return out
 
 

@@ -89,7 +89,6 @@ __all__ = [
     "SimulatedRun",
     "STANDARD_FROM_ROTATION_VECTOR",
     "TINY_CONFIG",
-    "adjoint",
     "cumulative_odom_covariance",
     "graph_from_run",
     "route_waypoints",
@@ -534,18 +533,6 @@ def simulate(config: SimConfig | None = None, seed: int = 0) -> SimulatedRun:
 
 
 # --------------------------------------------------------------------------- keyframe graph
-def adjoint(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """``Ad_T`` of poses for twists ordered ``(rho, omega)``: ``[[R, [t]x R], [0, R]]``.
-
-    ``X exp(xi) = exp(Ad_X xi) X``, so ``X exp(xi) Y = X Y exp(Ad_{Y^-1} xi)``.
-    """
-    out = np.zeros(R.shape[:-2] + (6, 6))
-    out[..., :3, :3] = R
-    out[..., :3, 3:] = se3.skew(t) @ R
-    out[..., 3:, 3:] = R
-    return out
-
-
 def _odometry_edge_covariances(run: SimulatedRun, keyframes: np.ndarray) -> np.ndarray:
     """First-order covariance (standard parametrisation) of the odometry between consecutive keyframes.
 
@@ -558,7 +545,7 @@ def _odometry_edge_covariances(run: SimulatedRun, keyframes: np.ndarray) -> np.n
     interval = np.searchsorted(keyframes, steps, side="left") - 1  # step n is in (k[m], k[m+1]]
     end = keyframes[interval + 1]
     R, t = se3.relative(run.odom_R[end], run.odom_t[end], run.odom_R[steps], run.odom_t[steps])
-    ad = adjoint(R, t)
+    ad = se3.adjoint(R, t)
     step_cov = run.config.noise.step_covariance
     contribution = ad @ step_cov @ np.swapaxes(ad, -1, -2)
     cov = np.zeros((keyframes.shape[0] - 1, 6, 6))
