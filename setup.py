@@ -68,7 +68,7 @@ setup(
         (f"share/{PACKAGE}/config", sorted(p.relative_to(HERE).as_posix() for p in (HERE / "config").glob("*.yaml"))),
         *tree_data_files("bags", f"share/{PACKAGE}/bags"),
     ],
-    install_requires=["numpy", "scipy", "mcap", "mcap-ros2-support", "rerun-sdk", "pyyaml", "rosbags"],
+    install_requires=["numpy", "scipy", "mcap", "rerun-sdk", "pyyaml", "rosbags"],
     # the inner loop's per-edge kernels (pgo_chordal/core/accel/__init__.py); optional: without a C compiler the
     # package installs and runs on its numpy fallback
     ext_modules=[Extension(f"{PACKAGE}.core.accel._kernels", [f"{PACKAGE}/core/accel/_kernels.c"],

@@ -105,7 +105,7 @@ def test_egg_info_metadata_lists_packages_entry_points_and_requirements(tmp_path
     sources = info.joinpath("SOURCES.txt").read_text().split()
     assert "pgo_chordal/cli/__init__.py" in sources and "msg_adapters/__init__.py" in sources
     requires = set(info.joinpath("requires.txt").read_text().split())
-    assert requires == {"numpy", "scipy", "mcap", "mcap-ros2-support", "rerun-sdk", "pyyaml", "rosbags"}
+    assert requires == {"numpy", "scipy", "mcap", "rerun-sdk", "pyyaml", "rosbags"}
 
 
 # setup.py run with setuptools.setup replaced, printing the keyword arguments it was given.

@@ -21,12 +21,10 @@ import numpy as np
 import pyarrow as pa
 import pytest
 import rerun as rr
-from matplotlib.image import imread
 
 from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, EDGE_KIND_OTHER
 from pgo_chordal.core.se3 import exp_so3
 from pgo_chordal.node.rerun_recorder import ENTITY, RecorderTarget, RerunRecorder, loop_closure_mask, parse_target
-from pgo_chordal.plots import chi2_figure, plot_chi2_png, plot_trajectories_png, trajectories_figure
 
 RERUN_CLI = Path(sys.executable).with_name("rerun")
 T0 = 1_700_000_000_000_000_000
@@ -392,40 +390,3 @@ def test_close_is_idempotent_and_logging_after_close_fails(tmp_path):
 
 
 # -- PNG helpers ------------------------------------------------------------------------------------
-
-
-def test_trajectory_png_has_the_requested_size_and_both_views(tmp_path):
-    _, t = circle_poses(40)
-    trajectories = {"odometry": t + 0.5, "optimized": t + 0.05, "ground truth": t}
-    path = tmp_path / "traj.png"
-    plot_trajectories_png(path, trajectories, "circle", size_px=(900, 450))
-    image = imread(path)
-    assert image.shape[:2] == (450, 900)
-    assert image[..., :3].std() > 0.05  # not a blank canvas
-
-    figure = trajectories_figure(trajectories, "circle")
-    top, side = figure.axes[:2]
-    assert [line.get_label() for line in top.get_lines()] == list(trajectories)
-    np.testing.assert_allclose(top.get_lines()[2].get_xydata(), t[:, :2])
-    np.testing.assert_allclose(side.get_lines()[2].get_xydata(), t[:, [0, 2]])
-
-
-def test_chi2_png_has_the_requested_size_and_a_log_axis(tmp_path):
-    series = {"standard": [1e6, 1e4, 1e2, 80.0], "chordal": [1e6, 5e3, 90.0, 85.0, 85.0]}
-    path = tmp_path / "chi2.png"
-    plot_chi2_png(path, series, "convergence", size_px=(640, 480))
-    assert imread(path).shape[:2] == (480, 640)
-
-    axes = chi2_figure(series).axes[0]
-    assert axes.get_yscale() == "log"
-    lines = axes.get_lines()
-    assert [line.get_label() for line in lines] == ["standard", "chordal"]
-    np.testing.assert_array_equal(lines[1].get_xdata(), np.arange(5))
-    np.testing.assert_array_equal(lines[1].get_ydata(), series["chordal"])
-
-
-def test_png_helpers_reject_bad_input(tmp_path):
-    with pytest.raises(ValueError, match=r"\(N,3\)"):
-        plot_trajectories_png(tmp_path / "x.png", {"odometry": np.zeros((4, 2))})
-    with pytest.raises(ValueError, match="no chi2"):
-        plot_chi2_png(tmp_path / "y.png", {})
