@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 from conftest import REPO, dataset_path
 
-from pgo_chordal.bench.benchmark import gtsam_information, synthetic_graph
+from pgo_chordal.bench.graphs import synthetic_graph
+from pgo_chordal.bench.workers import gtsam_information
 
 REFERENCE_CHI2 = 4.581538e02  # g2o, 30 GN iterations (the benchmarks' published reference)
 STANDARD_OPTIMISERS = {"ours-standard-gn", "ours-standard-lm", "ours-chordal-then-standard", "g2o-gn", "g2o-lm",
@@ -95,7 +96,7 @@ def test_synthetic_graph_is_deterministic_and_connected():
 
 def test_scaling_slopes_and_the_factorisation_bound():
     """Power laws put into the summary come out as its slopes; the bound uses the large end's factorisation."""
-    from pgo_chordal.bench.benchmark import Measurement, summarise
+    from pgo_chordal.bench.tables import Measurement, summarise
 
     sizes = {"synthetic-10k": 1.0, "synthetic-50k": 5.0, "synthetic-200k": 20.0}
     measurements = []

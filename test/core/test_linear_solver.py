@@ -106,7 +106,7 @@ def test_block_nested_dissection_is_a_permutation_of_whole_blocks(rng):
 def test_block_nested_dissection_orders_a_large_pose_graph_with_less_fill():
     """What it is the default for (METIS_FROM_UNKNOWNS up): synthetic-10k's normal equations (59 994 unknowns)
     solved as with PARDISO's own METIS ordering, with fewer nonzeros in the factor (measured 3.44 vs 3.50 M)."""
-    from pgo_chordal.bench.benchmark import synthetic_graph
+    from pgo_chordal.bench.graphs import synthetic_graph
     from pgo_chordal.core.linear_solver import METIS_FROM_UNKNOWNS, PardisoSolver
     from pgo_chordal.core.solver import Optimizer, SolverOptions, _Problem
 
