@@ -1,5 +1,9 @@
 """Reading and writing 3D pose graphs in the g2o text format.
 
+(Longer than the ~600 lines a module should have: the reader is one vectorised pass whose
+hostile-input rules below are each a few lines of the same parsing state; split, they would
+pass that state between modules. The writer is the last 50 lines.)
+
 Supported lines (fields separated by white space, one element a line):
 
 * ``VERTEX_SE3:QUAT id x y z qx qy qz qw`` -- a pose, quaternion ``(x, y, z, w)``.
