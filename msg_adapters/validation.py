@@ -1,7 +1,8 @@
 """Why an incoming message cannot be used: reason codes, never exceptions.
 
 Every validator returns a :class:`ValidationResult`: a :class:`Reason` code (what the
-node counts) and a human-readable detail naming the offending field with the path a
+node counts; :class:`pgo_chordal.core.errors.Reason`, the one vocabulary of reasons from here to the
+diagnostics key, re-exported here) and a human-readable detail naming the offending field with the path a
 ROS user would write (``"pose.pose.position.x is nan"``, ``"pose.covariance[7] is inf"``).
 
 ``Reason.COVARIANCE_ALL_ZERO`` is the one non-fatal reason: publishers that do not
@@ -31,9 +32,10 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import Enum
 
 import numpy as np
+
+from pgo_chordal.core.errors import Reason
 
 __all__ = [
     "MAX_COVARIANCE",
@@ -60,23 +62,6 @@ MIN_DEFINITE_EIGENVALUE = 1e-100
 _QUOTE_LIMIT = 80
 
 
-class Reason(str, Enum):
-    """Outcome codes of message validation (the string values are stable, for counters and logs)."""
-
-    OK = "ok"
-    NON_FINITE = "non_finite"
-    QUATERNION_NOT_UNIT = "quaternion_not_unit"
-    BAD_STAMP = "bad_stamp"
-    MALFORMED = "malformed"
-    COVARIANCE_ALL_ZERO = "covariance_all_zero"
-    COVARIANCE_NOT_SYMMETRIC = "covariance_not_symmetric"
-    COVARIANCE_NOT_PSD = "covariance_not_positive_semidefinite"
-    COVARIANCE_SINGULAR = "covariance_singular"
-    BAD_FRAME_ID = "bad_frame_id"
-    STAMP_ORDER = "stamp_order"
-    OUT_OF_RANGE = "out_of_range"
-
-
 @dataclass(frozen=True)
 class ValidationResult:
     """A :class:`Reason` and a detail sentence (empty when OK)."""
@@ -92,7 +77,7 @@ class ValidationResult:
     @property
     def accepted(self) -> bool:
         """The message is usable (OK, or only its covariance is missing, i.e. all zero)."""
-        return self.reason in (Reason.OK, Reason.COVARIANCE_ALL_ZERO)
+        return not self.reason.rejects
 
     def __str__(self) -> str:
         return self.reason.value if not self.detail else f"{self.reason.value}: {self.detail}"

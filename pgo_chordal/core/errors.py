@@ -1,8 +1,56 @@
-"""Exceptions of the package. Every one names what was wrong and, where there is one, where."""
+"""Exceptions of the package, and the one vocabulary of why an input was not used.
+
+Every exception names what was wrong and, where there is one, where. :class:`Reason` is the
+reason code of an input message, from its validation (``msg_adapters.validation``) through the
+back-end (:mod:`pgo_chordal.backend`) to the diagnostics key
+(``*_rejected_by_reason.<value>``): one enum, whose values are the keys.
+"""
 
 from __future__ import annotations
 
-__all__ = ["BagError", "G2oFormatError", "GraphError", "PgoError", "SolverError"]
+from enum import StrEnum
+
+__all__ = ["BagError", "G2oFormatError", "GraphError", "PgoError", "Reason", "SolverError"]
+
+
+class Reason(StrEnum):
+    """Why an input was not used (or, ``OK`` and ``COVARIANCE_ALL_ZERO``, that it was).
+
+    The string values are stable: they are the per-reason counters' keys, in the diagnostics, the
+    JSON summary and checkpoints. Every reason but ``OK`` and ``COVARIANCE_ALL_ZERO`` rejects the
+    message (:attr:`rejects`); an all-zero covariance is accepted and the configured default used.
+    """
+
+    # a message's validation (msg_adapters.validation, msg_adapters.loop_closure)
+    OK = "ok"
+    NON_FINITE = "non_finite"
+    QUATERNION_NOT_UNIT = "quaternion_not_unit"
+    BAD_STAMP = "bad_stamp"
+    MALFORMED = "malformed"
+    COVARIANCE_ALL_ZERO = "covariance_all_zero"
+    COVARIANCE_NOT_SYMMETRIC = "covariance_not_symmetric"
+    COVARIANCE_NOT_PSD = "covariance_not_positive_semidefinite"
+    COVARIANCE_SINGULAR = "covariance_singular"
+    BAD_FRAME_ID = "bad_frame_id"
+    STAMP_ORDER = "stamp_order"
+    OUT_OF_RANGE = "out_of_range"
+    # the back-end's checks of plain values and its placement of an input (pgo_chordal.backend)
+    NOT_A_ROTATION = "not_a_rotation"
+    BAD_COVARIANCE = "bad_covariance"
+    STAMP_NOT_INCREASING = "stamp_not_increasing"
+    NO_ODOMETRY = "no_odometry"
+    UNMATCHED_STAMP_I = "unmatched_stamp_i"
+    UNMATCHED_STAMP_J = "unmatched_stamp_j"
+    SAME_KEYFRAME = "same_keyframe"
+    INCONSISTENT = "inconsistent"
+    """A loop closure the consistency gate rejected after an optimisation."""
+    # the node: a handler raised
+    INTERNAL_ERROR = "internal_error"
+
+    @property
+    def rejects(self) -> bool:
+        """The message is not used."""
+        return self not in (Reason.OK, Reason.COVARIANCE_ALL_ZERO)
 
 
 class PgoError(Exception):
