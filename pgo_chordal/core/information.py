@@ -241,8 +241,12 @@ def _check_epsilon(epsilon: float) -> None:
 def _floor_singular_values(s: np.ndarray, epsilon: float) -> np.ndarray:
     """``s + epsilon`` where ``s`` is below ``epsilon`` by more than rounding, else ``s``; ``s (M, D)``."""
     # a value equal to epsilon in exact arithmetic (sphere2500's translation variance is exactly the default
-    # epsilon) would otherwise be floored or not at the whim of the last bit
-    tolerance = FLOOR_RELATIVE_TOLERANCE * np.maximum(epsilon, s.max(axis=-1, keepdims=True))
+    # epsilon) would otherwise be floored or not at the whim of the last bit. The tolerance is at most half
+    # of epsilon: a covariance 1e10 times larger than epsilon (a loop closure with variance 1e4 at the
+    # node's epsilon 1e-6) has rounding noise at epsilon's scale, and its null directions must still be
+    # floored (unfloored, they are exact zeros whose inverse is infinite)
+    tolerance = np.minimum(FLOOR_RELATIVE_TOLERANCE * np.maximum(epsilon, s.max(axis=-1, keepdims=True)),
+                           0.5 * epsilon)
     return np.where(s < epsilon - tolerance, s + epsilon, s)
 
 

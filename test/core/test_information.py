@@ -138,6 +138,34 @@ def test_projected_information_is_symmetric_positive_definite(name, epsilon, rng
     assert np.all(np.linalg.eigvalsh(back) > 0)
 
 
+# variances from 1e-30 to 1e30, isotropic and as a 2-D front-end sends them (huge on z, roll, pitch)
+EXTREME_VARIANCES = [np.full(6, v) for v in (1e-30, 1e-12, 1e4, 1e6, 1e12, 1e30)] + [
+    np.array([1e-4, 1e-4, 1e4, 1e4, 1e4, 1e-6]), np.array([1e-4, 1e-4, 1e30, 1e30, 1e30, 1e-6])]
+
+
+@pytest.mark.parametrize("epsilon", [1e-6, 0.1])
+@pytest.mark.parametrize("variances", EXTREME_VARIANCES, ids=lambda v: "-".join(f"{x:.0e}" for x in v))
+def test_information_of_any_scale_projects_to_a_finite_positive_semidefinite_one(variances, epsilon, rng):
+    """Below a variance 1e10 times epsilon the floor used to skip the 12-D covariance's null directions
+    (its rounding tolerance grew with the largest singular value past epsilon): their exact zeros were
+    inverted to infinity and every later chi2 was not finite."""
+    from pgo_chordal.core import accel
+
+    ZR, Zt = random_measurements(rng, 4)
+    omega_6d = stacked(np.diag(1.0 / variances), 4)
+    for project in (information.project_information_12d, accel.project_information_12d):
+        omega_12d = project(ZR, Zt, omega_6d, epsilon)
+        assert np.all(np.isfinite(omega_12d))
+        eigenvalues = np.linalg.eigvalsh(omega_12d)
+        # positive semi-definite to rounding (an information 1e-30 beside 1e4 is a rounding-level eigenvalue)
+        assert np.all(eigenvalues >= -1e-12 * eigenvalues.max(axis=-1, keepdims=True))
+        # the floored null directions: information 1 / epsilon at most (the covariance there is >= epsilon)
+        assert eigenvalues.max() <= (1 + 1e-6) / epsilon + 1.0 / variances.min()
+    np.testing.assert_allclose(accel.project_information_12d(ZR, Zt, omega_6d, epsilon),
+                               information.project_information_12d(ZR, Zt, omega_6d, epsilon),
+                               rtol=1e-7, atol=1e-9 / epsilon)
+
+
 def test_singular_values_below_epsilon_get_epsilon_added(rng):
     ZR, Zt = random_measurements(rng, 6)
     omega_6d = stacked(np.linalg.inv(noise_covariance_6d(TABLE_I["2A"])), 6)

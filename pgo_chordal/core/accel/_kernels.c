@@ -452,7 +452,8 @@ static int canonical_information_one(const double *information, double epsilon, 
                 largest = s[b][k];
         }
     }
-    const double threshold = epsilon - tolerance * largest;
+    /* the tolerance is at most half of epsilon (information.py, _floor_singular_values) */
+    const double threshold = epsilon - fmin(tolerance * largest, 0.5 * epsilon);
     double parity[12][12] = {{0.0}};
     for (int b = 0; b < 2; ++b) {
         double inverse_s[6];
