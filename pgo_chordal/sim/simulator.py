@@ -104,6 +104,7 @@ DEFAULT_START_STAMP_NS = 1_700_000_000 * 1_000_000_000
 STANDARD_FROM_ROTATION_VECTOR = np.array([1.0, 1.0, 1.0, 0.5, 0.5, 0.5])
 """Diagonal of ``d(t, q_v) / d(t, dw)`` at zero: ``q_v ~ dw / 2``."""
 
+_EIGHT_POINTS = 96  # polyline vertices of one figure-eight lap (smoothed afterwards)
 _PATH_STEP = 0.05  # metres between points of the densified / resampled path
 
 
@@ -232,6 +233,11 @@ class SimConfig:
                                              keyframe_spacing=self.keyframe_spacing))
 
 
+FIGURE_EIGHT_CONFIG = SimConfig(route=("eight", "eight", "eight"), num_levels=1, loop_min_time_gap_s=15.0,
+                                loop_min_interval_s=1.0, loop_detection_probability=0.9)
+"""Three laps of a figure-eight on one floor (about 300 m, a loop closure a second on the revisits): the
+drive of the fault-injection scenarios, another shape than the sample bags' garage."""
+
 TINY_CONFIG = SimConfig(length=20.0, width=12.0, up_lane_y=4.0, down_lane_y=8.0, ramp_margin=4.0,
                         route=("lap", "up", "lap"), num_levels=2, loop_min_time_gap_s=15.0, loop_min_interval_s=1.5)
 """A small garage, two floors, about 200 m: for fast tests."""
@@ -332,8 +338,14 @@ def route_waypoints(config: SimConfig) -> np.ndarray:
             points += [(0, 0, z), (L, 0, z), (L, yd, z), (L - a, yd, z), (a, yd, z0), (0, yd, z0),
                        (0, 0, z0), (L, 0, z0), (L, W, z0), (0, W, z0)]
             level -= 1
+        elif move == "eight":
+            # a figure-eight over the floor, through its centre twice, climbing half a storey on each
+            # lobe and back: the revisits of a lap come from the same heading, the centre crossing not
+            theta = np.linspace(0.0, 2.0 * np.pi, _EIGHT_POINTS, endpoint=False)
+            points += list(zip(0.5 * L * (1.0 + np.sin(theta)), 0.5 * W * (1.0 + np.sin(2.0 * theta)),
+                               z + 0.25 * h * (1.0 - np.cos(2.0 * theta)), strict=True))
         else:
-            raise ValueError(f"unknown route move {move!r} (lap, up, down)")
+            raise ValueError(f"unknown route move {move!r} (lap, up, down, eight)")
     return np.asarray(points, dtype=float)
 
 
