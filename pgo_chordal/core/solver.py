@@ -48,6 +48,7 @@ from pgo_chordal.core.robust import wrap_problem as robust_problem
 from pgo_chordal.core.se3 import flatten
 
 __all__ = ["ERRORS", "IterationRecord", "OptimizationResult", "Optimizer", "SolverOptions", "keep_freed_memory",
+           "suspect_edges",
            "optimize"]
 
 ERRORS = ("chordal", "standard", "chordal-then-standard")
@@ -148,6 +149,9 @@ class OptimizationResult:
     rotations: np.ndarray = field(repr=False)
     translations: np.ndarray = field(repr=False)
     iterations: list[IterationRecord] = field(default_factory=list)
+    suspect_edges: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64), repr=False)
+    """A fatal run's edges whose own terms are not finite where it failed (information, residual or chi2):
+    what the caller can disable to run again. Empty when no single edge is to blame."""
 
     @property
     def num_iterations(self) -> int:
@@ -176,11 +180,22 @@ class OptimizationResult:
             "final_error_chi2": self.final_error_chi2,
             "seconds_per_iteration": self.seconds_per_iteration,
             "per_iteration": [asdict(it) for it in self.iterations],
+            "suspect_edges": [int(k) for k in self.suspect_edges],
         }
 
 
 def _chi2(e: np.ndarray, information: np.ndarray) -> float:
     return accel.quadratic_sum(e, information)
+
+
+def suspect_edges(information: np.ndarray, residuals: np.ndarray | None = None) -> np.ndarray:
+    """Indices of the edges whose information, residual or chi2 ``e^T Omega e`` is not finite (sorted)."""
+    with np.errstate(all="ignore"):
+        bad = ~np.all(np.isfinite(information.reshape(information.shape[0], -1)), axis=1)
+        if residuals is not None:
+            bad |= ~np.all(np.isfinite(residuals), axis=1)
+            bad |= ~np.isfinite(np.einsum("mi,mij,mj->m", residuals, information, residuals))
+    return np.flatnonzero(bad).astype(np.int64)
 
 
 @dataclass
@@ -430,6 +445,7 @@ class Optimizer:
                 information = self.information_12d(graph, opts.epsilon) if error == "chordal" else graph.information
         except (np.linalg.LinAlgError, PgoError) as exc:
             # a non-finite or degenerate edge cannot be projected: a numerical failure like any other
+            result.suspect_edges = suspect_edges(graph.information)
             return self._fatal(result, f"information projection failed (non-finite or degenerate edge?): {exc}")
         problem = (_Problem(error, graph, information) if self.error_module is None
                    else _ModuleProblem(self.error_module, graph, information))
@@ -440,7 +456,8 @@ class Optimizer:
             result.initial_chi2 = result.final_chi2 = problem.state_standard_chi2(state)
         result.initial_error_chi2 = result.final_error_chi2 = error_chi2
         if not (np.isfinite(error_chi2) and np.isfinite(result.initial_chi2)):
-            return self._fatal(result, "initial chi2 is not finite")
+            result.suspect_edges = self._suspects(graph, information, state)
+            return self._fatal(result, "initial chi2 is not finite" + _named(result.suspect_edges))
         if pattern.dim == 0:
             result.status, result.message = STATUS_CONVERGED, "no free vertices"
             return result
@@ -452,7 +469,9 @@ class Optimizer:
                 H_values, gradient = problem.linear_system_at(state, pattern)
             t1 = time.perf_counter()
             if not (np.all(np.isfinite(H_values)) and np.all(np.isfinite(gradient))):
-                return self._fatal(result, f"iteration {offset + iteration}: non-finite linear system")
+                result.suspect_edges = self._suspects(graph, information, state)
+                return self._fatal(result, f"iteration {offset + iteration}: non-finite linear system"
+                                   + _named(result.suspect_edges))
             factorize_s = solve_s = 0.0
             if opts.algorithm == "gn":
                 try:
@@ -540,6 +559,25 @@ class Optimizer:
     def _fatal(result: OptimizationResult, message: str) -> OptimizationResult:
         result.status, result.message = STATUS_FATAL, message
         return result
+
+    @staticmethod
+    def _suspects(graph: PoseGraph, information: np.ndarray, state: _State) -> np.ndarray:
+        """:func:`suspect_edges` of the optimised error's terms, and of the standard ones (the chi2 reported)."""
+        found = suspect_edges(information, state.e)
+        if information.shape[-1] != 6 or state.e.shape[-1] != 6:
+            i, j = graph.edge_i, graph.edge_j
+            with np.errstate(all="ignore"):
+                e = standard_error.residuals(state.R[i], state.t[i], state.R[j], state.t[j],
+                                             graph.measurement_rotations, graph.measurement_translations)
+            found = np.union1d(found, suspect_edges(graph.information, e))
+        return found
+
+
+def _named(edges: np.ndarray, limit: int = 5) -> str:
+    if edges.size == 0:
+        return ""
+    shown = ", ".join(str(int(k)) for k in edges[:limit])
+    return f" (edges {shown}{', ...' if edges.size > limit else ''} not finite)"
 
 
 def optimize(graph: PoseGraph, options: SolverOptions | None = None, **kwargs) -> OptimizationResult:

@@ -241,6 +241,23 @@ def test_non_finite_measurement_is_fatal_not_an_exception(error, rng):
     assert result.status == "fatal"
     assert "finite" in result.message
     np.testing.assert_array_equal(result.rotations, g.rotations)
+    np.testing.assert_array_equal(result.suspect_edges, [3])  # the edge to blame is named
+    assert "edges 3 not finite" in result.message
+
+
+@pytest.mark.parametrize("error", ["standard", "chordal", "chordal-then-standard"])
+def test_a_fatal_run_names_the_edge_whose_chi2_overflows(error, rng):
+    """Finite but absurd input (information 1e300 on a measurement 1e5 m off) overflows one edge's chi2: the
+    run is fatal and names that edge only, so a caller can disable it and run again."""
+    g = random_graph(rng)
+    g.information[5] = 1e300 * np.eye(6)
+    g.measurement_translations[5] += 1e5
+    result = optimize(g, error=error, epsilon=1e-6)
+    assert result.status == "fatal" and "not finite" in result.message
+    np.testing.assert_array_equal(result.suspect_edges, [5])
+    assert result.to_dict()["suspect_edges"] == [5]
+    g.set_edge_weight(np.array([5]), 0.0)
+    assert optimize(g, error=error, epsilon=1e-6).status != "fatal"
 
 
 @pytest.mark.parametrize("error", ["standard", "chordal"])
