@@ -1,0 +1,229 @@
+"""Fault injection: a front-end of our own attacks ``pgo_node`` (real processes, real DDS) and the results are tabled.
+
+The drive is the simulator's figure-eight (:data:`pgo_chordal.sim.simulator.FIGURE_EIGHT_CONFIG`: three laps,
+301 m, 20 Hz drifting odometry, about 60 correct loop closures), not the garage of the sample bags. Each
+scenario changes what the front-end sends (:data:`SCENARIOS`), writes it as a bag and plays it through
+``pgo-chordal replay`` (flow-controlled, so the bag order is the arrival order, unless the scenario says
+otherwise); the row reports whether the node stayed alive, its counters and the ATE of the optimised path
+against the ground truth, next to the clean run's.
+
+    python scripts/fault_injection.py --out out/fault_injection [--scenarios clean,big_covariance] [--markdown F]
+
+``--markdown FILE`` rewrites the table between the ``fault-injection`` markers of FILE (docs/reliability.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from msg_adapters.bag import BagWriter  # noqa: E402
+from msg_adapters.loop_closure import loop_closure_message  # noqa: E402
+from msg_adapters.odometry import odometry_message  # noqa: E402
+from pgo_chordal.core import se3  # noqa: E402
+from pgo_chordal.sim.simulator import FIGURE_EIGHT_CONFIG, SimulatedRun, simulate  # noqa: E402
+
+SEED = 11
+ODOM, LOOP, TRUTH = "/odom", "/loop_closure", "/ground_truth"
+TYPES = {ODOM: "nav_msgs/msg/Odometry", LOOP: "geometry_msgs/msg/PoseWithCovarianceStamped",
+         TRUTH: "nav_msgs/msg/Odometry"}
+MARKER_BEGIN = "<!-- fault-injection table: scripts/fault_injection.py --markdown docs/reliability.md -->"
+MARKER_END = "<!-- end of fault-injection table -->"
+
+
+@dataclass
+class Message:
+    topic: str
+    stamp_ns: int  # log time: the bag's (and the replay's) order
+    msg: object
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    sent: str  # what the front-end sends, in words
+    build: Callable[[SimulatedRun], list[Message]]
+    replay_args: tuple[str, ...] = ("--fast",)
+    wrong_fraction: float = 0.0
+
+
+# ------------------------------------------------------------------------------------------ messages
+def drive(wrong_fraction: float = 0.0, seed: int = SEED) -> SimulatedRun:
+    return simulate(dataclasses.replace(FIGURE_EIGHT_CONFIG, wrong_loop_closure_fraction=wrong_fraction), seed)
+
+
+def odometry_messages(run: SimulatedRun, R=None, t=None) -> list[Message]:
+    R = run.odom_R if R is None else R
+    t = run.odom_t if t is None else t
+    cov = run.odom_pose_covariance
+    return [Message(ODOM, int(s), odometry_message(int(s), R[k], t[k], "odom", "base_link", cov[k]))
+            for k, s in enumerate(run.stamps_ns.tolist())]
+
+
+def truth_messages(run: SimulatedRun) -> list[Message]:
+    return [Message(TRUTH, int(s), odometry_message(int(s), run.gt_R[k], run.gt_t[k], "world", "base_link"))
+            for k, s in enumerate(run.stamps_ns.tolist())]
+
+
+def loop_messages(run: SimulatedRun, covariances=None, publish_offset_ns: int = 0) -> list[Message]:
+    loops = run.loop_closures
+    covariances = loops.covariance_standard if covariances is None else covariances
+    return [Message(LOOP, int(loops.publish_stamp_ns[m]) + publish_offset_ns,
+                    loop_closure_message(int(loops.stamp_i_ns[m]), int(loops.stamp_j_ns[m]), loops.R[m], loops.t[m],
+                                         covariances[m], "base_link"))
+            for m in range(len(loops))]
+
+
+def in_order(*groups: list[Message]) -> list[Message]:
+    """By log time; at equal times odometry and truth before loop closures (as make-bag writes them)."""
+    rank = {ODOM: 0, TRUTH: 1, LOOP: 2}
+    return sorted((m for g in groups for m in g), key=lambda m: (m.stamp_ns, rank[m.topic]))
+
+
+def clean(run: SimulatedRun) -> list[Message]:
+    return in_order(odometry_messages(run), truth_messages(run), loop_messages(run))
+
+
+def big_covariance(run: SimulatedRun) -> list[Message]:
+    """One correct loop closure (the middle one) claims variance 1e6 on every axis."""
+    cov = run.loop_closures.covariance_standard.copy()
+    cov[len(cov) // 2] = np.eye(6) * 1e6
+    return in_order(odometry_messages(run), truth_messages(run), loop_messages(run, cov))
+
+
+def planar_covariance(run: SimulatedRun) -> list[Message]:
+    """Every loop closure claims variance 1e4 on z, roll and pitch, as a 2-D front-end does for what it cannot see."""
+    cov = run.loop_closures.covariance_standard.copy()
+    for k in (2, 3, 4):
+        cov[:, k, :] = cov[:, :, k] = 0.0
+        cov[:, k, k] = 1e4 if k == 2 else 1e4 / 4  # standard parametrisation: q_v ~ rot / 2
+    return in_order(odometry_messages(run), truth_messages(run), loop_messages(run, cov))
+
+
+def odometry_reset(run: SimulatedRun) -> list[Message]:
+    """Half-way the front-end restarts: odometry continues from the identity."""
+    k0 = run.num_samples // 2
+    R, t = run.odom_R.copy(), run.odom_t.copy()
+    Ri, ti = se3.inverse(R[k0], t[k0])
+    R[k0:], t[k0:] = se3.compose(Ri, ti, R[k0:], t[k0:])
+    return in_order(odometry_messages(run, R, t), truth_messages(run), loop_messages(run))
+
+
+def odometry_spike(run: SimulatedRun) -> list[Message]:
+    """One odometry message, a third of the way, 50 m off; the next one is right again."""
+    t = run.odom_t.copy()
+    t[run.num_samples // 3] += np.array([50.0, 0.0, 0.0])
+    return in_order(odometry_messages(run, None, t), truth_messages(run), loop_messages(run))
+
+
+def closures_early(run: SimulatedRun) -> list[Message]:
+    """Every loop closure arrives 0.5 s before the odometry of its t_j (its front-end is faster)."""
+    latency = run.loop_closures.publish_stamp_ns - run.loop_closures.stamp_j_ns
+    return in_order(odometry_messages(run), truth_messages(run),
+                    loop_messages(run, publish_offset_ns=-int(latency.max()) - 500_000_000))
+
+
+def duplicated_closure(run: SimulatedRun) -> list[Message]:
+    """The middle loop closure is sent 20 times."""
+    loops = loop_messages(run)
+    middle = loops[len(loops) // 2]
+    return in_order(odometry_messages(run), truth_messages(run), loops, [middle] * 19)
+
+
+SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
+    Scenario("clean", "the drive as it is", clean),
+    Scenario("wrong_10", "10% of the loop closures wrong (metres, tens of degrees off)", clean, wrong_fraction=0.1),
+    Scenario("wrong_30", "30% of the loop closures wrong", clean, wrong_fraction=0.3),
+    Scenario("big_covariance", "one correct loop closure with variance 1e6 on every axis", big_covariance),
+    Scenario("planar_covariance", "every loop closure with variance 1e4 on z, roll, pitch", planar_covariance),
+    Scenario("odometry_reset", "odometry restarts at the identity half-way", odometry_reset),
+    Scenario("odometry_spike", "one odometry message 50 m off", odometry_spike),
+    Scenario("closures_early", "every loop closure 0.5 s before the odometry of its t_j", closures_early),
+    Scenario("duplicated_closure", "one loop closure sent 20 times", duplicated_closure),
+)}
+
+
+def write_bag(messages: list[Message], path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with BagWriter(path) as bag:
+        for topic in (ODOM, LOOP, TRUTH):
+            bag.register_topic(topic, TYPES[topic])
+        for m in messages:
+            bag.write(m.topic, m.msg, m.stamp_ns)
+    return path
+
+
+# ------------------------------------------------------------------------------------------ running
+def run_scenario(name: str, out: Path, timeout: float = 600.0, extra: tuple[str, ...] = ()) -> dict:
+    """Play scenario ``name`` through a fresh node; the replay summary plus ``alive`` and ``wall_s``."""
+    scenario = SCENARIOS[name]
+    bag = write_bag(scenario.build(drive(scenario.wrong_fraction)), out / f"{name}.mcap")
+    command = [sys.executable, "-m", "pgo_chordal.cli", "replay", str(bag), "--json", "--timeout", "120",
+               "--node-log", str(out / f"{name}.node.log"), *scenario.replay_args, *extra]
+    start = time.monotonic()
+    done = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+    row = {"scenario": name, "sent": scenario.sent, "alive": done.returncode == 0,
+           "wall_s": time.monotonic() - start}
+    if done.returncode == 0:
+        row.update(json.loads(done.stdout))
+    else:
+        row["error"] = (done.stderr.strip().splitlines() or ["no output"])[-1]
+    (out / f"{name}.json").write_text(json.dumps(row, indent=1, default=str))
+    return row
+
+
+def markdown(rows: list[dict]) -> str:
+    clean_ate = next((r.get("ate_position_m_optimized") for r in rows if r["scenario"] == "clean"), None)
+    lines = ["| scenario | what the front-end sent | node alive | loop closures accepted / received | "
+             "rejected by reason | optimisations (fatal) | ATE optimised (odometry) | ATE / clean |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        ate = r.get("ate_position_m_optimized")
+        ratio = f"{ate / clean_ate:.2f}" if ate is not None and clean_ate else "-"
+        reasons = ", ".join(f"{k} {v}" for k, v in (r.get("loop_closures_rejected_by_reason") or {}).items() if v)
+        lines.append(
+            f"| {r['scenario']} | {r['sent']} | {'yes' if r['alive'] else 'no: ' + r.get('error', '')} | "
+            f"{r.get('loop_closures_accepted', '-')} / {r.get('loop_closures_received', '-')} | {reasons or '-'} | "
+            f"{r.get('optimizations', '-')} ({r.get('optimizations_fatal', '-')}) | "
+            + (f"{ate:.3f} m ({r.get('ate_position_m_odometry', float('nan')):.3f} m)" if ate is not None else "-")
+            + f" | {ratio} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("out/fault_injection"))
+    parser.add_argument("--scenarios", default=",".join(SCENARIOS))
+    parser.add_argument("--markdown", type=Path, help="rewrite the table between the markers of this file")
+    args = parser.parse_args(argv)
+    names = [n for n in args.scenarios.split(",") if n]
+    unknown = sorted(set(names) - set(SCENARIOS))
+    if unknown:
+        parser.error(f"unknown scenarios: {', '.join(unknown)} (known: {', '.join(SCENARIOS)})")
+    rows = []
+    for k, name in enumerate(names, 1):
+        print(f"[{k}/{len(names)}] {name}: {SCENARIOS[name].sent}", file=sys.stderr, flush=True)
+        rows.append(run_scenario(name, args.out))
+    table = markdown(rows)
+    print(table)
+    if args.markdown:
+        text = args.markdown.read_text()
+        begin, end = text.index(MARKER_BEGIN) + len(MARKER_BEGIN), text.index(MARKER_END)
+        args.markdown.write_text(text[:begin] + "\n\n" + table + "\n" + text[end:])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
