@@ -1,0 +1,9 @@
+"""The node's logic without ROS (docs/design.md §5): :class:`PoseGraphBackend` and what it takes and returns."""
+
+from pgo_chordal.backend.config import NODE_EPSILON, BackendConfig
+from pgo_chordal.backend.files import SavedGraph
+from pgo_chordal.backend.inputs import CurrentPose, Outcome
+from pgo_chordal.backend.pose_graph_backend import OptimizationRun, PoseGraphBackend, Snapshot
+
+__all__ = ["NODE_EPSILON", "BackendConfig", "CurrentPose", "OptimizationRun", "Outcome", "PoseGraphBackend",
+           "SavedGraph", "Snapshot"]

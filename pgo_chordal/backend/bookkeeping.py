@@ -1,16 +1,20 @@
 """The node's bookkeeping around :class:`~pgo_chordal.backend.pose_graph_backend.PoseGraphBackend`, ROS-free.
 
-* :class:`InputCounters`: messages received / taken per input, rejections per reason
-  (validation reasons of :mod:`msg_adapters.validation` found before the back-end, plus
-  the back-end's own reasons, such as ``unmatched_stamp_i``), all-zero covariances.
+* :class:`InputCounters`: messages received / taken per input, rejections per
+  :class:`~pgo_chordal.core.errors.Reason` found before the back-end (a message's validation in
+  ``msg_adapters``, a handler's internal error; the back-end counts its own, such as
+  ``unmatched_stamp_i``), all-zero covariances.
 * :class:`WarningLimiter`: rate limit of the warnings about rejected messages, **per
   reason** (rclpy's ``throttle_duration_sec`` throttles per call site, so one frequent
   reason would hide every other one): the first message of each ``(input, reason)`` is
   always warned about, later ones at most once per period, with the number suppressed.
 * :class:`LatencyTracker`: per accepted loop closure, the time from its arrival (callback
   entry, ``time.monotonic``) to the publication of the path of the optimisation that
-  included it. Loop closures accepted while a run is going are coalesced into the next
-  run, so their latency includes the wait for the running one.
+  included it. The node passes the arrival with the loop closure
+  (``PoseGraphBackend.add_loop_closure(..., arrival=...)``) and the back-end hands it back
+  with the run that included it (``OptimizationRun.arrivals``), so the assignment of loop
+  closures to runs is the back-end's own. Loop closures accepted while a run is going are
+  coalesced into the next run, so their latency includes the wait for the running one.
 * :func:`node_statistics`, :func:`diagnostic_values`: the merged, JSON-ready statistics
   and their flat ``key -> str`` form for ``diagnostic_msgs/KeyValue``.
 """
@@ -21,6 +25,8 @@ import threading
 from collections import Counter
 
 import numpy as np
+
+from pgo_chordal.core.errors import Reason
 
 __all__ = [
     "INPUTS",
@@ -70,9 +76,9 @@ class InputCounters:
         with self._lock:
             self.received[name] += 1
 
-    def count_rejected(self, name: str, reason: str) -> None:
+    def count_rejected(self, name: str, reason: Reason) -> None:
         with self._lock:
-            self.rejected[name][reason] += 1
+            self.rejected[name][Reason(reason).value] += 1
 
     def count_all_zero_covariance(self, name: str) -> None:
         with self._lock:
@@ -110,28 +116,11 @@ def percentile(values, q: float) -> float | None:
 
 
 class LatencyTracker:
-    """Arrival times of accepted loop closures until the path of their optimisation is published."""
+    """Latencies of accepted loop closures: arrival to the publication of the path of their optimisation."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._waiting: list[float] = []
         self.latencies_s: list[float] = []
-
-    def loop_closure_accepted(self, arrival_s: float) -> None:
-        """Call under the same lock as the back-end insertion, so a snapshot never misses it."""
-        with self._lock:
-            self._waiting.append(arrival_s)
-
-    def take_for_job(self) -> list[float]:
-        """Arrivals the job being snapshotted now includes (call atomically with ``start_optimization``)."""
-        with self._lock:
-            taken, self._waiting = self._waiting, []
-            return taken
-
-    def give_back(self, arrivals: list[float]) -> None:
-        """Arrivals of a job that did not start (they wait for the next one)."""
-        with self._lock:
-            self._waiting = arrivals + self._waiting
 
     def published(self, arrivals: list[float], now_s: float) -> list[float]:
         """Record the latencies of ``arrivals`` whose corrected path was published at ``now_s``."""

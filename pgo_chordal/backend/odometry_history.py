@@ -1,6 +1,6 @@
 """Compact history of every odometry sample, for stamp look-ups long after the fact.
 
-The back-end (:mod:`pgo_chordal.backend.pose_graph_backend`) needs the odometry pose at an arbitrary stamp
+The back-end (:mod:`pgo_chordal.backend.keyframes`) needs the odometry pose at an arbitrary stamp
 twice: to insert a keyframe at a loop-closure stamp inside the pending window, and to
 compensate the offset between a loop-closure stamp and the keyframe it is matched to,
 which can be minutes old. Both read this one store.

@@ -3,15 +3,20 @@
 All the logic (keyframes, stamp matching, covariance models, optimisation jobs with
 carry-over and coalescing) is the back-end's; messages are converted and validated by
 ``msg_adapters``; this module only connects topics, services, timers and a worker thread.
+It reaches the back-end through its facade only: a loop closure goes subscription ->
+``msg_adapters.loop_closure.parse_loop_closure`` -> :meth:`PoseGraphBackend.add_loop_closure`
+(with its arrival time) -> (worker) :meth:`PoseGraphBackend.optimize_pending` -> the run's
+:class:`~pgo_chordal.backend.Snapshot` published as ``~/path``; the back-end does its own locking.
 
 Interface: topics, services and parameters are documented once, in docs/ros_interface.md (the
 parameters' names, defaults and descriptions come from :mod:`pgo_chordal.node.params`).
 
 Threads. The executor thread runs the callbacks: it validates a message, feeds the
-back-end and publishes the corrected current pose. A worker thread runs the
-optimisations (the back-end's snapshot jobs: loop closures arriving meanwhile are
+back-end and publishes the corrected current pose the odometry input returned. A worker
+thread runs the optimisations (``optimize_pending``: loop closures arriving meanwhile are
 coalesced into the next run, keyframes sealed meanwhile carried over by odometry) and
-publishes the path, markers and diagnostics. Timers use the steady clock, and every stamp
+publishes the path, markers and diagnostics. The path is due again whenever the back-end
+has sealed more keyframes than the last published path held. Timers use the steady clock, and every stamp
 the node writes comes from the messages, so ``use_sim_time`` only changes the ROS clock
 (the MCAP log times).
 
@@ -22,10 +27,10 @@ and the worker writes it atomically (:mod:`pgo_chordal.io.checkpoint`); at shutd
 state is written too. ``resume_from`` starts the node from such a file. The MCAP log is made a
 complete file at least twice per ``mcap_flush_interval_s`` (:mod:`pgo_chordal.node.logs`).
 
-A rejected message (any :mod:`msg_adapters.validation` reason, or a back-end reason such
-as ``unmatched_stamp_i``) is counted per reason, warned about (rate-limited per reason,
-:class:`~pgo_chordal.backend.bookkeeping.WarningLimiter`) and changes nothing in the graph. An
-all-zero covariance is accepted: the configured default is used and counted.
+A rejected message (any :class:`~pgo_chordal.core.errors.Reason`: of its validation in
+``msg_adapters``, or of the back-end such as ``unmatched_stamp_i``) is counted per reason,
+warned about (rate-limited per reason, :class:`~pgo_chordal.backend.bookkeeping.WarningLimiter`)
+and changes nothing in the graph. An all-zero covariance is accepted: the configured default is used and counted.
 """
 
 from __future__ import annotations
@@ -61,7 +66,7 @@ from msg_adapters.loop_closure import parse_loop_closure
 from msg_adapters.odometry import odometry_to_pose
 from msg_adapters.path_cdr import path_cdr
 from msg_adapters.stamps import stamp_to_ns
-from msg_adapters.validation import Reason
+from pgo_chordal.backend import CurrentPose, PoseGraphBackend, Snapshot
 from pgo_chordal.backend.bookkeeping import (
     InputCounters,
     LatencyTracker,
@@ -69,9 +74,8 @@ from pgo_chordal.backend.bookkeeping import (
     diagnostic_values,
     node_statistics,
 )
-from pgo_chordal.backend.pose_graph_backend import PoseGraphBackend
 from pgo_chordal.core import accel, se3
-from pgo_chordal.core.errors import PgoError
+from pgo_chordal.core.errors import PgoError, Reason
 from pgo_chordal.core.metrics import standard_chi2
 from pgo_chordal.core.solver import keep_freed_memory
 from pgo_chordal.io.checkpoint import read_checkpoint, write_checkpoint
@@ -136,12 +140,12 @@ class PgoNode(Node):
         self._last_checkpoint_keyframes: int | None = None
         self._latency = LatencyTracker()
         self._warnings = WarningLimiter(s.warning_throttle_s)
-        # _intake_lock makes "loop closure accepted" and "job snapshot" atomic for the latency bookkeeping;
-        # _wake guards the worker's state (waiters, dirty path, busy) and wakes it.
-        self._intake_lock = threading.Lock()
+        # _wake guards the worker's state (waiters, keyframe counts, busy) and wakes it. The path is due when
+        # the back-end has sealed more keyframes (as its inputs reported) than the last published path held.
         self._wake = threading.Condition()
         self._waiters: list[_Waiter] = []
-        self._path_dirty = False
+        self._keyframes_sealed = self.backend.num_keyframes
+        self._keyframes_published = -1 if s.resume_from else self._keyframes_sealed  # resumed: publish it first
         self._path_due_at = 0.0
         self._busy = False
         self._stopping = False
@@ -171,14 +175,12 @@ class PgoNode(Node):
         self.create_timer(s.input_count_period_s, self._publish_input_count, clock=steady)
         if self._logs.flush_check_period_s is not None:
             self.create_timer(self._logs.flush_check_period_s, self._logs.flush_if_due, clock=steady)
-        if s.resume_from:
-            self._path_dirty = True  # the resumed graph's path goes out (latched) before any new input
 
         self._worker = threading.Thread(target=self._worker_loop, name="pgo_chordal optimiser", daemon=True)
         self._worker.start()
         self.get_logger().info(
             f"listening on {self._odom_sub.topic_name} and {self._loop_sub.topic_name}; "
-            f"{s.backend.solver_error} {s.backend.solver_algorithm}, log_backend={s.log_backend}"
+            f"{s.backend.error_function} {s.backend.solver}, log_backend={s.log_backend}"
             # the numpy fallback is several times slower: say so where a user of the node looks
             + ("" if accel.ACTIVE == "compiled" else "; per-edge kernels: numpy fallback, several times slower "
                "(C extension not built or stale, or PGO_CHORDAL_KERNELS=numpy)")
@@ -187,12 +189,11 @@ class PgoNode(Node):
     # ================================================================ parameters
     def _read_parameters(self) -> NodeSettings:
         for spec in PARAMETERS:
-            text = spec.description + (f" One of: {', '.join(spec.choices)}." if spec.choices else "")
             # float parameters take integers too ("-p epsilon:=1", "[1, 1, 1]" in YAML): a ROS type error
             # for a missing ".0" helps nobody; settings_from_values converts
             floating = isinstance(spec.default, float) or (
                 isinstance(spec.default, list) and all(isinstance(x, float) for x in spec.default))
-            descriptor = ParameterDescriptor(description=text, read_only=True, dynamic_typing=floating,
+            descriptor = ParameterDescriptor(description=spec.text, read_only=True, dynamic_typing=floating,
                                              additional_constraints=", ".join(spec.choices))
             self.declare_parameter(spec.name, spec.default, descriptor)
         values = {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS}
@@ -260,7 +261,7 @@ class PgoNode(Node):
             return fallback_ns
         return self._newest_stamp_ns
 
-    def _reject(self, name: str, reason: str, detail: str, counted: bool = False) -> None:
+    def _reject(self, name: str, reason: Reason, detail: str, counted: bool = False) -> None:
         """Count (unless the back-end did) and warn, rate-limited per reason."""
         if not counted:
             self._counters.count_rejected(name, reason)
@@ -274,7 +275,7 @@ class PgoNode(Node):
         try:
             take(*args)
         except Exception as exc:
-            self._counters.count_rejected(name, "internal_error")
+            self._counters.count_rejected(name, Reason.INTERNAL_ERROR)
             self.get_logger().error(f"{name} message not processed: {type(exc).__name__}: {exc}\n"
                                     + traceback.format_exc())
         finally:
@@ -293,13 +294,13 @@ class PgoNode(Node):
             msg = deserialize_message(data, Odometry)
         except Exception as exc:  # rclpy raises plain RuntimeError on bad CDR
             self._logs.write_serialized(self._odom_sub.topic_name, ODOMETRY_TYPE, data, self._log_stamp(0))
-            self._reject("odometry", Reason.MALFORMED.value, f"cannot deserialize: {exc}")
+            self._reject("odometry", Reason.MALFORMED, f"cannot deserialize: {exc}")
             return
         self._logs.write_serialized(self._odom_sub.topic_name, ODOMETRY_TYPE, data,
                                     self._log_stamp(stamp_to_ns(msg.header.stamp)))
         sample, result = odometry_to_pose(msg, self.settings.quaternion_tolerance)
         if sample is None:
-            self._reject("odometry", result.reason.value, result.detail)
+            self._reject("odometry", result.reason, result.detail)
             return
         if result.reason is Reason.COVARIANCE_ALL_ZERO:
             self._counters.count_all_zero_covariance("odometry")
@@ -308,9 +309,8 @@ class PgoNode(Node):
         if not outcome.accepted:
             self._reject("odometry", outcome.reason, outcome.detail, counted=True)
             return
-        self._publish_current_pose()
-        if outcome.keyframes_sealed:
-            self._mark_path_dirty()
+        self._publish_current_pose(outcome.current)
+        self._keyframes_were_sealed(outcome.keyframes_sealed)
 
     def _on_loop_closure(self, data: bytes) -> None:
         arrival = time.monotonic()
@@ -323,7 +323,7 @@ class PgoNode(Node):
             msg = deserialize_message(data, PoseWithCovarianceStamped)
         except Exception as exc:
             self._logs.write_serialized(topic, LOOP_CLOSURE_TYPE, data, self._log_stamp(0))
-            self._reject("loop_closure", Reason.MALFORMED.value, f"cannot deserialize: {exc}")
+            self._reject("loop_closure", Reason.MALFORMED, f"cannot deserialize: {exc}")
             return
         self._logs.write_serialized(topic, LOOP_CLOSURE_TYPE, data, self._log_stamp(stamp_to_ns(msg.header.stamp)))
         s = self.settings
@@ -331,28 +331,27 @@ class PgoNode(Node):
                                              expected_base_frame=s.base_frame if s.check_loop_closure_base_frame
                                              else None)
         if closure is None:
-            self._reject("loop_closure", result.reason.value, result.detail)
+            self._reject("loop_closure", result.reason, result.detail)
             return
         if result.reason is Reason.COVARIANCE_ALL_ZERO:
             self._counters.count_all_zero_covariance("loop_closure")
-        with self._intake_lock:
-            outcome = self.backend.add_loop_closure(closure.stamp_i_ns, closure.stamp_j_ns, closure.rotation,
-                                                    closure.translation, closure.covariance_standard)
-            if outcome.accepted:
-                self._latency.loop_closure_accepted(arrival)
+        outcome = self.backend.add_loop_closure(closure.stamp_i_ns, closure.stamp_j_ns, closure.rotation,
+                                                closure.translation, closure.covariance_standard, arrival=arrival)
         if not outcome.accepted:
             self._reject("loop_closure", outcome.reason, outcome.detail, counted=True)
             return
-        if outcome.keyframes_sealed:
-            self._mark_path_dirty()
-        else:
+        self._keyframes_were_sealed(outcome.keyframes_sealed, wake=True)  # wake: a run may be due
+
+    def _keyframes_were_sealed(self, count: int, wake: bool = False) -> None:
+        """An input sealed ``count`` keyframes: the path is due (once ``path_publish_period_s`` has passed)."""
+        if count or wake:
             with self._wake:
+                self._keyframes_sealed += count
                 self._wake.notify()
 
-    def _mark_path_dirty(self) -> None:
-        with self._wake:
-            self._path_dirty = True
-            self._wake.notify()
+    def _path_due(self) -> bool:
+        """Called with ``_wake`` held."""
+        return self._keyframes_sealed > self._keyframes_published and time.monotonic() >= self._path_due_at
 
     # ================================================================ services
     def _on_optimize(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -372,19 +371,11 @@ class PgoNode(Node):
     def _on_save_graph(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         directory = Path(self.settings.output_directory)
         try:
-            directory.mkdir(parents=True, exist_ok=True)
-            with self.backend.lock:  # the g2o file and the TUM trajectory of the same state
-                g2o = self.backend.to_g2o(directory / "graph.g2o")
-                tum = self.backend.save_tum(directory / "trajectory.tum")
-                graph = self.backend.graph
-                in_use = int(self.backend.edge_accepted().sum())
-                counts = f"{graph.num_vertices} vertices, {in_use} edges" + (
-                    f", {graph.num_edges - in_use} rejected loop closures as comments" if in_use < graph.num_edges
-                    else "")
+            saved = self.backend.save(directory)  # the g2o file and the TUM trajectory of the same state
         except Exception as exc:  # OSError, PgoError, anything: an answer, not a dead executor
             response.success, response.message = False, f"cannot save the graph in {directory}: {exc}"
             return response
-        response.success, response.message = True, f"wrote {g2o} ({counts}) and {tum}"
+        response.success, response.message = True, str(saved)
         self.get_logger().info(response.message)
         return response
 
@@ -393,13 +384,14 @@ class PgoNode(Node):
         """Called with ``_wake`` held."""
         if self._waiters or self._checkpoint_pending is not None or self.backend.optimization_due():
             return True
-        return self._path_dirty and time.monotonic() >= self._path_due_at
+        return self._path_due()
 
     def _worker_loop(self) -> None:
         while True:
             with self._wake:
                 while not self._stopping and not self._work_pending():
-                    timeout = max(self._path_due_at - time.monotonic(), 0.001) if self._path_dirty else 0.5
+                    dirty = self._keyframes_sealed > self._keyframes_published
+                    timeout = max(self._path_due_at - time.monotonic(), 0.001) if dirty else 0.5
                     self._wake.wait(timeout)
                 if self._stopping:
                     return
@@ -419,30 +411,23 @@ class PgoNode(Node):
                     self._busy = False
 
     def _work_once(self, waiters: list[_Waiter]) -> None:
-        job, arrivals = None, []
+        run = None
         if waiters or self.backend.optimization_due():
-            with self._intake_lock:
-                job = self.backend.start_optimization(force=bool(waiters))
-                if job is not None:
-                    arrivals = self._latency.take_for_job()
-        if job is None:
+            run = self.backend.optimize_pending(force=bool(waiters))
+        if run is None:
             for waiter in waiters:
                 waiter.finish(False, "nothing to optimise: the graph has fewer than two keyframes")
             with self._wake:
-                publish = self._path_dirty and time.monotonic() >= self._path_due_at
+                publish = self._path_due()
             if publish:
-                self._publish_graph_outputs()
+                self._publish_graph_outputs(self.backend.snapshot())
             return
-        result = self.backend.run_job(job)
-        record = self.backend.finish_optimization(job, result)
-        path_published = self._publish_graph_outputs()
-        latencies = self._latency.published(arrivals, path_published)
-        self._publish_optimization(record, latencies)
-        applied = record["applied"]
+        record, stamp = run.record, run.snapshot.last_stamp_ns
+        path_published = self._publish_graph_outputs(run.snapshot)
+        latencies = self._latency.published(list(run.arrivals), path_published)
+        self._publish_optimization(record, latencies, stamp)
         self._logs.log_optimization(
-            self._last_keyframe_stamp(), record["sequence"], (job.rotations, job.translations),
-            (result.rotations, result.translations) if applied else (job.rotations, job.translations),
-            job.graph.edge_i[: job.num_edges], job.graph.edge_j[: job.num_edges], job.graph.edge_kinds[: job.num_edges],
+            stamp, record["sequence"], run.initial, run.optimized, *run.edges,
             {"chi2_before": record["initial_chi2"], "chi2_after": record["final_chi2"],
              "iterations": record["iterations"], "optimization_ms": 1e3 * record["seconds"],
              "loop_closures_gated": record["loop_closures_gated"],
@@ -450,16 +435,12 @@ class PgoNode(Node):
              **({"latency_ms": 1e3 * max(latencies)} if latencies else {})})
         self._publish_diagnostics()
         text = _record_text(record)
-        if applied:
+        if run.applied:
             self.get_logger().info(text)
         else:
             self.get_logger().warning(f"{text} (not applied: {record['message']})")
         for waiter in waiters:
-            waiter.finish(applied, text)
-
-    def _last_keyframe_stamp(self) -> int:
-        stamps = self.backend.corrected_keyframes()[0]
-        return int(stamps[-1]) if len(stamps) else 0
+            waiter.finish(run.applied, text)
 
     # ================================================================ outputs
     def _publish(self, publisher, msg, stamp_ns: int) -> float:
@@ -479,47 +460,40 @@ class PgoNode(Node):
             self._logs.write_serialized(publisher.topic_name, type_name_of(msg), data, log_stamp)
         return published
 
-    def _publish_current_pose(self, snapshot=None) -> None:
-        if snapshot is None:
-            with self.backend.lock:
-                snapshot = (self.backend.current_pose(), self.backend.map_to_odom())
-        current, (map_R, map_t) = snapshot
+    def _publish_current_pose(self, current: CurrentPose | None) -> None:
         if current is None:
             return
-        stamp, R, t = current
+        stamp = current.stamp_ns
         s = self.settings
-        self._publish(self._pose_pub, outputs.pose_with_covariance_message(stamp, R, t, s.map_frame), stamp)
-        transform = outputs.transform_stamped(stamp, map_R, map_t, s.map_frame, s.odom_frame)
+        self._publish(self._pose_pub, outputs.pose_with_covariance_message(stamp, current.R, current.t, s.map_frame),
+                      stamp)
+        transform = outputs.transform_stamped(stamp, current.map_R, current.map_t, s.map_frame, s.odom_frame)
         self._publish(self._map_to_odom_pub, transform, stamp)
         if self._tf is not None:
             self._tf.sendTransform(transform)
             self._logs.write("/tf", TFMessage(transforms=[transform]), self._log_stamp(stamp))
 
-    def _publish_graph_outputs(self) -> float:
+    def _publish_graph_outputs(self, snapshot: Snapshot) -> float:
         """Path, pose, map -> odom and markers of one consistent state; returns when the path went out."""
-        with self._wake:
-            self._path_dirty = False  # before the snapshot: a keyframe sealed meanwhile marks it again
+        with self._wake:  # keyframes sealed after the snapshot keep the path due
+            self._keyframes_published = max(self._keyframes_published, len(snapshot.stamps))
             self._path_due_at = time.monotonic() + self.settings.path_publish_period_s
-        backend = self.backend
-        with backend.lock:
-            stamps, R, t = backend.corrected_keyframes()
-            edge_i, edge_j, kinds = backend.edges()
-            in_use = backend.edge_accepted()
-            snapshot = (backend.current_pose(), backend.map_to_odom())
+        stamps, R, t = snapshot.stamps, snapshot.rotations, snapshot.translations
         if len(stamps) == 0:
             return time.monotonic()
         s = self.settings
-        stamp = int(stamps[-1])
+        stamp = snapshot.last_stamp_ns
         # CDR straight from the arrays (~1 ms for 2000 poses instead of ~60 ms through message objects)
         path_data = path_cdr(stamps, R, t, s.map_frame)
         self._path_pub.publish(path_data)
         path_published = time.monotonic()
         self._logs.write_serialized(self._path_pub.topic_name, "nav_msgs/msg/Path", path_data, self._log_stamp(stamp))
-        self._publish_current_pose(snapshot)
+        self._publish_current_pose(snapshot.current)
         if self._markers_pub is not None:
             # CDR from the arrays as for the path: one Point object per keyframe and edge end held this thread
             # (and the GIL) for ~30 ms at 2000 keyframes
-            marker_data = outputs.graph_markers_cdr(R, t, edge_i, edge_j, kinds, s.map_frame, stamp, accepted=in_use)
+            marker_data = outputs.graph_markers_cdr(R, t, snapshot.edge_i, snapshot.edge_j, snapshot.edge_kinds,
+                                                    s.map_frame, stamp, accepted=snapshot.edge_in_use)
             self._markers_pub.publish(marker_data)
             self._logs.write_serialized(self._markers_pub.topic_name, "visualization_msgs/msg/MarkerArray",
                                         marker_data, self._log_stamp(stamp))
@@ -533,7 +507,7 @@ class PgoNode(Node):
         inputs = self._counters.snapshot()
         backend_stats = self.backend.statistics()
         with self._wake:
-            idle = not (self._busy or self._waiters or self._path_dirty)
+            idle = not (self._busy or self._waiters or self._keyframes_sealed > self._keyframes_published)
         idle = idle and not backend_stats["optimization_running"] and not self.backend.optimization_due()
         stats = node_statistics(backend_stats, inputs, self._latency.summary(), idle)
         stats["checkpoints_written"] = self._checkpoints_written
@@ -551,7 +525,8 @@ class PgoNode(Node):
         message = (f"{state}: {stats['keyframes']} keyframes, {stats['edges']} edges, "
                    f"{stats['loop_closures_accepted']}/{stats['loop_closures_received']} loop closures accepted, "
                    f"{stats['optimizations']} optimisations")
-        stamp = int(self.backend.current_pose()[0]) if self.backend.current_pose() is not None else 0
+        current = self.backend.current_pose()
+        stamp = 0 if current is None else current.stamp_ns
         msg = outputs.diagnostics_message(stamp, f"{NODE_NAME}: pose graph", level, message,
                                           diagnostic_values(stats), hardware_id=self.get_fully_qualified_name())
         self._publish(self._diagnostics_pub, msg, stamp)
@@ -562,11 +537,10 @@ class PgoNode(Node):
         except Exception as exc:  # a timer callback must not take the executor down
             self.get_logger().error(f"diagnostics not published: {type(exc).__name__}: {exc}")
 
-    def _publish_optimization(self, record: dict, latencies: list[float]) -> None:
-        values = {k: v for k, v in record.items()}
+    def _publish_optimization(self, record, latencies: list[float], stamp: int) -> None:
+        values = dict(record)
         values["rejected_edges"] = ",".join(str(k) for k in record["rejected_edges"])
         values["latency_ms"] = ",".join(f"{1e3 * x:.3f}" for x in latencies)
-        stamp = self._last_keyframe_stamp()
         msg = outputs.diagnostics_message(stamp, f"{NODE_NAME}: optimization", 0 if record["applied"] else 2,
                                           _record_text(record), values,
                                           hardware_id=self.get_fully_qualified_name())
@@ -580,8 +554,7 @@ class PgoNode(Node):
         """Final statistics, latencies, optimisation history and trajectories (the ``summary_path`` JSON)."""
         stats = self.statistics()
         graph = self.backend.graph_copy()
-        stamps, R, t = self.backend.corrected_keyframes()
-        _, odom_R, odom_t = self.backend.odometry_keyframes()
+        snapshot = self.backend.snapshot()
 
         def poses(R, t):
             q = se3.rotmat_to_quat(R) if len(R) else R.reshape(0, 4)
@@ -592,8 +565,9 @@ class PgoNode(Node):
             "final_chi2": standard_chi2(graph) if graph.num_edges else 0.0,
             "latency_seconds": self._latency.summary()["latency_seconds"],
             "optimization_history": self.backend.optimization_history(),
-            "trajectory": {"stamps_ns": stamps.tolist(), "pose_format": "x y z qx qy qz qw",
-                           "optimized": poses(R, t), "odometry": poses(odom_R, odom_t)},
+            "trajectory": {"stamps_ns": snapshot.stamps.tolist(), "pose_format": "x y z qx qy qz qw",
+                           "optimized": poses(snapshot.rotations, snapshot.translations),
+                           "odometry": poses(snapshot.odometry_rotations, snapshot.odometry_translations)},
             "parameters": {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS},
             "logs": self._logs.files(),
             "tf_broadcast": self._tf is not None,

@@ -1,4 +1,4 @@
-"""PoseGraphBackend (pgo_chordal.backend.pose_graph_backend) against independent truth: synthetic runs built here in
+"""PoseGraphBackend (pgo_chordal.backend) against independent truth: synthetic runs built here in
 numpy (ground truth, noise-free or drifting odometry, loop closures from the true relative poses),
 keyframe thresholds re-checked with scipy rotations, edge measurements recomputed from the fed
 odometry, ATE against ground truth, carry-over compared with optimise-then-add."""
@@ -14,19 +14,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pgo_chordal.backend.pose_graph_backend import (
-    BackendConfig,
-    PoseGraphBackend,
-    compensate_loop_closure,
-    interpolate_pose,
-    invert_with_covariance,
-    loewner_max,
-)
+from pgo_chordal.backend import BackendConfig, PoseGraphBackend
+from pgo_chordal.backend.covariance import compensate_loop_closure, invert_with_covariance, loewner_max
+from pgo_chordal.backend.odometry_history import interpolate_pose
 from pgo_chordal.core import se3
 from pgo_chordal.core.errors import PgoError
 from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY
 from pgo_chordal.core.metrics import absolute_trajectory_error
-from pgo_chordal.core.solver import OptimizationResult, Optimizer
+from pgo_chordal.core.solver import Optimizer
 from pgo_chordal.io.g2o import read_g2o
 
 NS = 1_000_000_000
@@ -94,6 +89,39 @@ def body_velocity_run(speed: np.ndarray, yaw_rate: np.ndarray) -> Run:
     return Run(START_NS + np.arange(R.shape[0], dtype=np.int64) * STEP_NS, R, t, R, t)
 
 
+def corrected(backend: PoseGraphBackend):
+    """``(stamps, R, t)`` of the corrected keyframes."""
+    snapshot = backend.snapshot()
+    return snapshot.stamps, snapshot.rotations, snapshot.translations
+
+
+def raw_odometry(backend: PoseGraphBackend):
+    """``(stamps, R, t)`` of the keyframes' raw odometry poses."""
+    snapshot = backend.snapshot()
+    return snapshot.stamps, snapshot.odometry_rotations, snapshot.odometry_translations
+
+
+def intercept_next_run(backend: PoseGraphBackend, during=None, result=None) -> list:
+    """The next optimisation calls ``during(job)`` while it runs (off the back-end's lock: inputs fed here arrive
+    during the run, as the node's do) and passes its result through ``result(job, r)``. Returns the list that
+    ``(job, result)`` is appended to. A test's own view into the jobs module (``_jobs``)."""
+    jobs, seen = backend._jobs, []
+    original = jobs.run
+
+    def run(job):
+        del jobs.run  # once
+        if during is not None:
+            during(job)
+        r = original(job)
+        if result is not None:
+            r = result(job, r)
+        seen.append((job, r))
+        return r
+
+    jobs.run = run
+    return seen
+
+
 def feed(backend: PoseGraphBackend, run: Run, start: int = 0, stop: int | None = None, covariances=None):
     for k in range(start, run.stamps.shape[0] if stop is None else stop):
         cov = None if covariances is None else covariances[k]
@@ -108,7 +136,7 @@ def gt_loop_closure(run: Run, stamp_i: int, stamp_j: int):
 
 def revisit_keyframe(backend: PoseGraphBackend, run: Run, j: int, min_age_s: float = 30.0, radius: float = 1.5):
     """A front-end: the earlier keyframe closest (in truth) to sample ``j``, if within ``radius``."""
-    stamps, _, _ = backend.corrected_keyframes()
+    stamps, _, _ = corrected(backend)
     old = stamps[stamps < run.stamps[j] - int(min_age_s * NS)]
     if old.size == 0:
         return None
@@ -129,15 +157,12 @@ def drive_with_loop_closures(backend: PoseGraphBackend, run: Run, every: int = 4
         assert outcome.accepted, outcome
         accepted += 1
         if optimise and backend.optimization_due():
-            job = backend.start_optimization()
-            # hold the snapshot a little so feeding always overlaps a run (carry-over is exercised)
-            time.sleep(0.02)
-            backend.finish_optimization(job, backend.run_job(job))
+            assert backend.optimize_pending() is not None
     return accepted
 
 
 def graph_state(backend: PoseGraphBackend):
-    g = backend.graph
+    g = backend.graph_copy()
     return (g.num_vertices, g.num_edges, g.rotations.copy(), g.translations.copy(), g.edge_i.copy(),
             g.edge_j.copy(), g.information.copy(), backend.statistics()["keyframes_pending"])
 
@@ -157,20 +182,22 @@ def test_first_odometry_is_the_fixed_gauge_keyframe():
     assert backend.current_pose() is None
     outcome = backend.add_odometry(START_NS, R, t)
     assert outcome.accepted and outcome.keyframes_sealed == 1
-    g = backend.graph
+    g = backend.graph_copy()
     assert g.num_vertices == 1 and g.fixed.tolist() == [True]
     np.testing.assert_allclose(g.rotations[0], R, atol=1e-12)
     np.testing.assert_allclose(g.translations[0], t)
-    R_mo, t_mo = backend.map_to_odom()
-    np.testing.assert_allclose(R_mo, np.eye(3), atol=1e-12)
-    np.testing.assert_allclose(t_mo, 0.0, atol=1e-12)
+    snapshot = backend.snapshot()
+    np.testing.assert_allclose(snapshot.map_R, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(snapshot.map_t, 0.0, atol=1e-12)
+    np.testing.assert_allclose(backend.current_pose().t, t)
+    assert not snapshot.translations.flags.writeable  # a snapshot is read-only
 
 
 @pytest.mark.parametrize("thresholds", [
-    dict(keyframe_distance_m=0.5, keyframe_angle_rad=0.0, keyframe_interval_ns=0),
-    dict(keyframe_distance_m=0.0, keyframe_angle_rad=0.2, keyframe_interval_ns=0),
-    dict(keyframe_distance_m=0.0, keyframe_angle_rad=0.0, keyframe_interval_ns=2 * NS),
-    dict(keyframe_distance_m=0.7, keyframe_angle_rad=0.3, keyframe_interval_ns=3 * NS),
+    dict(keyframe_distance_m=0.5, keyframe_angle_rad=0.0, keyframe_interval_s=0.0),
+    dict(keyframe_distance_m=0.0, keyframe_angle_rad=0.2, keyframe_interval_s=0.0),
+    dict(keyframe_distance_m=0.0, keyframe_angle_rad=0.0, keyframe_interval_s=2.0),
+    dict(keyframe_distance_m=0.7, keyframe_angle_rad=0.3, keyframe_interval_s=3.0),
 ])
 def test_keyframe_spacing_respects_thresholds(thresholds):
     n = 1200
@@ -178,10 +205,10 @@ def test_keyframe_spacing_respects_thresholds(thresholds):
     speed = np.clip(1.2 * np.sin(0.15 * time_s), 0.0, None)  # stops (speed 0) half the time
     yaw_rate = 0.6 * np.sin(0.4 * time_s) * (time_s % 30 < 22)
     run = body_velocity_run(speed, yaw_rate)
-    cfg = BackendConfig(seal_delay_ns=0, **thresholds)
+    cfg = BackendConfig(seal_delay_s=0.0, **thresholds)
     backend = PoseGraphBackend(cfg)
     feed(backend, run)
-    stamps, _, _ = backend.corrected_keyframes()
+    stamps, _, _ = corrected(backend)
     assert backend.statistics()["keyframes_pending"] == 0
     keys = np.searchsorted(run.stamps, stamps)
     np.testing.assert_array_equal(run.stamps[keys], stamps)
@@ -235,11 +262,11 @@ def test_out_of_order_and_invalid_odometry_is_rejected_and_counted():
 def test_odometry_edges_equal_relative_odometry_with_configured_information(model):
     run = circle_run(40.0, yaw_bias=0.002, sigma_t=0.01, sigma_r=0.002, seed=1)
     cfg = BackendConfig(odometry_noise_model=model, odometry_sigma_translation_m=(0.04, 0.03, 0.02),
-                        odometry_sigma_rotation_rad=(0.01, 0.02, 0.05), seal_delay_ns=0)
+                        odometry_sigma_rotation_rad=(0.01, 0.02, 0.05), seal_delay_s=0.0)
     backend = PoseGraphBackend(cfg)
     feed(backend, run)
-    g = backend.graph
-    stamps, _, _ = backend.corrected_keyframes()
+    g = backend.graph_copy()
+    stamps, _, _ = corrected(backend)
     keys = np.searchsorted(run.stamps, stamps)
     assert np.all(g.edge_kinds == EDGE_KIND_ODOMETRY) and g.num_edges == g.num_vertices - 1
     np.testing.assert_array_equal(g.edge_i, np.arange(g.num_edges))
@@ -271,11 +298,11 @@ def test_message_covariance_is_the_rotated_difference_of_cumulative_covariances(
     A = rng.normal(size=(6, 6))
     per_step = 1e-4 * (A @ A.T + np.eye(6))  # odom-frame axes, anisotropic, far above the floor
     cumulative = np.arange(n)[:, None, None] * per_step
-    cfg = BackendConfig(odometry_covariance_source="message", seal_delay_ns=0, keyframe_angle_rad=0.0)
+    cfg = BackendConfig(odometry_covariance_source="message", seal_delay_s=0.0, keyframe_angle_rad=0.0)
     backend = PoseGraphBackend(cfg)
     feed(backend, run, covariances=cumulative)
-    g = backend.graph
-    stamps, _, _ = backend.corrected_keyframes()
+    g = backend.graph_copy()
+    stamps, _, _ = corrected(backend)
     keys = np.searchsorted(run.stamps, stamps)
     assert g.num_edges >= 10
     B = np.zeros((6, 6))
@@ -290,13 +317,13 @@ def test_message_covariance_is_the_rotated_difference_of_cumulative_covariances(
     feed(backend, run, covariances=np.broadcast_to(per_step, (n, 6, 6)))
     floor = std_cov([cfg.odometry_message_floor_sigma_translation_m] * 3,
                     [cfg.odometry_message_floor_sigma_rotation_rad] * 3)
-    np.testing.assert_allclose(np.linalg.inv(backend.graph.information), np.broadcast_to(floor, (g.num_edges, 6, 6)),
-                               rtol=1e-8, atol=1e-18)
+    np.testing.assert_allclose(np.linalg.inv(backend.graph_copy().information),
+                               np.broadcast_to(floor, (g.num_edges, 6, 6)), rtol=1e-8, atol=1e-18)
 
     # messages without covariance: the config model, counted once per edge
     backend = PoseGraphBackend(cfg)
     feed(backend, run)
-    assert backend.statistics()["default_covariances_used"] == backend.graph.num_edges
+    assert backend.statistics()["default_covariances_used"] == backend.graph_copy().num_edges
 
 
 def test_loewner_max_is_above_both_and_keeps_a_dominating_covariance(rng):
@@ -318,12 +345,12 @@ def test_unmatched_and_invalid_loop_closures_are_rejected_counted_and_change_not
     # keyframes 5 s apart: a stamp half-way between two is 2.5 s from both, beyond the 1 s match window
     # (closer ones are matched with their offset compensated, see the compensation tests below)
     run = circle_run(30.2)
-    cfg = BackendConfig(odometry_buffer_duration_ns=5 * NS, seal_delay_ns=0, keyframe_distance_m=0.0,
-                        keyframe_angle_rad=0.0, keyframe_interval_ns=5 * NS)
+    cfg = BackendConfig(odometry_buffer_duration_s=5.0, seal_delay_s=0.0, keyframe_distance_m=0.0,
+                        keyframe_angle_rad=0.0, keyframe_interval_s=5.0)
     backend = PoseGraphBackend(cfg)
     assert backend.add_loop_closure(START_NS, START_NS + NS, np.eye(3), np.zeros(3)).reason == "no_odometry"
     feed(backend, run)
-    stamps, _, _ = backend.corrected_keyframes()
+    stamps, _, _ = corrected(backend)
     before = graph_state(backend)
     last = int(run.stamps[-1])
     mid_old = int(stamps[3] + stamps[4]) // 2  # between two old keyframes, far older than the buffer
@@ -363,18 +390,18 @@ def test_stamps_within_tolerance_match_the_nearest_keyframe_and_default_covarian
     offset is compensated) the edge is the true relative pose of the *keyframes* when the odometry
     is exact; the default covariance is used, counted, and grows by the odometry over the offsets."""
     run = circle_run(20.0)  # noise-free: odometry == ground truth
-    cfg = BackendConfig(seal_delay_ns=0)
+    cfg = BackendConfig(seal_delay_s=0.0)
     backend = PoseGraphBackend(cfg)
     feed(backend, run)
-    stamps, _, _ = backend.corrected_keyframes()
-    n_before = backend.graph.num_vertices
+    stamps, _, _ = corrected(backend)
+    n_before = backend.graph_copy().num_vertices
     off = cfg.stamp_tolerance_ns
     assert off == STEP_NS  # both stamps are odometry samples: the truth is known there exactly
     stamp_i, stamp_j = int(stamps[2]) + off, int(stamps[-2]) - off
     Z = gt_loop_closure(run, stamp_i, stamp_j)
     outcome = backend.add_loop_closure(stamp_i, stamp_j, *Z, None)
     assert outcome.accepted and outcome.keyframes_sealed == 0
-    g = backend.graph
+    g = backend.graph_copy()
     assert g.num_vertices == n_before and g.edge_kinds[-1] == EDGE_KIND_LOOP_CLOSURE
     assert (g.edge_i[-1], g.edge_j[-1]) == (2, n_before - 2)
     R_true, t_true = gt_loop_closure(run, int(stamps[2]), int(stamps[-2]))
@@ -402,14 +429,14 @@ def test_keyframe_inserted_from_buffered_odometry_splits_nothing():
     run = body_velocity_run(np.zeros(n - 1), np.full(n - 1, 0.5))
     run.odom_t = np.outer(np.arange(n) / RATE_HZ, [0.8, 0.3, 0.05])
     run.gt_t = run.odom_t
-    cfg = BackendConfig(seal_delay_ns=3 * NS, keyframe_angle_rad=0.0, keyframe_interval_ns=0,
+    cfg = BackendConfig(seal_delay_s=3.0, keyframe_angle_rad=0.0, keyframe_interval_s=0.0,
                         keyframe_distance_m=0.4)
     backend = PoseGraphBackend(cfg)
     feed(backend, run)
     stats = backend.statistics()
     assert stats["keyframes_pending"] >= 3
     pending_before = stats["keyframes_pending"]
-    sealed_stamps, _, _ = backend.corrected_keyframes()
+    sealed_stamps, _, _ = corrected(backend)
     # a stamp strictly between two odometry samples, inside the pending window, far from every keyframe
     k = n - 12
     stamp_j = int(run.stamps[k]) + STEP_NS // 2
@@ -417,8 +444,8 @@ def test_keyframe_inserted_from_buffered_odometry_splits_nothing():
     t_true = (stamp_j - START_NS) / NS * np.array([0.8, 0.3, 0.05])
     outcome = backend.add_loop_closure(int(sealed_stamps[0]), stamp_j, np.eye(3), np.zeros(3), LOOP_COV)
     assert outcome.accepted and outcome.keyframes_sealed >= 1
-    stamps, R, t = backend.corrected_keyframes()
-    g = backend.graph
+    stamps, R, t = corrected(backend)
+    g = backend.graph_copy()
     v = int(np.flatnonzero(stamps == stamp_j)[0])
     assert v == g.num_vertices - 1  # sealed up to the inserted keyframe, in stamp order
     np.testing.assert_allclose(R[v], R_true, atol=1e-9)
@@ -437,8 +464,8 @@ def test_keyframe_inserted_from_buffered_odometry_splits_nothing():
     for m in range(n, n + 80):  # the remaining pending keyframes seal after the inserted one
         t_m = m / RATE_HZ * np.array([0.8, 0.3, 0.05])
         backend.add_odometry(START_NS + m * STEP_NS, rz(0.5 * m / RATE_HZ), t_m)
-    stamps, R, t = backend.corrected_keyframes()
-    g = backend.graph
+    stamps, R, t = corrected(backend)
+    g = backend.graph_copy()
     assert np.all(np.diff(stamps) > 0)
     odo = g.edge_kinds == EDGE_KIND_ODOMETRY
     np.testing.assert_array_equal(g.edge_j[odo] - g.edge_i[odo], 1)
@@ -457,12 +484,12 @@ def test_keyframe_inserted_from_buffered_odometry_splits_nothing():
 def test_insertion_just_after_the_newest_odometry_uses_the_newest_sample():
     run = circle_run(10.0)
     backend = PoseGraphBackend(BackendConfig(keyframe_distance_m=100.0, keyframe_angle_rad=0.0,
-                                             keyframe_interval_ns=0))
+                                             keyframe_interval_s=0.0))
     feed(backend, run)
     last = int(run.stamps[-1])
     outcome = backend.add_loop_closure(START_NS, last + 30_000_000, np.eye(3), np.zeros(3), LOOP_COV)
     assert outcome.accepted
-    stamps, R, t = backend.corrected_keyframes()
+    stamps, R, t = corrected(backend)
     assert stamps.tolist() == [START_NS, last]
     np.testing.assert_allclose(t[1], run.odom_t[-1], atol=1e-12)
     np.testing.assert_allclose(R[1], run.odom_R[-1], atol=1e-12)
@@ -491,16 +518,16 @@ def test_an_old_stamp_between_keyframes_is_compensated_to_the_true_keyframe_rela
     tolerance, inside the match window): with ground-truth odometry the edge is the true relative pose
     of the two keyframes, whichever side of its keyframe each stamp is on."""
     run = circle_run(60.0, radius=6.0)  # noise-free odometry == ground truth; a gentle z wave too
-    cfg = BackendConfig(seal_delay_ns=0, keyframe_distance_m=0.8, keyframe_angle_rad=0.0, keyframe_interval_ns=0)
+    cfg = BackendConfig(seal_delay_s=0.0, keyframe_distance_m=0.8, keyframe_angle_rad=0.0, keyframe_interval_s=0.0)
     backend = PoseGraphBackend(cfg)
     feed(backend, run)
-    stamps, _, _ = backend.corrected_keyframes()
+    stamps, _, _ = corrected(backend)
     k_i, k_j = 5, len(stamps) - 8
     stamp_i, stamp_j = int(stamps[k_i]) + offsets[0] * STEP_NS, int(stamps[k_j]) + offsets[1] * STEP_NS
     assert all(cfg.stamp_tolerance_ns < abs(o) * STEP_NS <= cfg.loop_closure_match_window_ns for o in offsets)
     outcome = backend.add_loop_closure(stamp_i, stamp_j, *gt_loop_closure(run, stamp_i, stamp_j), LOOP_COV)
     assert outcome.accepted, outcome
-    g = backend.graph
+    g = backend.graph_copy()
     assert (g.edge_i[-1], g.edge_j[-1]) == (k_i, k_j) and g.num_vertices == len(stamps)
     R_true, t_true = gt_loop_closure(run, int(stamps[k_i]), int(stamps[k_j]))
     np.testing.assert_allclose(g.measurement_rotations[-1], R_true, atol=1e-9)
@@ -520,15 +547,15 @@ def test_compensation_between_samples_is_exact_where_the_interpolation_is():
         s = (stamp - START_NS) / NS
         return rz(0.4 * s), s * np.array([0.8, 0.3, 0.05])
 
-    backend = PoseGraphBackend(BackendConfig(seal_delay_ns=0, keyframe_angle_rad=0.0, keyframe_interval_ns=0,
+    backend = PoseGraphBackend(BackendConfig(seal_delay_s=0.0, keyframe_angle_rad=0.0, keyframe_interval_s=0.0,
                                              keyframe_distance_m=0.7))
     feed(backend, run)
-    stamps, _, _ = backend.corrected_keyframes()
+    stamps, _, _ = corrected(backend)
     stamp_i = int(stamps[3]) - 3 * STEP_NS - STEP_NS // 3
     stamp_j = int(stamps[-4]) + 5 * STEP_NS + STEP_NS // 2
     assert backend.add_loop_closure(stamp_i, stamp_j, *se3.relative(*truth(stamp_i), *truth(stamp_j)),
                                     LOOP_COV).accepted
-    g = backend.graph
+    g = backend.graph_copy()
     assert (g.edge_i[-1], g.edge_j[-1]) == (3, len(stamps) - 4)
     R_true, t_true = se3.relative(*truth(int(stamps[3])), *truth(int(stamps[-4])))
     np.testing.assert_allclose(g.measurement_rotations[-1], R_true, atol=1e-9)
@@ -571,11 +598,11 @@ def test_message_covariance_source_compensates_with_the_cumulative_covariances()
     run = body_velocity_run(np.full(n - 1, 1.0), np.full(n - 1, 0.05))
     per_step = np.diag([4e-6, 1e-6, 1e-6, 1e-8, 1e-8, 4e-8])  # odom-frame axes, anisotropic
     cumulative = np.arange(n)[:, None, None] * per_step
-    cfg = BackendConfig(odometry_covariance_source="message", seal_delay_ns=0, keyframe_distance_m=1.0,
-                        keyframe_angle_rad=0.0, keyframe_interval_ns=0)
+    cfg = BackendConfig(odometry_covariance_source="message", seal_delay_s=0.0, keyframe_distance_m=1.0,
+                        keyframe_angle_rad=0.0, keyframe_interval_s=0.0)
     backend = PoseGraphBackend(cfg)
     feed(backend, run, covariances=cumulative)
-    stamps, _, _ = backend.corrected_keyframes()
+    stamps, _, _ = corrected(backend)
     stamp_i, stamp_j = int(stamps[2]) + 6 * STEP_NS, int(stamps[-3]) - 7 * STEP_NS
     Z = gt_loop_closure(run, stamp_i, stamp_j)
     assert backend.add_loop_closure(stamp_i, stamp_j, *Z, LOOP_COV).accepted
@@ -590,18 +617,18 @@ def test_message_covariance_source_compensates_with_the_cumulative_covariances()
                 loewner_max(B @ (cumulative[b] - cumulative[a]) @ B.T, floor))
 
     _, _, expected = compensate_loop_closure(*Z, LOOP_COV, forward(i, i_off), forward(j_off, j))
-    np.testing.assert_allclose(np.linalg.inv(backend.graph.information[-1]), expected, rtol=1e-8, atol=1e-18)
+    np.testing.assert_allclose(np.linalg.inv(backend.graph_copy().information[-1]), expected, rtol=1e-8, atol=1e-18)
     assert backend.statistics()["default_covariances_used"] == 0
 
 
 def test_stamps_outside_the_bounded_odometry_history():
     run = circle_run(40.0)
-    cfg = BackendConfig(seal_delay_ns=0, odometry_buffer_max_samples=50, odometry_history_max_samples=200)
+    cfg = BackendConfig(seal_delay_s=0.0, odometry_buffer_max_samples=50, odometry_history_max_samples=200)
     backend = PoseGraphBackend(cfg)
     feed(backend, run)
     stats = backend.statistics()
     assert stats["odometry_history_samples"] <= 200 and stats["odometry_history_dropped"] >= len(run.stamps) - 200
-    stamps, _, _ = backend.corrected_keyframes()
+    stamps, _, _ = corrected(backend)
     last = int(stamps[-1])
     # near an old keyframe, within the tolerance: matched, but no odometry is left there to compensate
     outcome = backend.add_loop_closure(int(stamps[1]) + STEP_NS, last, np.eye(3), np.zeros(3), LOOP_COV)
@@ -705,7 +732,7 @@ def compensation_ab(drive: Drive) -> dict:
             assert backend.add_loop_closure(*event[1:]).accepted
             sent.append(event[1:])
     g = backend.graph_copy()
-    stamps, _, _ = backend.corrected_keyframes()
+    stamps, _, _ = corrected(backend)
     _, gt_R, gt_t = trajectory_at(stamps, drive.gt_stamps, drive.gt_R, drive.gt_t)
     loops = np.flatnonzero(g.edge_kinds == EDGE_KIND_LOOP_CLOSURE)
     assert len(loops) == len(sent)
@@ -730,7 +757,7 @@ def compensation_ab(drive: Drive) -> dict:
         assert result.status == "converged", result.message
         return absolute_trajectory_error(result.rotations, result.translations, gt_R, gt_t).position_rmse_m
 
-    _, odom_R, odom_t = backend.odometry_keyframes()
+    _, odom_R, odom_t = raw_odometry(backend)
     everything = np.ones(len(loops), dtype=bool)
     return {
         "stats": backend.statistics(), "offsets_ns": offsets, "exact_match_accepted": exact_match_accepted,
@@ -779,8 +806,8 @@ def test_simulated_drives_compensation_beats_exact_stamp_matching(seed):
 # ---------------------------------------------------------------------------------------- optimisation
 
 
-def keyframe_ate(backend: PoseGraphBackend, run: Run, corrected: bool) -> float:
-    stamps, R, t = backend.corrected_keyframes() if corrected else backend.odometry_keyframes()
+def keyframe_ate(backend: PoseGraphBackend, run: Run, optimised: bool) -> float:
+    stamps, R, t = corrected(backend) if optimised else raw_odometry(backend)
     idx = np.searchsorted(run.stamps, stamps)
     np.testing.assert_array_equal(run.stamps[idx], stamps)
     return absolute_trajectory_error(R, t, run.gt_R[idx], run.gt_t[idx]).position_rmse_m
@@ -795,20 +822,20 @@ def test_loop_closures_and_optimisation_at_least_halve_the_ate():
     assert accepted >= 5 and stats["loop_closures_accepted"] == accepted
     assert stats["optimizations"] == accepted and stats["optimizations_fatal"] == 0
     assert stats["keyframes_inserted"] >= 1
-    ate_odometry = keyframe_ate(backend, run, corrected=False)
-    ate_optimised = keyframe_ate(backend, run, corrected=True)
+    ate_odometry = keyframe_ate(backend, run, optimised=False)
+    ate_optimised = keyframe_ate(backend, run, optimised=True)
     assert ate_odometry > 0.5, "the test needs drift to correct"
     assert ate_optimised <= 0.5 * ate_odometry, (ate_odometry, ate_optimised)
     for record in backend.optimization_history():
         assert record["applied"] and record["final_chi2"] < record["initial_chi2"]
     assert stats["last_final_chi2"] == backend.optimization_history()[-1]["final_chi2"]
     # the current pose is the latest odometry moved by map_to_odom, which the last keyframe defines
-    stamp, R_cur, t_cur = backend.current_pose()
-    R_mo, t_mo = backend.map_to_odom()
+    current = backend.current_pose()
+    stamp, R_cur, t_cur, R_mo, t_mo = current.stamp_ns, current.R, current.t, current.map_R, current.map_t
     np.testing.assert_allclose(R_cur, R_mo @ run.odom_R[-1], atol=1e-12)
     np.testing.assert_allclose(t_cur, R_mo @ run.odom_t[-1] + t_mo, atol=1e-12)
-    _, R_kf, t_kf = backend.corrected_keyframes()
-    _, R_od, t_od = backend.odometry_keyframes()
+    _, R_kf, t_kf = corrected(backend)
+    _, R_od, t_od = raw_odometry(backend)
     np.testing.assert_allclose(R_mo @ R_od[-1], R_kf[-1], atol=1e-12)
     np.testing.assert_allclose(R_mo @ t_od[-1] + t_mo, t_kf[-1], atol=1e-12)
     assert stamp == run.stamps[-1]
@@ -816,7 +843,7 @@ def test_loop_closures_and_optimisation_at_least_halve_the_ate():
 
 def loop_closing_prefix(run: Run, backend: PoseGraphBackend, stop: int) -> None:
     feed(backend, run, 0, stop)
-    stamps, _, _ = backend.corrected_keyframes()
+    stamps, _, _ = corrected(backend)
     stamp_j = int(run.stamps[stop - 1])
     R, t = gt_loop_closure(run, int(stamps[1]), stamp_j)
     assert backend.add_loop_closure(int(stamps[1]), stamp_j, R, t, LOOP_COV).accepted
@@ -829,29 +856,34 @@ def test_keyframes_added_during_an_optimisation_are_carried_over_like_optimise_t
     loop_closing_prefix(run, during, stop)
     loop_closing_prefix(run, after, stop)
 
-    job = during.start_optimization()
-    assert job is not None and during.optimization_running
-    feed(during, run, stop)  # keyframes sealed while the job runs elsewhere
-    result = during.run_job(job)
-    record = during.finish_optimization(job, result)
-    assert record["applied"] and record["keyframes_carried_over"] > 10
+    def keyframes_sealed_while_running(job):
+        assert during.statistics()["optimization_running"]
+        feed(during, run, stop)
 
-    after.optimize_now(force=False)
+    intercept_next_run(during, during=keyframes_sealed_while_running)
+    optimised = during.optimize_pending()
+    assert optimised.applied and optimised.record["keyframes_carried_over"] > 10
+
+    after.optimize_pending(force=False)
     feed(after, run, stop)
 
-    s_d, R_d, t_d = during.corrected_keyframes()
-    s_a, R_a, t_a = after.corrected_keyframes()
+    s_d, R_d, t_d = corrected(during)
+    s_a, R_a, t_a = corrected(after)
     np.testing.assert_array_equal(s_d, s_a)
     np.testing.assert_allclose(R_d, R_a, atol=1e-9)
     np.testing.assert_allclose(t_d, t_a, atol=1e-9)
     # and explicitly: X_new = X*_a odom_a^-1 odom_new with a the snapshot's last keyframe
-    n = job.num_vertices
-    np.testing.assert_allclose(R_d[:n], result.rotations, atol=1e-12)
-    _, R_o, t_o = during.odometry_keyframes()
-    Rc, tc = se3.compose(result.rotations[n - 1], result.translations[n - 1], *se3.inverse(R_o[n - 1], t_o[n - 1]))
+    R_opt, t_opt = optimised.optimized
+    n = R_opt.shape[0]
+    assert n == optimised.record["keyframes"] == optimised.initial[0].shape[0]
+    np.testing.assert_allclose(R_d[:n], R_opt, atol=1e-12)
+    _, R_o, t_o = raw_odometry(during)
+    Rc, tc = se3.compose(R_opt[n - 1], t_opt[n - 1], *se3.inverse(R_o[n - 1], t_o[n - 1]))
     R_e, t_e = se3.compose(Rc, tc, R_o[n:], t_o[n:])
     np.testing.assert_allclose(R_d[n:], R_e, atol=1e-9)
     np.testing.assert_allclose(t_d[n:], t_e, atol=1e-9)
+    # the run's snapshot is the state it left: the carried-over keyframes in it
+    np.testing.assert_array_equal(optimised.snapshot.stamps, s_d)
 
 
 def test_loop_closures_during_a_run_are_coalesced_into_one_next_run():
@@ -860,29 +892,33 @@ def test_loop_closures_during_a_run_are_coalesced_into_one_next_run():
     backend = PoseGraphBackend()
     loop_closing_prefix(run, backend, stop)
     assert backend.optimization_due()
-    job1 = backend.start_optimization()
-    assert job1.loop_closures_coalesced == 1
-    assert not backend.optimization_due() and backend.start_optimization() is None
-    for j in (stop + 20, stop + 60):
-        feed(backend, run, stop, j + 1)
-        stop = j + 1
-        stamp_i = revisit_keyframe(backend, run, j)
-        R, t = gt_loop_closure(run, stamp_i, int(run.stamps[j]))
-        assert backend.add_loop_closure(stamp_i, int(run.stamps[j]), R, t, LOOP_COV).accepted
-    assert not backend.optimization_due()  # still running
-    backend.finish_optimization(job1, backend.run_job(job1))
+
+    def two_loop_closures_while_running(job):
+        nonlocal stop
+        assert job.loop_closures_coalesced == 1
+        assert not backend.optimization_due() and backend.optimize_pending(force=True) is None  # one at a time
+        for j in (stop + 20, stop + 60):
+            feed(backend, run, stop, j + 1)
+            stop = j + 1
+            stamp_i = revisit_keyframe(backend, run, j)
+            R, t = gt_loop_closure(run, stamp_i, int(run.stamps[j]))
+            assert backend.add_loop_closure(stamp_i, int(run.stamps[j]), R, t, LOOP_COV, arrival=j).accepted
+        assert not backend.optimization_due()  # still running
+
+    seen = intercept_next_run(backend, during=two_loop_closures_while_running)
+    first = backend.optimize_pending()
+    assert first.record["loop_closures_coalesced"] == 1 and first.arrivals == ()
     assert backend.optimization_due()
-    job2 = backend.start_optimization()
-    assert job2.loop_closures_coalesced == 2
-    assert np.count_nonzero(job2.graph.edge_kinds == EDGE_KIND_LOOP_CLOSURE) == 3
-    backend.finish_optimization(job2, backend.run_job(job2))
-    assert not backend.optimization_due() and backend.start_optimization() is None
+    second = backend.optimize_pending()
+    assert second.record["loop_closures_coalesced"] == 2
+    assert second.arrivals == (stop - 41, stop - 1)  # the tags given with them, in order
+    assert np.count_nonzero(second.edges[2] == EDGE_KIND_LOOP_CLOSURE) == 3
+    assert not backend.optimization_due() and backend.optimize_pending() is None
     assert backend.statistics()["optimizations"] == 2
-    with pytest.raises(PgoError):
-        backend.finish_optimization(job2, backend.run_job(job2))
-    backend.request_optimization()
-    assert backend.optimization_due()
-    assert backend.optimize_now(force=False)["loop_closures_coalesced"] == 0
+    job, result = seen[0]
+    with pytest.raises(PgoError):  # a job is finished once
+        backend._jobs.finish(job, result, backend._keyframes)
+    assert backend.optimize_pending(force=True).record["loop_closures_coalesced"] == 0
 
 
 def test_a_fatal_or_raising_optimisation_leaves_the_estimate_unchanged_and_is_counted(monkeypatch):
@@ -890,21 +926,23 @@ def test_a_fatal_or_raising_optimisation_leaves_the_estimate_unchanged_and_is_co
     backend = PoseGraphBackend()
     loop_closing_prefix(run, backend, int(52 * RATE_HZ))
     before = graph_state(backend)
-    job = backend.start_optimization()
-    fatal = replace(backend.run_job(job), status="fatal", message="synthetic failure")
-    assert not np.allclose(fatal.translations, job.translations)  # applying it would show
-    assert not backend.finish_optimization(job, fatal)["applied"]
+
+    def fatal(job, result):
+        assert not np.allclose(result.translations, job.translations)  # applying it would show
+        return replace(result, status="fatal", message="synthetic failure")
+
+    intercept_next_run(backend, result=fatal)
+    outcome = backend.optimize_pending()
+    assert not outcome.applied and outcome.record["message"] == "synthetic failure"
+    assert outcome.optimized is outcome.initial
     assert_same_state(before, graph_state(backend))
 
     def boom(*args, **kwargs):
         raise RuntimeError("solver exploded")
 
-    backend.request_optimization()
-    job = backend.start_optimization()
-    monkeypatch.setattr(backend._optimizer, "optimize", boom)
-    result = backend.run_job(job)
-    assert isinstance(result, OptimizationResult) and result.status == "fatal" and "exploded" in result.message
-    backend.finish_optimization(job, result)
+    monkeypatch.setattr(backend._jobs._optimizer, "optimize", boom)
+    record = backend.optimize_pending(force=True).record
+    assert record["status"] == "fatal" and "exploded" in record["message"] and not record["applied"]
     assert_same_state(before, graph_state(backend))
     stats = backend.statistics()
     assert stats["optimizations_fatal"] == 2 and stats["optimizations"] == 0
@@ -928,21 +966,19 @@ def test_thread_safety_smoke():
 
     def optimiser():
         while not done.is_set():
-            job = backend.start_optimization()
-            if job is None:
-                time.sleep(0.001)
-                continue
             # hold the snapshot a little so feeding always overlaps a run (carry-over is exercised)
-            time.sleep(0.02)
-            backend.finish_optimization(job, backend.run_job(job))
+            intercept_next_run(backend, during=lambda job: time.sleep(0.02))
+            if backend.optimize_pending() is None:
+                del backend._jobs.run
+                time.sleep(0.001)
 
     def reader():
         while not done.is_set():
             backend.statistics()
-            stamps, R, t = backend.corrected_keyframes()
-            assert stamps.shape[0] == R.shape[0] == t.shape[0]
+            snapshot = backend.snapshot()
+            assert snapshot.stamps.shape[0] == snapshot.rotations.shape[0] == snapshot.odometry_translations.shape[0]
+            assert snapshot.edge_i.shape == snapshot.edge_in_use.shape
             backend.current_pose()
-            backend.edge_segments()
 
     threads = [threading.Thread(target=guarded(f)) for f in (optimiser, reader)]
     for th in threads:
@@ -955,9 +991,9 @@ def test_thread_safety_smoke():
         for th in threads:
             th.join(10)
     assert not errors, errors
-    backend.optimize_now(force=True)
+    backend.optimize_pending(force=True)
     stats = backend.statistics()
-    g = backend.graph
+    g = backend.graph_copy()
     assert accepted >= 5 and stats["loop_closures_accepted"] == accepted == stats["loop_closure_edges"]
     assert stats["odometry_edges"] == g.num_vertices - 1 == stats["keyframes"] - 1
     assert stats["optimizations"] >= 2 and stats["optimizations_fatal"] == 0
@@ -975,9 +1011,11 @@ def test_save_tum_and_g2o_round_trip(tmp_path):
     run = circle_run(70.0, yaw_bias=4e-4, seed=8)
     backend = PoseGraphBackend()
     loop_closing_prefix(run, backend, int(52 * RATE_HZ))
-    backend.optimize_now()
-    stamps, R, t = backend.corrected_keyframes()
-    rows = np.loadtxt(backend.save_tum(tmp_path / "traj.tum"), dtype=str)
+    backend.optimize_pending(force=True)
+    stamps, R, t = corrected(backend)
+    saved = backend.save(tmp_path / "out")
+    assert (saved.g2o_path.name, saved.tum_path.name) == ("graph.g2o", "trajectory.tum")
+    rows = np.loadtxt(saved.tum_path, dtype=str)
     assert rows.shape == (stamps.size, 8)
     parsed_ns = [int(s.split(".")[0]) * NS + int(s.split(".")[1]) for s in rows[:, 0]]
     assert parsed_ns == stamps.tolist()
@@ -985,8 +1023,11 @@ def test_save_tum_and_g2o_round_trip(tmp_path):
     np.testing.assert_allclose(values[:, :3], t, atol=1e-8)
     np.testing.assert_allclose(Rotation.from_quat(values[:, 3:]).as_matrix(), R, atol=1e-7)
 
-    graph = read_g2o(backend.to_g2o(tmp_path / "graph.g2o"))
-    live = backend.graph
+    graph = read_g2o(saved.g2o_path)
+    live = backend.graph_copy()
+    assert (saved.vertices, saved.edges, saved.edges_in_use) == (live.num_vertices, live.num_edges, live.num_edges)
+    assert str(saved) == f"wrote {saved.g2o_path} ({live.num_vertices} vertices, {live.num_edges} edges) and " \
+                         f"{saved.tum_path}"
     assert (graph.num_vertices, graph.num_edges) == (live.num_vertices, live.num_edges)
     np.testing.assert_allclose(graph.translations, live.translations, atol=1e-12)
     np.testing.assert_allclose(graph.information, live.information, rtol=1e-12)
@@ -994,15 +1035,15 @@ def test_save_tum_and_g2o_round_trip(tmp_path):
 
 
 @pytest.mark.parametrize("change", [
-    dict(keyframe_distance_m=0.0, keyframe_angle_rad=0.0, keyframe_interval_ns=0),
-    dict(stamp_tolerance_ns=-1),
+    dict(keyframe_distance_m=0.0, keyframe_angle_rad=0.0, keyframe_interval_s=0.0),
+    dict(stamp_tolerance_s=-1e-9),
     dict(odometry_covariance_source="imu"),
     dict(odometry_noise_model="quadratic"),
     dict(odometry_sigma_translation_m=(0.1, 0.0, 0.1)),
     dict(loop_closures_per_optimization=0),
-    dict(solver_error="huber"),
+    dict(error_function="huber"),
     dict(epsilon=0.0),
-    dict(loop_closure_match_window_ns=10_000_000),  # below the tolerance
+    dict(loop_closure_match_window_s=0.01),  # below the tolerance
     dict(odometry_history_max_samples=100),  # below the insertion window's 2000
 ])
 def test_invalid_config_is_refused(change):
@@ -1017,10 +1058,16 @@ def test_gated_run_skips_the_plain_rerun_only_where_the_kernel_is_flat(kernel):
     run = circle_run(120.0, sigma_t=0.002, sigma_r=0.001, seed=3)
     backend = PoseGraphBackend(BackendConfig(robust_kernel=kernel))
     assert drive_with_loop_closures(backend, run, optimise=False) > 0
-    job = backend.start_optimization(force=True)
-    robust_alone = Optimizer(backend.config.solver_options()).optimize(job.graph.copy(), job.rotations,
-                                                                        job.translations)
-    result = backend.run_job(job)
+    robust = []
+
+    def robust_alone_first(job):
+        robust.append(Optimizer(backend.config.solver_options()).optimize(job.graph.copy(), job.rotations,
+                                                                          job.translations))
+
+    seen = intercept_next_run(backend, during=robust_alone_first)
+    assert backend.optimize_pending(force=True) is not None
+    (job, result), = seen
+    robust_alone = robust[0]
     assert job.gate is not None and job.gate.rejected_indices.size == 0
     robust_chi2 = [it.chi2 for it in robust_alone.iterations]
     if kernel == "dcs":
@@ -1028,3 +1075,32 @@ def test_gated_run_skips_the_plain_rerun_only_where_the_kernel_is_flat(kernel):
     else:
         assert [it.chi2 for it in result.iterations][:len(robust_chi2)] == robust_chi2
         assert len(result.iterations) > len(robust_chi2)
+
+
+# ----------------------------------------------------------------------------------------------- checkpoints
+
+
+def test_a_version_1_checkpoint_loads_with_its_configuration_translated():
+    """Version 1 wrote the configuration with nanosecond fields and the old solver names; version 2 uses the
+    parameter names and units. A version 1 file still loads, to the same configuration and state."""
+    from pgo_chordal.backend.checkpoint_state import CHECKPOINT_VERSION
+
+    run = circle_run(70.0, yaw_bias=4e-4, seed=9)
+    cfg = BackendConfig(seal_delay_s=0.5, robust_delta=3.0, error_function="standard", solver="lm")
+    backend = PoseGraphBackend(cfg)
+    loop_closing_prefix(run, backend, int(52 * RATE_HZ))
+    arrays, meta = backend.checkpoint_state()
+    assert meta["version"] == CHECKPOINT_VERSION == 2 and meta["config"]["seal_delay_s"] == 0.5
+    old = dict(meta["config"])
+    for name in ("keyframe_interval", "seal_delay", "stamp_tolerance", "loop_closure_match_window",
+                 "odometry_buffer_duration"):
+        old[f"{name}_ns"] = int(round(old.pop(f"{name}_s") * NS))
+    old["solver_error"], old["solver_algorithm"] = old.pop("error_function"), old.pop("solver")
+    v1 = {**meta, "version": 1, "config": old}
+    restored = PoseGraphBackend.from_checkpoint(arrays, v1)
+    assert restored.config == cfg and restored.config_differences(v1) == []
+    np.testing.assert_array_equal(restored.snapshot().translations, backend.snapshot().translations)
+    default_delta = {**v1, "config": {**old, "robust_delta": None}}  # version 1's "kernel default"
+    assert PoseGraphBackend.from_checkpoint(arrays, default_delta).config.robust_delta == 0.0
+    with pytest.raises(PgoError, match="version 1 or 2"):
+        PoseGraphBackend.from_checkpoint(arrays, {**meta, "version": 3})

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from test_backend import bag_drive
 
-from pgo_chordal.backend.pose_graph_backend import PoseGraphBackend
+from pgo_chordal.backend import PoseGraphBackend
 from pgo_chordal.cli.replay import trajectory_at
 from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE
 from pgo_chordal.core.metrics import absolute_trajectory_error
@@ -45,9 +45,10 @@ def replay(path: Path, **overrides) -> tuple[PoseGraphBackend, float]:
             assert backend.add_odometry(*event[1:]).accepted
         else:
             assert backend.add_loop_closure(*event[1:]).accepted
-        backend.optimize_now(force=False)
-    backend.optimize_now(force=True)
-    stamps, R, t = backend.corrected_keyframes()
+        backend.optimize_pending(force=False)
+    backend.optimize_pending(force=True)
+    snapshot = backend.snapshot()
+    stamps, R, t = snapshot.stamps, snapshot.rotations, snapshot.translations
     _, gt_R, gt_t = trajectory_at(stamps, d.gt_stamps, d.gt_R, d.gt_t)
     return backend, absolute_trajectory_error(R, t, gt_R, gt_t).position_rmse_m
 
@@ -56,7 +57,7 @@ def wrong_loop_closure_edges(backend: PoseGraphBackend, path: Path) -> np.ndarra
     """Edge indices of the loop closures that are far from the truth (the bag's wrong ones)."""
     d = drive(path)
     g = backend.graph_copy()
-    stamps, _, _ = backend.corrected_keyframes()
+    stamps = backend.snapshot().stamps
     _, gt_R, gt_t = trajectory_at(stamps, d.gt_stamps, d.gt_R, d.gt_t)
     loops = np.flatnonzero(g.edge_kinds == EDGE_KIND_LOOP_CLOSURE)
     i, j = g.edge_i[loops], g.edge_j[loops]
@@ -89,7 +90,7 @@ def test_wrong_loop_closures_are_rejected_and_the_map_is_as_good_as_without_them
     assert ate_unprotected >= 3.0 * ate_clean  # the test bites: the wrong closures do wreck the plain map
     wrong = wrong_loop_closure_edges(robust, OUTLIER_BAG)
     assert wrong.size == 5
-    accepted = robust.edge_accepted()
+    accepted = robust.snapshot().edge_in_use
     assert not accepted[wrong].any()  # every wrong one disabled (weight 0) ...
     stats = robust.statistics()
     # ... and nearly every correct one kept (the gate rejects a correct one with probability <= 1%)
@@ -109,14 +110,14 @@ def test_rejections_survive_a_checkpoint_round_trip(runs):
     backend, _ = runs["outliers"]
     arrays, meta = backend.checkpoint_state()
     restored = PoseGraphBackend.from_checkpoint(arrays, meta)
-    np.testing.assert_array_equal(restored.edge_accepted(), backend.edge_accepted())
+    np.testing.assert_array_equal(restored.snapshot().edge_in_use, backend.snapshot().edge_in_use)
     assert restored.statistics()["loop_closures_rejected_by_reason"] == \
         backend.statistics()["loop_closures_rejected_by_reason"]
     # the restored solver mirror carries the weights: re-optimising changes nothing
-    before = restored.corrected_keyframes()[2]
-    record = restored.optimize_now(force=True)
+    before = restored.snapshot().translations
+    record = restored.optimize_pending(force=True).record
     assert record["applied"] and record["loop_closures_gated"] == 0
-    np.testing.assert_allclose(restored.corrected_keyframes()[2], before, atol=1e-3)  # metres if the weights were lost
+    np.testing.assert_allclose(restored.snapshot().translations, before, atol=1e-3)  # metres if the weights were lost
 
 
 def test_rejected_loop_closures_are_drawn_in_their_own_marker_namespace(runs):
@@ -125,9 +126,9 @@ def test_rejected_loop_closures_are_drawn_in_their_own_marker_namespace(runs):
     from pgo_chordal.backend.bookkeeping import diagnostic_values
 
     backend, _ = runs["outliers"]
-    _, R, t = backend.corrected_keyframes()
-    edge_i, edge_j, kinds = backend.edges()
-    accepted = backend.edge_accepted()
+    snapshot = backend.snapshot()
+    R, t = snapshot.rotations, snapshot.translations
+    edge_i, edge_j, kinds, accepted = snapshot.edge_i, snapshot.edge_j, snapshot.edge_kinds, snapshot.edge_in_use
     markers = {m.ns: m for m in graph_markers(R, t, edge_i, edge_j, kinds, "map", 0, accepted=accepted).markers}
     wrong = wrong_loop_closure_edges(backend, OUTLIER_BAG)
     drawn = np.array([[p.x, p.y, p.z] for p in markers["rejected_edges"].points]).reshape(-1, 2, 3)
@@ -146,9 +147,11 @@ def test_the_saved_graph_is_the_problem_the_backend_solved(runs, tmp_path):
     from pgo_chordal.io.g2o import DISABLED_EDGE_PREFIX, read_g2o
 
     backend, _ = runs["outliers"]
-    path = backend.to_g2o(tmp_path / "graph.g2o")
+    files = backend.save(tmp_path)
+    path = files.g2o_path
     graph, saved = backend.graph_copy(), read_g2o(path)
-    accepted = backend.edge_accepted()
+    accepted = backend.snapshot().edge_in_use
+    assert (files.edges, files.edges_in_use) == (graph.num_edges, int(accepted.sum()))
     assert (~accepted).sum() >= 5 and saved.num_edges == int(accepted.sum())
     np.testing.assert_array_equal(saved.edge_j, graph.ids[graph.edge_j[accepted]])
     assert standard_chi2(saved) == pytest.approx(standard_chi2(graph), rel=1e-12)

@@ -23,7 +23,7 @@ from conftest import private_ros_domain
 from rosbags.highlevel import AnyReader
 
 from msg_adapters.bag import read_bag
-from pgo_chordal.backend.pose_graph_backend import BackendConfig, PoseGraphBackend
+from pgo_chordal.backend import BackendConfig, PoseGraphBackend
 from pgo_chordal.cli.replay import NodeProcess, ReplayClient, header_stamp_ns, messages_after_checkpoint
 from pgo_chordal.core.errors import PgoError
 from pgo_chordal.io.checkpoint import read_checkpoint, write_checkpoint
@@ -134,7 +134,7 @@ def _feed(backend: PoseGraphBackend, events, optimise: bool = True) -> None:
         else:
             assert backend.add_loop_closure(*event[1:]).accepted
             if optimise and backend.optimization_due():
-                backend.optimize_now(force=False)
+                backend.optimize_pending(force=False)
 
 
 @pytest.fixture(scope="module")
@@ -163,7 +163,7 @@ def test_a_backend_resumed_from_a_checkpoint_file_continues_like_the_uninterrupt
     resumed = PoseGraphBackend.from_checkpoint(*read_checkpoint(tmp_path / "ckpt.npz"), cfg)
     assert resumed.config_differences(read_checkpoint(tmp_path / "ckpt.npz")[1]) == []
     _feed(resumed, tiny_events[cut:])
-    a, b = whole.graph, resumed.graph
+    a, b = whole.graph_copy(), resumed.graph_copy()
     assert (a.num_vertices, a.num_edges) == (b.num_vertices, b.num_edges)
     for name in ("edge_i", "edge_j", "measurement_rotations", "measurement_translations", "information",
                  "edge_kinds", "fixed"):
@@ -187,15 +187,23 @@ def test_a_job_running_at_checkpoint_time_is_run_again_after_resuming(tiny_event
     first = PoseGraphBackend(cfg)
     _feed(first, tiny_events[:cut - 1])
     assert first.add_loop_closure(*tiny_events[cut - 1][1:]).accepted
-    job = first.start_optimization()
-    assert job is not None and first.optimization_running
-    arrays, meta = first.checkpoint_state()  # taken while the job runs elsewhere
-    assert meta["loop_closures_pending"] == job.loop_closures_coalesced == 1
+    taken = []
+    original = first._jobs.run  # a test's view into the jobs module: checkpoint while the run is going
+
+    def checkpoint_while_running(job):
+        assert first.statistics()["optimization_running"]
+        taken.append(first.checkpoint_state())
+        return original(job)
+
+    first._jobs.run = checkpoint_while_running
+    running = first.optimize_pending()
+    arrays, meta = taken[0]
+    assert meta["loop_closures_pending"] == running.record["loop_closures_coalesced"] == 1
     resumed = PoseGraphBackend.from_checkpoint(arrays, meta, cfg)
     assert resumed.optimization_due()
-    record = resumed.optimize_now(force=False)
-    assert record["sequence"] == job.sequence
-    np.testing.assert_allclose(resumed.graph.translations, whole.graph.translations, atol=1e-9)
+    record = resumed.optimize_pending(force=False).record
+    assert record["sequence"] == running.record["sequence"]
+    np.testing.assert_allclose(resumed.snapshot().translations, whole.snapshot().translations, atol=1e-9)
 
 
 # ============================================================== pgo_node killed mid-replay, then resumed
@@ -330,6 +338,6 @@ def test_the_shutdown_checkpoint_is_the_final_state(crash):
     reference = crash["reference"]
     stats = backend.statistics()
     assert stats["keyframes"] == reference["keyframes"] and stats["optimizations"] == reference["optimizations"]
-    _, _, t = backend.corrected_keyframes()
+    t = backend.snapshot().translations
     np.testing.assert_allclose(t, np.array(reference["trajectory"]["optimized"])[:, :3], atol=1e-9)
     assert reference["checkpoints_written"] >= reference["keyframes"] // CHECKPOINT_EVERY

@@ -1,15 +1,18 @@
-"""The node's parameter table, config/pgo.yaml, its bookkeeping and the replay helpers (no DDS)."""
+"""The node's parameters (generated from the settings dataclasses), config/pgo.yaml, docs/ros_interface.md's
+parameter table, the node's bookkeeping and the replay helpers (no DDS)."""
 
 from __future__ import annotations
 
 import random
 import re
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
+from pgo_chordal.backend import NODE_EPSILON, BackendConfig
 from pgo_chordal.backend.bookkeeping import (
     LatencyTracker,
     WarningLimiter,
@@ -17,11 +20,12 @@ from pgo_chordal.backend.bookkeeping import (
     node_statistics,
     percentile,
 )
-from pgo_chordal.backend.pose_graph_backend import BackendConfig, interpolate_pose
+from pgo_chordal.backend.odometry_history import interpolate_pose
 from pgo_chordal.cli.replay import DOMAIN_RANGE, ros_environment, trajectory_at
 from pgo_chordal.core import se3
-from pgo_chordal.core.errors import PgoError
-from pgo_chordal.node.params import PARAMETERS, settings_from_values
+from pgo_chordal.core.errors import PgoError, Reason
+from pgo_chordal.core.information import DEFAULT_EPSILON
+from pgo_chordal.node.params import PARAMETERS, NodeSettings, parameter_table, settings_from_values
 
 REPO = Path(__file__).resolve().parents[2]
 YAML = REPO / "config" / "pgo.yaml"
@@ -39,6 +43,19 @@ def test_yaml_lists_every_parameter_with_its_default():
         assert values[spec.name] == spec.default, spec.name
         # same ROS type: a float default must be written as a float (rclpy types parameters by value)
         assert type(values[spec.name]) is type(spec.default), spec.name
+
+
+def test_yaml_values_are_the_defaults_of_the_config_dataclasses():
+    """Each key of config/pgo.yaml is a field of BackendConfig or NodeSettings, with the field's default as its
+    value; every such field is in the yaml."""
+    values = {k: v for k, v in yaml_parameters().items() if k != "use_sim_time"}
+    defaults = {f.name: f.default for cls in (BackendConfig, NodeSettings) for f in fields(cls) if f.name != "backend"}
+    assert sorted(values) == sorted(defaults)
+    for name, value in values.items():
+        default = defaults[name]
+        assert (tuple(value) if isinstance(value, list) else value) == default, name
+        assert type(value) is (list if isinstance(default, tuple) else type(default)), name
+    assert settings_from_values(values) == NodeSettings() and settings_from_values(values).backend == BackendConfig()
 
 
 def test_yaml_has_a_comment_before_every_parameter():
@@ -61,16 +78,19 @@ def test_settings_convert_seconds_and_keep_the_backend_fields():
     backend = settings.backend
     assert backend.stamp_tolerance_ns == 20_000_000 and backend.keyframe_interval_ns == 3_000_000_000
     assert backend.seal_delay_ns == 1_000_000_000
-    assert (backend.solver_error, backend.solver_algorithm, backend.max_iterations) == ("standard", "lm", 7)
+    assert (backend.error_function, backend.solver, backend.max_iterations) == ("standard", "lm", 7)
+    assert backend.keyframe_interval_s == 3.0 and isinstance(backend.keyframe_interval_s, float)
     assert backend.odometry_sigma_translation_m == (0.05, 0.05, 0.02)
     assert isinstance(settings.qos_depth, int) and isinstance(settings.path_publish_period_s, float)
 
 
-def test_yaml_defaults_differ_from_the_backend_defaults_only_where_tuned():
-    tuned = settings_from_values({}).backend
-    plain = BackendConfig()
-    differing = {name for name in vars(plain) if getattr(plain, name) != getattr(tuned, name)}
-    assert differing == {"keyframe_distance_m"}
+def test_the_node_defaults_are_the_config_defaults_defined_once():
+    assert settings_from_values({}) == NodeSettings()
+    assert settings_from_values({}).backend == BackendConfig()
+    assert BackendConfig().keyframe_distance_m == 0.3  # the node's tuned value, which stays its behaviour
+    # the node's epsilon is its own (backend.config says why), the library's stays 0.1
+    assert BackendConfig().epsilon == NODE_EPSILON == 1e-6 and DEFAULT_EPSILON == 0.1
+    assert BackendConfig().solver_options().robust_delta is None  # robust_delta 0: the kernel's default
 
 
 @pytest.mark.parametrize("bad", [{"log_backend": "files"}, {"solver": "newton"}, {"no_such_parameter": 1},
@@ -101,16 +121,11 @@ def test_warning_limiter_is_per_key_and_reports_what_it_suppressed():
     assert WarningLimiter(0.0).check("a", 0.0) == (True, 0)
 
 
-def test_latency_tracker_assigns_arrivals_to_the_job_that_includes_them():
+def test_latency_tracker_records_publication_minus_arrival():
+    """Which arrivals a published path covers is the back-end's to say (``OptimizationRun.arrivals``,
+    test_backend's coalescing test); the tracker records the differences."""
     tracker = LatencyTracker()
-    tracker.loop_closure_accepted(1.0)
-    tracker.loop_closure_accepted(2.0)
-    first = tracker.take_for_job()
-    tracker.loop_closure_accepted(3.0)  # arrives while the first job runs: waits for the next one
-    assert tracker.published(first, 4.0) == [3.0, 2.0]
-    second = tracker.take_for_job()
-    tracker.give_back(second)  # that job did not start
-    assert tracker.take_for_job() == [3.0]
+    assert tracker.published([1.0, 2.0], 4.0) == [3.0, 2.0]
     tracker.published([3.0], 3.5)
     summary = tracker.summary()
     assert summary["latency_seconds"] == [3.0, 2.0, 0.5]
@@ -128,6 +143,7 @@ def test_statistics_merge_validation_and_backend_reasons():
               "rejected": {"odometry": {"non_finite": 1}, "loop_closure": {"non_finite": 2, "bad_frame_id": 1}},
               "all_zero_covariance": {"loop_closure": 1}, "taken": 15}
     stats = node_statistics(backend, inputs, LatencyTracker().summary(), idle=True)
+    assert Reason.UNMATCHED_STAMP_I in stats["loop_closures_rejected_by_reason"]  # one vocabulary: the keys
     assert stats["loop_closures_rejected_by_reason"] == {"bad_frame_id": 1, "non_finite": 3, "unmatched_stamp_i": 1}
     assert stats["loop_closures_rejected"] == 5 and stats["odometry_rejected"] == 3
     assert stats["loop_closures_received"] == 5 and stats["input_messages_taken"] == 15
@@ -169,6 +185,7 @@ def test_ros_environment_keeps_a_set_domain_and_draws_a_private_one_otherwise():
 
 def test_the_interface_document_lists_every_parameter_with_its_default():
     text = (REPO / "docs" / "ros_interface.md").read_text()
+    assert parameter_table() in text, "regenerate docs/ros_interface.md's table with node.params.parameter_table()"
     for spec in PARAMETERS:
         default = str(spec.default).lower() if isinstance(spec.default, bool) else spec.default
         default = '""' if default == "" else default  # (not `or`: a 0.0 default is written 0.0)

@@ -1,0 +1,176 @@
+"""The back-end's settings, :class:`BackendConfig`: the one place a back-end default is defined.
+
+Each field is a node parameter of the same name (:func:`~pgo_chordal.backend.parameters.setting`:
+default, description, choices, bounds), in the parameter's units: metres, radians and **seconds**.
+The back-end works in integer nanoseconds (docs/design.md §5.1); the ``*_ns`` properties are the
+one conversion. The defaults are the node's (config/pgo.yaml lists them), tuned for the sample bags:
+20 Hz odometry, loop closures between odometry-sample stamps, so keyframes every 0.3 m and a stamp
+tolerance of one odometry period.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pgo_chordal.backend.parameters import check_fields, setting
+from pgo_chordal.core.consistency import DEFAULT_MAX_RATIO, DEFAULT_QUANTILE, GateOptions
+from pgo_chordal.core.errors import PgoError, SolverError
+from pgo_chordal.core.robust import KERNELS
+from pgo_chordal.core.solver import ALGORITHMS, ERRORS, SolverOptions
+
+__all__ = ["COVARIANCE_SOURCES", "NODE_EPSILON", "NOISE_MODELS", "NS_PER_S", "BackendConfig", "seconds_to_ns"]
+
+COVARIANCE_SOURCES = ("config", "message")
+NOISE_MODELS = ("fixed", "distance")
+NS_PER_S = 1_000_000_000
+
+# The node's epsilon is not the library's (pgo_chordal.core.information.DEFAULT_EPSILON, 0.1, the
+# paper's value for isotropic benchmark noise, which `pgo-chordal optimize` keeps). The node's inputs
+# are anisotropic, centimetre / sub-degree odometry: with 0.1 every singular value of such an edge's
+# 12-D covariance is below the floor, every edge gets ~10 I, and the robust kernel cannot tell a wrong
+# loop closure from bent odometry (garage_outliers.mcap: ATE 4.4 m with 0.1, 0.20 m with 1e-6). 1e-6 is
+# the paper's value for anisotropic noise (Section V-E).
+NODE_EPSILON = 1e-6
+
+
+def seconds_to_ns(seconds: float) -> int:
+    """Integer nanoseconds of a duration in seconds (rounded)."""
+    return int(round(float(seconds) * NS_PER_S))
+
+
+def _nanoseconds(name: str) -> property:
+    return property(lambda self: seconds_to_ns(getattr(self, name)),
+                    doc=f"``{name}`` in integer nanoseconds.")
+
+
+_K, _S, _C, _L = "keyframes", "stamp matching", "odometry edge covariance", "loop closures"
+_SOLVER, _WRONG = "solver", "wrong loop closures"
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Every tunable of the back-end (module docstring). :meth:`validate` checks them."""
+
+    # -- keyframe policy: a new keyframe when ANY threshold is reached since the latest keyframe (§5.2)
+    keyframe_distance_m: float = setting(
+        0.3, "New keyframe after this travelled odometry path length [m]; 0 disables.", group=_K, minimum=0)
+    keyframe_angle_rad: float = setting(
+        0.26, "New keyframe after this odometry rotation angle [rad]; 0 disables.", group=_K, minimum=0)
+    keyframe_interval_s: float = setting(
+        5.0, "New keyframe after this time [s] (a stationary robot); 0 disables.", group=_K, minimum=0)
+    seal_delay_s: float = setting(
+        1.0, "A keyframe stays pending this long [s] before it joins the graph; loop-closure stamps in this window "
+        "can still insert keyframes exactly. Set it above the loop-closure front-end's latency.", group=_K, minimum=0)
+
+    # -- odometry history and loop-closure stamp matching (§5.3)
+    stamp_tolerance_s: float = setting(
+        0.05, "A loop-closure stamp takes the nearest keyframe at most this far away [s]; else a stamp in the "
+        "pending window inserts a keyframe; the odometry at a stamp needs a sample this close.", group=_S, minimum=0)
+    loop_closure_match_window_s: float = setting(
+        1.0, "Older loop-closure stamps (no insertion possible) match the nearest keyframe at most this far away "
+        "[s]; the offset is compensated with the odometry between them (>= stamp_tolerance_s).", group=_S)
+    odometry_buffer_duration_s: float = setting(
+        10.0, "Keyframe insertion uses odometry at most this old, back from the newest sample [s] "
+        "(>= seal_delay_s).", group=_S, minimum=0)
+    odometry_buffer_max_samples: int = setting(
+        2000, "Keyframe insertion uses at most this many of the newest odometry samples.", group=_S, minimum=2)
+    odometry_history_max_samples: int = setting(
+        360000, "Odometry samples kept for stamp offset compensation (112 bytes each; 360000 = 5 h at 20 Hz, "
+        "40 MB).", group=_S)
+
+    # -- odometry edge covariance (§5.4)
+    odometry_covariance_source: str = setting(
+        "config", "'config': the noise model below; 'message': from the Odometry messages' cumulative covariances "
+        "(difference of the two keyframes' covariances rotated into the earlier frame, floored).", group=_C,
+        choices=COVARIANCE_SOURCES)
+    odometry_noise_model: str = setting(
+        "distance", "'fixed': the sigmas are per edge; 'distance': per sqrt(metre) of travelled path (random "
+        "walk).", group=_C, choices=NOISE_MODELS)
+    odometry_sigma_translation_m: tuple[float, float, float] = setting(
+        (0.05, 0.05, 0.02), "Odometry sigma of x, y, z (base frame) [m].", group=_C)
+    odometry_sigma_rotation_rad: tuple[float, float, float] = setting(
+        (0.01, 0.01, 0.03), "Odometry sigma of roll, pitch, yaw [rad].", group=_C)
+    odometry_distance_floor_m: float = setting(
+        0.1, "'distance' model: an edge counts as at least this long [m].", group=_C, above=0)
+    odometry_message_floor_sigma_translation_m: float = setting(
+        0.001, "'message' source: lower bound (Loewner order) of an edge's translation sigma [m].", group=_C, above=0)
+    odometry_message_floor_sigma_rotation_rad: float = setting(
+        0.001, "'message' source: lower bound (Loewner order) of an edge's rotation sigma [rad].", group=_C, above=0)
+
+    # -- loop closures
+    loop_closure_sigma_translation_m: tuple[float, float, float] = setting(
+        (0.1, 0.1, 0.1), "Default covariance of a loop closure whose covariance is all zero: sigma of x, y, z [m].",
+        group=_L)
+    loop_closure_sigma_rotation_rad: tuple[float, float, float] = setting(
+        (0.05, 0.05, 0.05), "Default covariance of a loop closure whose covariance is all zero: sigma of roll, "
+        "pitch, yaw [rad].", group=_L)
+    loop_closures_per_optimization: int = setting(
+        1, "Accepted loop closures that make an optimisation due.", group=_L, minimum=1)
+
+    # -- solver (pgo_chordal.core.solver)
+    error_function: str = setting("chordal", "Error function of the optimiser.", group=_SOLVER, choices=ERRORS)
+    solver: str = setting("gn", "Gauss-Newton ('gn') or Levenberg-Marquardt ('lm').", group=_SOLVER,
+                          choices=ALGORITHMS)
+    max_iterations: int = setting(20, "Maximum iterations of one optimisation.", group=_SOLVER)
+    epsilon: float = setting(
+        NODE_EPSILON, "Singular-value floor of the 12-D information projection (paper V-E; 1e-6 for anisotropic "
+        "noise: with 0.1 the robust kernel cannot single out wrong loop closures).", group=_SOLVER)
+
+    # -- wrong loop closures (pgo_chordal.core.robust, pgo_chordal.core.consistency; §5.6)
+    robust_kernel: str = setting(
+        "dcs", "Robust kernel on the loop closures (dynamic covariance scaling, Huber, Cauchy or none).",
+        group=_WRONG, choices=KERNELS)
+    robust_delta: float = setting(
+        0.0, "Kernel width (Huber/Cauchy: residual norm; DCS: phi, a chi2 value); 0 = the kernel's default "
+        "(95% chi2 quantile, 6 dof: 12.59, or its square root).", group=_WRONG, minimum=0)
+    consistency_gate: bool = setting(
+        True, "Reject a new loop closure whose normalised residual after the robust optimisation exceeds "
+        "gate_max_ratio (weight 0, counted as inconsistent), then re-optimise without it.", group=_WRONG)
+    gate_quantile: float = setting(
+        DEFAULT_QUANTILE, "Chi2 (6 dof) quantile the gate normalises a loop closure's residual by.", group=_WRONG)
+    gate_max_ratio: float = setting(
+        DEFAULT_MAX_RATIO, "A new loop closure is rejected when its residual exceeds this times the quantile.",
+        group=_WRONG)
+
+    keyframe_interval_ns = _nanoseconds("keyframe_interval_s")
+    seal_delay_ns = _nanoseconds("seal_delay_s")
+    stamp_tolerance_ns = _nanoseconds("stamp_tolerance_s")
+    loop_closure_match_window_ns = _nanoseconds("loop_closure_match_window_s")
+    odometry_buffer_duration_ns = _nanoseconds("odometry_buffer_duration_s")
+
+    def solver_options(self) -> SolverOptions:
+        """The options of a plain run: with the robust kernel (with the gate, the robust stage's)."""
+        return SolverOptions(error=self.error_function, algorithm=self.solver, max_iterations=self.max_iterations,
+                             epsilon=self.epsilon, robust_kernel=self.robust_kernel,
+                             robust_delta=self.robust_delta or None)
+
+    def gate_options(self) -> GateOptions:
+        return GateOptions(robust_kernel=self.robust_kernel, robust_delta=self.robust_delta or None,
+                           quantile=self.gate_quantile, max_ratio=self.gate_max_ratio)
+
+    def validate(self) -> None:
+        """Raise :class:`PgoError` naming the first invalid field."""
+        check_fields(self)
+        if not (self.keyframe_distance_m > 0 or self.keyframe_angle_rad > 0 or self.keyframe_interval_ns > 0):
+            raise PgoError("at least one keyframe threshold must be positive")
+        if not self.loop_closure_match_window_ns >= self.stamp_tolerance_ns:
+            raise PgoError(f"loop_closure_match_window_s ({self.loop_closure_match_window_s}) must be >= "
+                           f"stamp_tolerance_s ({self.stamp_tolerance_s})")
+        if self.odometry_history_max_samples < self.odometry_buffer_max_samples:
+            raise PgoError(f"odometry_history_max_samples ({self.odometry_history_max_samples}) must be >= "
+                           f"odometry_buffer_max_samples ({self.odometry_buffer_max_samples})")
+        for name in ("odometry_sigma_translation_m", "odometry_sigma_rotation_rad",
+                     "loop_closure_sigma_translation_m", "loop_closure_sigma_rotation_rad"):
+            value = np.asarray(getattr(self, name), dtype=float)
+            if value.shape != (3,) or not np.all(np.isfinite(value) & (value > 0)):
+                raise PgoError(f"{name} must be three positive numbers, got {getattr(self, name)!r}")
+        if not 0.0 < self.gate_quantile < 1.0:
+            raise PgoError(f"gate_quantile must be in (0, 1), got {self.gate_quantile!r}")
+        if not (np.isfinite(self.gate_max_ratio) and self.gate_max_ratio > 0):
+            raise PgoError(f"gate_max_ratio must be a positive finite number, got {self.gate_max_ratio!r}")
+        try:
+            self.solver_options().validate()
+        except SolverError as exc:
+            raise PgoError(str(exc)) from None
