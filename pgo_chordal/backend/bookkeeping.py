@@ -15,8 +15,12 @@
   with the run that included it (``OptimizationRun.arrivals``), so the assignment of loop
   closures to runs is the back-end's own. Loop closures accepted while a run is going are
   coalesced into the next run, so their latency includes the wait for the running one.
-* :func:`node_statistics`, :func:`diagnostic_values`: the merged, JSON-ready statistics
-  and their flat ``key -> str`` form for ``diagnostic_msgs/KeyValue``.
+* :class:`PathSchedule`, :class:`CheckpointSchedule`: when ``~/path`` is due (keyframes sealed
+  that the last published path did not hold, and ``path_publish_period_s`` passed), and when a
+  checkpoint is (every ``checkpoint_every_keyframes`` keyframes).
+* :func:`node_statistics`, :func:`diagnostic_values`, :func:`record_text`, :func:`node_summary`: the
+  merged, JSON-ready statistics, their flat ``key -> str`` form for ``diagnostic_msgs/KeyValue``, the
+  one-line text of an optimisation record and the shutdown summary.
 """
 
 from __future__ import annotations
@@ -26,16 +30,21 @@ from collections import Counter
 
 import numpy as np
 
+from pgo_chordal.core import se3
 from pgo_chordal.core.errors import Reason
 
 __all__ = [
     "INPUTS",
+    "CheckpointSchedule",
     "InputCounters",
     "LatencyTracker",
+    "PathSchedule",
     "WarningLimiter",
     "diagnostic_values",
     "node_statistics",
+    "node_summary",
     "percentile",
+    "record_text",
 ]
 
 INPUTS = ("odometry", "loop_closure")
@@ -142,6 +151,90 @@ class LatencyTracker:
             "latency_ms_p95": to_ms(percentile(values, 95)),
             "latency_ms_max": to_ms(max(values) if values else None),
         }
+
+
+class PathSchedule:
+    """When the path is due: an input sealed keyframes the last published path did not hold, and
+    ``period_s`` has passed since that publication. Not thread-safe (the node's worker lock guards it).
+
+    Counting keyframes, not a dirty flag, makes it immune to the order of "sealed" and "published":
+    a path published from a snapshot that already holds a keyframe whose input has not reported it
+    yet is not due again for it, and one sealed after the snapshot keeps it due.
+    """
+
+    def __init__(self, period_s: float, keyframes: int, published: bool = True) -> None:
+        self.period_s = float(period_s)
+        self._sealed = int(keyframes)
+        self._published = int(keyframes) if published else -1  # -1: the first publication is due at once
+        self._due_at = 0.0
+
+    def sealed(self, count: int) -> None:
+        self._sealed += int(count)
+
+    def published(self, keyframes: int, now_s: float) -> None:
+        """A path of ``keyframes`` keyframes goes out now."""
+        self._published = max(self._published, int(keyframes))
+        self._due_at = now_s + self.period_s
+
+    @property
+    def dirty(self) -> bool:
+        return self._sealed > self._published
+
+    def due(self, now_s: float) -> bool:
+        return self.dirty and now_s >= self._due_at
+
+    def wait_s(self, now_s: float, idle_s: float = 0.5) -> float:
+        """How long the worker may sleep before the path may be due."""
+        return max(self._due_at - now_s, 0.001) if self.dirty else idle_s
+
+
+class CheckpointSchedule:
+    """A checkpoint each time the graph reaches the next multiple of ``every`` keyframes (0: never)."""
+
+    def __init__(self, every: int, keyframes: int) -> None:
+        self.every = int(every)
+        self._next = self._after(keyframes)
+
+    def _after(self, keyframes: int) -> int | None:
+        return None if not self.every else (keyframes // self.every + 1) * self.every
+
+    def due(self, keyframes: int) -> bool:
+        """Whether a checkpoint is due at ``keyframes`` (then the next one is scheduled)."""
+        if self._next is None or keyframes < self._next:
+            return False
+        self._next = self._after(keyframes)
+        return True
+
+
+def record_text(record) -> str:
+    """One line of an optimisation record (the log and the ``~/optimization`` message)."""
+    return (f"optimisation {record['sequence']}: {record['status']}, {record['iterations']} iterations, "
+            f"chi2 {record['initial_chi2']:.6g} -> {record['final_chi2']:.6g}, {1e3 * record['seconds']:.1f} ms, "
+            f"{record['keyframes']} keyframes, {record['edges']} edges"
+            + (f", {record['loop_closures_rejected']} of {record['loop_closures_gated']} new loop closures "
+               f"rejected as inconsistent" if record.get("loop_closures_rejected") else ""))
+
+
+def _poses(R: np.ndarray, t: np.ndarray) -> list[list[float]]:
+    q = se3.rotmat_to_quat(R) if len(R) else np.zeros((0, 4))
+    return [[*p, *qq] for p, qq in zip(t.tolist(), q.tolist())]
+
+
+def node_summary(stats: dict, final_chi2: float, latency_seconds: list[float], history: list[dict], snapshot,
+                 **more) -> dict:
+    """The shutdown summary (``summary_path`` JSON): ``stats`` (:func:`node_statistics`), the final chi2, the
+    latencies, the optimisation records, the keyframe trajectory of ``snapshot`` (a back-end ``Snapshot``),
+    then ``more``."""
+    return {
+        **stats,
+        "final_chi2": final_chi2,
+        "latency_seconds": latency_seconds,
+        "optimization_history": history,
+        "trajectory": {"stamps_ns": snapshot.stamps.tolist(), "pose_format": "x y z qx qy qz qw",
+                       "optimized": _poses(snapshot.rotations, snapshot.translations),
+                       "odometry": _poses(snapshot.odometry_rotations, snapshot.odometry_translations)},
+        **more,
+    }
 
 
 def _merge(a: dict, b: dict) -> dict:

@@ -1,38 +1,22 @@
 """``pgo_chordal`` node (executable ``pgo_node``): wires rclpy to the back-end (:mod:`pgo_chordal.backend`).
 
-All the logic (keyframes, stamp matching, covariance models, optimisation jobs with
-carry-over and coalescing) is the back-end's; messages are converted and validated by
-``msg_adapters``; this module only connects topics, services, timers and a worker thread.
-It reaches the back-end through its facade only: a loop closure goes subscription ->
-``msg_adapters.loop_closure.parse_loop_closure`` -> :meth:`PoseGraphBackend.add_loop_closure`
-(with its arrival time) -> (worker) :meth:`PoseGraphBackend.optimize_pending` -> the run's
-:class:`~pgo_chordal.backend.Snapshot` published as ``~/path``; the back-end does its own locking.
+All the logic (keyframes, stamp matching, covariance models, optimisation jobs) is the back-end's;
+messages are converted and validated by ``msg_adapters``; this module connects topics, services,
+timers and a worker thread, and reaches the back-end through its facade only. A loop closure goes
+subscription -> ``msg_adapters.loop_closure.parse_loop_closure`` ->
+:meth:`PoseGraphBackend.add_loop_closure` (with its arrival time, for the latency) -> (worker)
+:meth:`PoseGraphBackend.optimize_pending` -> the run's :class:`~pgo_chordal.backend.Snapshot`
+published as ``~/path``; the back-end does its own locking. Topics, services, parameters and the
+behaviour (threads, time, latency, crash safety) are documented once, in docs/ros_interface.md.
 
-Interface: topics, services and parameters are documented once, in docs/ros_interface.md (the
-parameters' names, defaults and descriptions come from :mod:`pgo_chordal.node.params`).
-
-Threads. The executor thread runs the callbacks: it validates a message, feeds the
-back-end and publishes the corrected current pose the odometry input returned. A worker
-thread runs the optimisations (``optimize_pending``: loop closures arriving meanwhile are
-coalesced into the next run, keyframes sealed meanwhile carried over by odometry) and
-publishes the path, markers and diagnostics. The path is due again whenever the back-end
-has sealed more keyframes than the last published path held. Timers use the steady clock, and every stamp
-the node writes comes from the messages, so ``use_sim_time`` only changes the ROS clock
-(the MCAP log times).
-
-Crash safety. With ``checkpoint_path`` set, right after the input that brings the graph to
-the next multiple of ``checkpoint_every_keyframes`` keyframes the executor snapshots the
-whole state (:meth:`PgoNode.checkpoint_state`: the back-end's plus the node's input counts)
-and the worker writes it atomically (:mod:`pgo_chordal.io.checkpoint`); at shutdown the final
-state is written too. ``resume_from`` starts the node from such a file. The MCAP log is made a
-complete file at least twice per ``mcap_flush_interval_s`` (:mod:`pgo_chordal.node.logs`).
-
-A rejected message (any :class:`~pgo_chordal.core.errors.Reason`: of its validation in
-``msg_adapters``, or of the back-end such as ``unmatched_stamp_i``) is counted per reason,
-warned about (rate-limited per reason, :class:`~pgo_chordal.backend.bookkeeping.WarningLimiter`)
-and changes nothing in the graph. An all-zero covariance is accepted: the configured default is used and counted.
+Three classes: :class:`PgoNode` (parameters, subscriptions, services, timers, checkpoints),
+:class:`_Outputs` (the publishers, each message also logged) and :class:`_Worker` (the optimiser
+thread: runs what is due and publishes after it, publishes the path when new keyframes make it due,
+answers ``~/optimize``, writes the checkpoints the executor snapshotted). They share this module,
+the one that imports rclpy, which is why it is a little over 600 lines. A rejected message (any
+:class:`~pgo_chordal.core.errors.Reason`) is counted per reason, warned about (rate-limited per
+reason) and changes nothing in the graph.
 """
-
 from __future__ import annotations
 
 import json
@@ -68,13 +52,17 @@ from msg_adapters.path_cdr import path_cdr
 from msg_adapters.stamps import stamp_to_ns
 from pgo_chordal.backend import CurrentPose, PoseGraphBackend, Snapshot
 from pgo_chordal.backend.bookkeeping import (
+    CheckpointSchedule,
     InputCounters,
     LatencyTracker,
+    PathSchedule,
     WarningLimiter,
     diagnostic_values,
     node_statistics,
+    node_summary,
+    record_text,
 )
-from pgo_chordal.core import accel, se3
+from pgo_chordal.core import accel
 from pgo_chordal.core.errors import PgoError, Reason
 from pgo_chordal.core.metrics import standard_chi2
 from pgo_chordal.core.solver import keep_freed_memory
@@ -114,16 +102,240 @@ def _qos(depth: int, durability: DurabilityPolicy = DurabilityPolicy.VOLATILE) -
                       durability=durability)
 
 
-def _record_text(record: dict) -> str:
-    return (f"optimisation {record['sequence']}: {record['status']}, {record['iterations']} iterations, "
-            f"chi2 {record['initial_chi2']:.6g} -> {record['final_chi2']:.6g}, {1e3 * record['seconds']:.1f} ms, "
-            f"{record['keyframes']} keyframes, {record['edges']} edges"
-            + (f", {record['loop_closures_rejected']} of {record['loop_closures_gated']} new loop closures "
-               f"rejected as inconsistent" if record.get("loop_closures_rejected") else ""))
+class _Outputs:
+    """The node's publishers and what goes out on them, each message also logged (:class:`NodeLogs`)."""
+
+    def __init__(self, node: Node, settings: NodeSettings, logs: NodeLogs) -> None:
+        self._node, self._settings, self._logs = node, settings, logs
+        self._newest_stamp_ns = 0
+        self._path = node.create_publisher(PathMessage, "~/path", _qos(1, DurabilityPolicy.TRANSIENT_LOCAL))
+        self._pose = node.create_publisher(PoseWithCovarianceStamped, "~/pose", _qos(10))
+        self._map_to_odom = node.create_publisher(TransformStamped, "~/map_to_odom", _qos(10))
+        self._markers = (node.create_publisher(MarkerArray, "~/graph_markers", _qos(10))
+                         if settings.publish_markers else None)
+        self._diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", _qos(10))
+        self._optimization = node.create_publisher(DiagnosticArray, "~/optimization", _qos(100))
+        self._input_count = node.create_publisher(UInt64, "~/input_count", _qos(10))
+        self.tf = tf2_ros.TransformBroadcaster(node) if (tf2_ros is not None and settings.publish_tf) else None
+        logs.register_topic(self._path.topic_name, "nav_msgs/msg/Path", durability="transient_local")
+
+    def log_stamp(self, fallback_ns: int) -> int:
+        """MCAP log time: the ROS clock (``/clock`` under ``use_sim_time``), else ``fallback_ns``, else the
+        newest message stamp seen; 0 only before anything arrived."""
+        now = self._node.get_clock().now().nanoseconds
+        if now > 0:
+            return now
+        if fallback_ns > 0:
+            self._newest_stamp_ns = max(self._newest_stamp_ns, fallback_ns)
+            return fallback_ns
+        return self._newest_stamp_ns
+
+    def _publish(self, publisher, msg, stamp_ns: int) -> float:
+        """Publish, then log; returns the monotonic time right after the publication.
+
+        The message is serialised once, for the publisher and the MCAP log alike (a 2000-pose
+        Path takes ~25 ms of rclpy's conversion each time).
+        """
+        if not self._logs.mcap_enabled:
+            publisher.publish(msg)
+            return time.monotonic()
+        data = serialize_message(msg)
+        publisher.publish(data)
+        published = time.monotonic()
+        log_stamp = self.log_stamp(stamp_ns)
+        if log_stamp > 0:  # not the diagnostics of a node that has seen nothing yet (no time to log them at)
+            self._logs.write_serialized(publisher.topic_name, type_name_of(msg), data, log_stamp)
+        return published
+
+    def current_pose(self, current: CurrentPose | None) -> None:
+        """``~/pose``, ``~/map_to_odom`` (and ``/tf``)."""
+        if current is None:
+            return
+        stamp, s = current.stamp_ns, self._settings
+        self._publish(self._pose, outputs.pose_with_covariance_message(stamp, current.R, current.t, s.map_frame),
+                      stamp)
+        transform = outputs.transform_stamped(stamp, current.map_R, current.map_t, s.map_frame, s.odom_frame)
+        self._publish(self._map_to_odom, transform, stamp)
+        if self.tf is not None:
+            self.tf.sendTransform(transform)
+            self._logs.write("/tf", TFMessage(transforms=[transform]), self.log_stamp(stamp))
+
+    def graph(self, snapshot: Snapshot) -> float:
+        """Path, pose, map -> odom and markers of one snapshot; returns when the path went out."""
+        stamps, R, t = snapshot.stamps, snapshot.rotations, snapshot.translations
+        if len(stamps) == 0:
+            return time.monotonic()
+        s, stamp = self._settings, snapshot.last_stamp_ns
+        # CDR straight from the arrays (~1 ms for 2000 poses instead of ~60 ms through message objects)
+        path_data = path_cdr(stamps, R, t, s.map_frame)
+        self._path.publish(path_data)
+        path_published = time.monotonic()
+        self._logs.write_serialized(self._path.topic_name, "nav_msgs/msg/Path", path_data, self.log_stamp(stamp))
+        self.current_pose(snapshot.current)
+        if self._markers is not None:
+            # CDR from the arrays as for the path: one Point object per keyframe and edge end held this thread
+            # (and the GIL) for ~30 ms at 2000 keyframes
+            marker_data = outputs.graph_markers_cdr(R, t, snapshot.edge_i, snapshot.edge_j, snapshot.edge_kinds,
+                                                    s.map_frame, stamp, accepted=snapshot.edge_in_use)
+            self._markers.publish(marker_data)
+            self._logs.write_serialized(self._markers.topic_name, "visualization_msgs/msg/MarkerArray",
+                                        marker_data, self.log_stamp(stamp))
+        self._logs.log_keyframes(stamp, R, t)
+        return path_published
+
+    def diagnostics(self, stats: dict, stamp: int) -> None:
+        """``/diagnostics``: the status and every key of :func:`~pgo_chordal.backend.bookkeeping.diagnostic_values`."""
+        if stats["optimizations_fatal"]:
+            level, state = 2, "an optimisation failed"
+        elif stats["odometry_rejected"] or stats["loop_closures_rejected"]:
+            level, state = 1, "messages rejected"
+        else:
+            level, state = 0, "ok"
+        message = (f"{state}: {stats['keyframes']} keyframes, {stats['edges']} edges, "
+                   f"{stats['loop_closures_accepted']}/{stats['loop_closures_received']} loop closures accepted, "
+                   f"{stats['optimizations']} optimisations")
+        msg = outputs.diagnostics_message(stamp, f"{NODE_NAME}: pose graph", level, message, diagnostic_values(stats),
+                                          hardware_id=self._node.get_fully_qualified_name())
+        self._publish(self._diagnostics, msg, stamp)
+
+    def optimization(self, record, latencies: list[float], stamp: int) -> None:
+        """``~/optimization``: one run's record and the latencies of its loop closures."""
+        values = dict(record)
+        values["rejected_edges"] = ",".join(str(k) for k in record["rejected_edges"])
+        values["latency_ms"] = ",".join(f"{1e3 * x:.3f}" for x in latencies)
+        msg = outputs.diagnostics_message(stamp, f"{NODE_NAME}: optimization", 0 if record["applied"] else 2,
+                                          record_text(record), values,
+                                          hardware_id=self._node.get_fully_qualified_name())
+        self._publish(self._optimization, msg, stamp)
+
+    def input_count(self, taken: int) -> None:
+        self._input_count.publish(UInt64(data=taken))
+
+
+class _Worker:
+    """The optimiser thread: runs what the back-end has due and publishes after it, answers ``~/optimize``,
+    publishes the path when new keyframes make it due, writes the checkpoints the executor snapshotted.
+
+    ``_wake`` guards its state (requests, the path schedule, the pending checkpoint, busy) and wakes it.
+    """
+
+    def __init__(self, node: PgoNode, published: bool) -> None:
+        self._node, self._backend, self._out = node, node.backend, node.outputs
+        self._wake = threading.Condition()
+        self._waiters: list[_Waiter] = []
+        self._path = PathSchedule(node.settings.path_publish_period_s, self._backend.num_keyframes, published)
+        self._checkpoint: tuple[dict, dict] | None = None
+        self._busy = False
+        self._stopping = False
+        self._thread = threading.Thread(target=self._loop, name="pgo_chordal optimiser", daemon=True)
+        self._thread.start()
+
+    def keyframes_sealed(self, count: int, wake: bool = False) -> None:
+        """An input sealed ``count`` keyframes (the path is due); ``wake``: a run may be due too."""
+        if count or wake:
+            with self._wake:
+                self._path.sealed(count)
+                self._wake.notify()
+
+    def optimize(self, shutdown: threading.Event) -> tuple[bool, str]:
+        """A forced run, when the worker gets to it; ``(success, message)`` once its path is published."""
+        waiter = _Waiter()
+        with self._wake:
+            if self._stopping:
+                waiter.finish(False, "the node is shutting down")
+            self._waiters.append(waiter)
+            self._wake.notify()
+        deadline = time.monotonic() + OPTIMIZE_TIMEOUT_S
+        while not waiter.event.wait(0.1):
+            if shutdown.is_set() or time.monotonic() > deadline:
+                waiter.finish(False, "no result: the node is shutting down or the optimisation timed out")
+        return waiter.success, waiter.message
+
+    def write_checkpoint(self, snapshot: tuple[dict, dict]) -> None:
+        with self._wake:
+            self._checkpoint = snapshot  # a newer snapshot supersedes one not written yet
+            self._wake.notify()
+
+    def idle(self) -> bool:
+        with self._wake:
+            return not (self._busy or self._waiters or self._path.dirty)
+
+    def stop(self) -> None:
+        """Answer the requests waiting, let a running optimisation finish, end the thread."""
+        with self._wake:
+            self._stopping = True
+            waiters, self._waiters = self._waiters, []
+            self._wake.notify_all()
+        for waiter in waiters:
+            waiter.finish(False, "the node is shutting down")
+        self._thread.join()
+
+    def _pending(self) -> bool:
+        """Called with ``_wake`` held."""
+        if self._waiters or self._checkpoint is not None or self._backend.optimization_due():
+            return True
+        return self._path.due(time.monotonic())
+
+    def _loop(self) -> None:
+        while True:
+            with self._wake:
+                while not self._stopping and not self._pending():
+                    self._wake.wait(self._path.wait_s(time.monotonic()))
+                if self._stopping:
+                    return
+                waiters, self._waiters = self._waiters, []
+                checkpoint, self._checkpoint = self._checkpoint, None
+                self._busy = True
+            try:
+                if checkpoint is not None:
+                    self._node.write_checkpoint(checkpoint)
+                self._work_once(waiters)
+            except Exception as exc:  # the worker must report, not die
+                self._node.get_logger().error(f"optimisation worker: {type(exc).__name__}: {exc}")
+                for waiter in waiters:
+                    waiter.finish(False, f"worker error: {exc}")
+            finally:
+                with self._wake:
+                    self._busy = False
+
+    def _publish_graph(self, snapshot: Snapshot) -> float:
+        with self._wake:  # keyframes sealed after the snapshot keep the path due
+            self._path.published(len(snapshot.stamps), time.monotonic())
+        return self._out.graph(snapshot)
+
+    def _work_once(self, waiters: list[_Waiter]) -> None:
+        run = self._backend.optimize_pending(force=bool(waiters))  # None: nothing was due
+        if run is None:
+            for waiter in waiters:
+                waiter.finish(False, "nothing to optimise: the graph has fewer than two keyframes")
+            with self._wake:
+                publish = self._path.due(time.monotonic())
+            if publish:
+                self._publish_graph(self._backend.snapshot())
+            return
+        record, stamp = run.record, run.snapshot.last_stamp_ns
+        path_published = self._publish_graph(run.snapshot)
+        latencies = self._node.latency.published(list(run.arrivals), path_published)
+        self._out.optimization(record, latencies, stamp)
+        self._node.logs.log_optimization(
+            stamp, record["sequence"], run.initial, run.optimized, *run.edges,
+            {"chi2_before": record["initial_chi2"], "chi2_after": record["final_chi2"],
+             "iterations": record["iterations"], "optimization_ms": 1e3 * record["seconds"],
+             "loop_closures_gated": record["loop_closures_gated"],
+             "loop_closures_rejected": record["loop_closures_rejected"],
+             **({"latency_ms": 1e3 * max(latencies)} if latencies else {})})
+        self._node.publish_diagnostics()
+        text = record_text(record)
+        if run.applied:
+            self._node.get_logger().info(text)
+        else:
+            self._node.get_logger().warning(f"{text} (not applied: {record['message']})")
+        for waiter in waiters:
+            waiter.finish(run.applied, text)
 
 
 class PgoNode(Node):
-    """The pose-graph back-end node (module docstring): parameters, topics, services, worker thread."""
+    """The pose-graph back-end node (module docstring): parameters, topics, services, the worker."""
 
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
@@ -133,58 +345,38 @@ class PgoNode(Node):
         self._started = time.monotonic()
         self._counters = InputCounters()
         self.backend = self._start_backend()
-        self._checkpoint_every = s.checkpoint_every_keyframes if s.checkpoint_path else 0
-        self._checkpoint_next = self._next_checkpoint_at(self.backend.num_keyframes)
-        self._checkpoint_pending: tuple[dict, dict] | None = None
+        self._checkpoints = CheckpointSchedule(s.checkpoint_every_keyframes if s.checkpoint_path else 0,
+                                               self.backend.num_keyframes)
         self._checkpoints_written = 0
         self._last_checkpoint_keyframes: int | None = None
-        self._latency = LatencyTracker()
+        self.latency = LatencyTracker()
         self._warnings = WarningLimiter(s.warning_throttle_s)
-        # _wake guards the worker's state (waiters, keyframe counts, busy) and wakes it. The path is due when
-        # the back-end has sealed more keyframes (as its inputs reported) than the last published path held.
-        self._wake = threading.Condition()
-        self._waiters: list[_Waiter] = []
-        self._keyframes_sealed = self.backend.num_keyframes
-        self._keyframes_published = -1 if s.resume_from else self._keyframes_sealed  # resumed: publish it first
-        self._path_due_at = 0.0
-        self._busy = False
-        self._stopping = False
-        self._newest_stamp_ns = 0
-        self._logs = NodeLogs(s, self.get_logger().warning)
+        self.logs = NodeLogs(s, self.get_logger().warning)
+        self.outputs = _Outputs(self, s, self.logs)
 
         inputs = _qos(s.qos_depth)
         self._odom_sub = self.create_subscription(Odometry, "odom", self._on_odometry, inputs, raw=True)
         self._loop_sub = self.create_subscription(PoseWithCovarianceStamped, "loop_closure", self._on_loop_closure,
                                                   inputs, raw=True)
-        self._path_pub = self.create_publisher(PathMessage, "~/path", _qos(1, DurabilityPolicy.TRANSIENT_LOCAL))
-        self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, "~/pose", _qos(10))
-        self._map_to_odom_pub = self.create_publisher(TransformStamped, "~/map_to_odom", _qos(10))
-        self._markers_pub = (self.create_publisher(MarkerArray, "~/graph_markers", _qos(10))
-                             if s.publish_markers else None)
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", _qos(10))
-        self._optimization_pub = self.create_publisher(DiagnosticArray, "~/optimization", _qos(100))
-        self._input_count_pub = self.create_publisher(UInt64, "~/input_count", _qos(10))
-        self._tf = tf2_ros.TransformBroadcaster(self) if (tf2_ros is not None and s.publish_tf) else None
-        self._logs.register_topic(self._path_pub.topic_name, "nav_msgs/msg/Path", durability="transient_local")
         for subscription, type_name in ((self._odom_sub, ODOMETRY_TYPE), (self._loop_sub, LOOP_CLOSURE_TYPE)):
-            self._logs.register_topic(subscription.topic_name, type_name)
+            self.logs.register_topic(subscription.topic_name, type_name)
         self.create_service(Trigger, "~/optimize", self._on_optimize)
         self.create_service(Trigger, "~/save_graph", self._on_save_graph)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(s.diagnostics_period_s, self._publish_diagnostics_guarded, clock=steady)
-        self.create_timer(s.input_count_period_s, self._publish_input_count, clock=steady)
-        if self._logs.flush_check_period_s is not None:
-            self.create_timer(self._logs.flush_check_period_s, self._logs.flush_if_due, clock=steady)
-
-        self._worker = threading.Thread(target=self._worker_loop, name="pgo_chordal optimiser", daemon=True)
-        self._worker.start()
+        self.create_timer(s.input_count_period_s, lambda: self.outputs.input_count(self._counters.snapshot()["taken"]),
+                          clock=steady)
+        if self.logs.flush_check_period_s is not None:
+            self.create_timer(self.logs.flush_check_period_s, self.logs.flush_if_due, clock=steady)
+        # a resumed graph's path goes out (latched) before any new input
+        self._worker = _Worker(self, published=not s.resume_from)
         self.get_logger().info(
             f"listening on {self._odom_sub.topic_name} and {self._loop_sub.topic_name}; "
             f"{s.backend.error_function} {s.backend.solver}, log_backend={s.log_backend}"
             # the numpy fallback is several times slower: say so where a user of the node looks
             + ("" if accel.ACTIVE == "compiled" else "; per-edge kernels: numpy fallback, several times slower "
                "(C extension not built or stale, or PGO_CHORDAL_KERNELS=numpy)")
-            + ("" if self._tf is not None or not s.publish_tf else "; tf2_ros not importable, no /tf broadcast"))
+            + ("" if self.outputs.tf is not None or not s.publish_tf else "; tf2_ros not importable, no /tf broadcast"))
 
     # ================================================================ parameters
     def _read_parameters(self) -> NodeSettings:
@@ -196,8 +388,10 @@ class PgoNode(Node):
             descriptor = ParameterDescriptor(description=spec.text, read_only=True, dynamic_typing=floating,
                                              additional_constraints=", ".join(spec.choices))
             self.declare_parameter(spec.name, spec.default, descriptor)
-        values = {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS}
-        return settings_from_values(values)
+        return settings_from_values(self._parameter_values())
+
+    def _parameter_values(self) -> dict:
+        return {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS}
 
     # ================================================================ checkpoints
     def _start_backend(self) -> PoseGraphBackend:
@@ -218,28 +412,19 @@ class PgoNode(Node):
                                f"{stats['loop_closures_pending']} loop closures pending")
         return backend
 
-    def _next_checkpoint_at(self, keyframes: int) -> int | None:
-        every = self._checkpoint_every
-        return None if not every else (keyframes // every + 1) * every
-
     def checkpoint_state(self) -> tuple[dict, dict]:
         """The back-end's checkpoint plus the node's own section (input counts) in ``meta["node"]``."""
         arrays, meta = self.backend.checkpoint_state()
         meta["node"] = {"inputs": self._counters.snapshot(), "wall_time": time.time(),
-                        "parameters": {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS}}
+                        "parameters": self._parameter_values()}
         return arrays, meta
 
     def _maybe_checkpoint(self) -> None:
         """After an input: snapshot now (executor thread, consistent with the inputs) and let the worker write it."""
-        if self._checkpoint_next is None or self.backend.num_keyframes < self._checkpoint_next:
-            return
-        self._checkpoint_next = self._next_checkpoint_at(self.backend.num_keyframes)
-        snapshot = self.checkpoint_state()
-        with self._wake:
-            self._checkpoint_pending = snapshot  # a newer snapshot supersedes one not written yet
-            self._wake.notify()
+        if self._checkpoints.due(self.backend.num_keyframes):
+            self._worker.write_checkpoint(self.checkpoint_state())
 
-    def _write_checkpoint(self, snapshot: tuple[dict, dict]) -> None:
+    def write_checkpoint(self, snapshot: tuple[dict, dict]) -> None:
         arrays, meta = snapshot
         try:
             write_checkpoint(self.settings.checkpoint_path, arrays, meta)
@@ -250,17 +435,6 @@ class PgoNode(Node):
         self._last_checkpoint_keyframes = int(meta["keyframes_sealed"])
 
     # ================================================================ inputs
-    def _log_stamp(self, fallback_ns: int) -> int:
-        """MCAP log time: the ROS clock (``/clock`` under ``use_sim_time``), else ``fallback_ns``, else the
-        newest message stamp seen; 0 only before anything arrived."""
-        now = self.get_clock().now().nanoseconds
-        if now > 0:
-            return now
-        if fallback_ns > 0:
-            self._newest_stamp_ns = max(self._newest_stamp_ns, fallback_ns)
-            return fallback_ns
-        return self._newest_stamp_ns
-
     def _reject(self, name: str, reason: Reason, detail: str, counted: bool = False) -> None:
         """Count (unless the back-end did) and warn, rate-limited per reason."""
         if not counted:
@@ -285,19 +459,25 @@ class PgoNode(Node):
         except Exception as exc:
             self.get_logger().error(f"checkpoint snapshot failed: {type(exc).__name__}: {exc}")
 
+    def _deserialized(self, name: str, data: bytes, message_type, topic: str, type_name: str):
+        """The message, logged as received (at its stamp); ``None`` (rejected as malformed) if it is not one."""
+        try:
+            msg = deserialize_message(data, message_type)
+        except Exception as exc:  # rclpy raises plain RuntimeError on bad CDR
+            self.logs.write_serialized(topic, type_name, data, self.outputs.log_stamp(0))
+            self._reject(name, Reason.MALFORMED, f"cannot deserialize: {exc}")
+            return None
+        self.logs.write_serialized(topic, type_name, data, self.outputs.log_stamp(stamp_to_ns(msg.header.stamp)))
+        return msg
+
     def _on_odometry(self, data: bytes) -> None:
         self._counters.count_received("odometry")
         self._guarded("odometry", self._take_odometry, data)
 
     def _take_odometry(self, data: bytes) -> None:
-        try:
-            msg = deserialize_message(data, Odometry)
-        except Exception as exc:  # rclpy raises plain RuntimeError on bad CDR
-            self._logs.write_serialized(self._odom_sub.topic_name, ODOMETRY_TYPE, data, self._log_stamp(0))
-            self._reject("odometry", Reason.MALFORMED, f"cannot deserialize: {exc}")
+        msg = self._deserialized("odometry", data, Odometry, self._odom_sub.topic_name, ODOMETRY_TYPE)
+        if msg is None:
             return
-        self._logs.write_serialized(self._odom_sub.topic_name, ODOMETRY_TYPE, data,
-                                    self._log_stamp(stamp_to_ns(msg.header.stamp)))
         sample, result = odometry_to_pose(msg, self.settings.quaternion_tolerance)
         if sample is None:
             self._reject("odometry", result.reason, result.detail)
@@ -309,8 +489,8 @@ class PgoNode(Node):
         if not outcome.accepted:
             self._reject("odometry", outcome.reason, outcome.detail, counted=True)
             return
-        self._publish_current_pose(outcome.current)
-        self._keyframes_were_sealed(outcome.keyframes_sealed)
+        self.outputs.current_pose(outcome.current)
+        self._worker.keyframes_sealed(outcome.keyframes_sealed)
 
     def _on_loop_closure(self, data: bytes) -> None:
         arrival = time.monotonic()
@@ -318,14 +498,10 @@ class PgoNode(Node):
         self._guarded("loop_closure", self._take_loop_closure, data, arrival)
 
     def _take_loop_closure(self, data: bytes, arrival: float) -> None:
-        topic = self._loop_sub.topic_name
-        try:
-            msg = deserialize_message(data, PoseWithCovarianceStamped)
-        except Exception as exc:
-            self._logs.write_serialized(topic, LOOP_CLOSURE_TYPE, data, self._log_stamp(0))
-            self._reject("loop_closure", Reason.MALFORMED, f"cannot deserialize: {exc}")
+        msg = self._deserialized("loop_closure", data, PoseWithCovarianceStamped, self._loop_sub.topic_name,
+                                 LOOP_CLOSURE_TYPE)
+        if msg is None:
             return
-        self._logs.write_serialized(topic, LOOP_CLOSURE_TYPE, data, self._log_stamp(stamp_to_ns(msg.header.stamp)))
         s = self.settings
         closure, result = parse_loop_closure(msg, s.quaternion_tolerance, require_definite=True,
                                              expected_base_frame=s.base_frame if s.check_loop_closure_base_frame
@@ -340,32 +516,11 @@ class PgoNode(Node):
         if not outcome.accepted:
             self._reject("loop_closure", outcome.reason, outcome.detail, counted=True)
             return
-        self._keyframes_were_sealed(outcome.keyframes_sealed, wake=True)  # wake: a run may be due
-
-    def _keyframes_were_sealed(self, count: int, wake: bool = False) -> None:
-        """An input sealed ``count`` keyframes: the path is due (once ``path_publish_period_s`` has passed)."""
-        if count or wake:
-            with self._wake:
-                self._keyframes_sealed += count
-                self._wake.notify()
-
-    def _path_due(self) -> bool:
-        """Called with ``_wake`` held."""
-        return self._keyframes_sealed > self._keyframes_published and time.monotonic() >= self._path_due_at
+        self._worker.keyframes_sealed(outcome.keyframes_sealed, wake=True)  # wake: a run may be due
 
     # ================================================================ services
     def _on_optimize(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        waiter = _Waiter()
-        with self._wake:
-            if self._stopping:
-                waiter.finish(False, "the node is shutting down")
-            self._waiters.append(waiter)
-            self._wake.notify()
-        deadline = time.monotonic() + OPTIMIZE_TIMEOUT_S
-        while not waiter.event.wait(0.1):
-            if self.shutdown_requested.is_set() or time.monotonic() > deadline:
-                waiter.finish(False, "no result: the node is shutting down or the optimisation timed out")
-        response.success, response.message = waiter.success, waiter.message
+        response.success, response.message = self._worker.optimize(self.shutdown_requested)
         return response
 
     def _on_save_graph(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -379,214 +534,47 @@ class PgoNode(Node):
         self.get_logger().info(response.message)
         return response
 
-    # ================================================================ worker
-    def _work_pending(self) -> bool:
-        """Called with ``_wake`` held."""
-        if self._waiters or self._checkpoint_pending is not None or self.backend.optimization_due():
-            return True
-        return self._path_due()
-
-    def _worker_loop(self) -> None:
-        while True:
-            with self._wake:
-                while not self._stopping and not self._work_pending():
-                    dirty = self._keyframes_sealed > self._keyframes_published
-                    timeout = max(self._path_due_at - time.monotonic(), 0.001) if dirty else 0.5
-                    self._wake.wait(timeout)
-                if self._stopping:
-                    return
-                waiters, self._waiters = self._waiters, []
-                checkpoint, self._checkpoint_pending = self._checkpoint_pending, None
-                self._busy = True
-            try:
-                if checkpoint is not None:
-                    self._write_checkpoint(checkpoint)
-                self._work_once(waiters)
-            except Exception as exc:  # the worker must report, not die
-                self.get_logger().error(f"optimisation worker: {type(exc).__name__}: {exc}")
-                for waiter in waiters:
-                    waiter.finish(False, f"worker error: {exc}")
-            finally:
-                with self._wake:
-                    self._busy = False
-
-    def _work_once(self, waiters: list[_Waiter]) -> None:
-        run = None
-        if waiters or self.backend.optimization_due():
-            run = self.backend.optimize_pending(force=bool(waiters))
-        if run is None:
-            for waiter in waiters:
-                waiter.finish(False, "nothing to optimise: the graph has fewer than two keyframes")
-            with self._wake:
-                publish = self._path_due()
-            if publish:
-                self._publish_graph_outputs(self.backend.snapshot())
-            return
-        record, stamp = run.record, run.snapshot.last_stamp_ns
-        path_published = self._publish_graph_outputs(run.snapshot)
-        latencies = self._latency.published(list(run.arrivals), path_published)
-        self._publish_optimization(record, latencies, stamp)
-        self._logs.log_optimization(
-            stamp, record["sequence"], run.initial, run.optimized, *run.edges,
-            {"chi2_before": record["initial_chi2"], "chi2_after": record["final_chi2"],
-             "iterations": record["iterations"], "optimization_ms": 1e3 * record["seconds"],
-             "loop_closures_gated": record["loop_closures_gated"],
-             "loop_closures_rejected": record["loop_closures_rejected"],
-             **({"latency_ms": 1e3 * max(latencies)} if latencies else {})})
-        self._publish_diagnostics()
-        text = _record_text(record)
-        if run.applied:
-            self.get_logger().info(text)
-        else:
-            self.get_logger().warning(f"{text} (not applied: {record['message']})")
-        for waiter in waiters:
-            waiter.finish(run.applied, text)
-
-    # ================================================================ outputs
-    def _publish(self, publisher, msg, stamp_ns: int) -> float:
-        """Publish, then log; returns the monotonic time right after the publication.
-
-        The message is serialised once, for the publisher and the MCAP log alike (a 2000-pose
-        Path takes ~25 ms of rclpy's conversion each time).
-        """
-        if not self._logs.mcap_enabled:
-            publisher.publish(msg)
-            return time.monotonic()
-        data = serialize_message(msg)
-        publisher.publish(data)
-        published = time.monotonic()
-        log_stamp = self._log_stamp(stamp_ns)
-        if log_stamp > 0:  # not the diagnostics of a node that has seen nothing yet (no time to log them at)
-            self._logs.write_serialized(publisher.topic_name, type_name_of(msg), data, log_stamp)
-        return published
-
-    def _publish_current_pose(self, current: CurrentPose | None) -> None:
-        if current is None:
-            return
-        stamp = current.stamp_ns
-        s = self.settings
-        self._publish(self._pose_pub, outputs.pose_with_covariance_message(stamp, current.R, current.t, s.map_frame),
-                      stamp)
-        transform = outputs.transform_stamped(stamp, current.map_R, current.map_t, s.map_frame, s.odom_frame)
-        self._publish(self._map_to_odom_pub, transform, stamp)
-        if self._tf is not None:
-            self._tf.sendTransform(transform)
-            self._logs.write("/tf", TFMessage(transforms=[transform]), self._log_stamp(stamp))
-
-    def _publish_graph_outputs(self, snapshot: Snapshot) -> float:
-        """Path, pose, map -> odom and markers of one consistent state; returns when the path went out."""
-        with self._wake:  # keyframes sealed after the snapshot keep the path due
-            self._keyframes_published = max(self._keyframes_published, len(snapshot.stamps))
-            self._path_due_at = time.monotonic() + self.settings.path_publish_period_s
-        stamps, R, t = snapshot.stamps, snapshot.rotations, snapshot.translations
-        if len(stamps) == 0:
-            return time.monotonic()
-        s = self.settings
-        stamp = snapshot.last_stamp_ns
-        # CDR straight from the arrays (~1 ms for 2000 poses instead of ~60 ms through message objects)
-        path_data = path_cdr(stamps, R, t, s.map_frame)
-        self._path_pub.publish(path_data)
-        path_published = time.monotonic()
-        self._logs.write_serialized(self._path_pub.topic_name, "nav_msgs/msg/Path", path_data, self._log_stamp(stamp))
-        self._publish_current_pose(snapshot.current)
-        if self._markers_pub is not None:
-            # CDR from the arrays as for the path: one Point object per keyframe and edge end held this thread
-            # (and the GIL) for ~30 ms at 2000 keyframes
-            marker_data = outputs.graph_markers_cdr(R, t, snapshot.edge_i, snapshot.edge_j, snapshot.edge_kinds,
-                                                    s.map_frame, stamp, accepted=snapshot.edge_in_use)
-            self._markers_pub.publish(marker_data)
-            self._logs.write_serialized(self._markers_pub.topic_name, "visualization_msgs/msg/MarkerArray",
-                                        marker_data, self._log_stamp(stamp))
-        self._logs.log_keyframes(stamp, R, t)
-        return path_published
-
+    # ================================================================ statistics
     def statistics(self) -> dict:
         """Merged node + back-end statistics (:func:`~pgo_chordal.backend.bookkeeping.node_statistics`)."""
-        # inputs first: a message counted as taken has already marked its work (dirty path, due run),
+        # inputs first: a message counted as taken has already marked its work (path due, run due),
         # so "taken == sent and idle" read in this order means everything sent is processed and published
         inputs = self._counters.snapshot()
         backend_stats = self.backend.statistics()
-        with self._wake:
-            idle = not (self._busy or self._waiters or self._keyframes_sealed > self._keyframes_published)
-        idle = idle and not backend_stats["optimization_running"] and not self.backend.optimization_due()
-        stats = node_statistics(backend_stats, inputs, self._latency.summary(), idle)
+        idle = self._worker.idle() and not backend_stats["optimization_running"] and not self.backend.optimization_due()
+        stats = node_statistics(backend_stats, inputs, self.latency.summary(), idle)
         stats["checkpoints_written"] = self._checkpoints_written
         stats["last_checkpoint_keyframes"] = self._last_checkpoint_keyframes
         return stats
 
-    def _publish_diagnostics(self) -> None:
-        stats = self.statistics()
-        if stats["optimizations_fatal"]:
-            level, state = 2, "an optimisation failed"
-        elif stats["odometry_rejected"] or stats["loop_closures_rejected"]:
-            level, state = 1, "messages rejected"
-        else:
-            level, state = 0, "ok"
-        message = (f"{state}: {stats['keyframes']} keyframes, {stats['edges']} edges, "
-                   f"{stats['loop_closures_accepted']}/{stats['loop_closures_received']} loop closures accepted, "
-                   f"{stats['optimizations']} optimisations")
+    def publish_diagnostics(self) -> None:
         current = self.backend.current_pose()
-        stamp = 0 if current is None else current.stamp_ns
-        msg = outputs.diagnostics_message(stamp, f"{NODE_NAME}: pose graph", level, message,
-                                          diagnostic_values(stats), hardware_id=self.get_fully_qualified_name())
-        self._publish(self._diagnostics_pub, msg, stamp)
+        self.outputs.diagnostics(self.statistics(), 0 if current is None else current.stamp_ns)
 
     def _publish_diagnostics_guarded(self) -> None:
         try:
-            self._publish_diagnostics()
+            self.publish_diagnostics()
         except Exception as exc:  # a timer callback must not take the executor down
             self.get_logger().error(f"diagnostics not published: {type(exc).__name__}: {exc}")
-
-    def _publish_optimization(self, record, latencies: list[float], stamp: int) -> None:
-        values = dict(record)
-        values["rejected_edges"] = ",".join(str(k) for k in record["rejected_edges"])
-        values["latency_ms"] = ",".join(f"{1e3 * x:.3f}" for x in latencies)
-        msg = outputs.diagnostics_message(stamp, f"{NODE_NAME}: optimization", 0 if record["applied"] else 2,
-                                          _record_text(record), values,
-                                          hardware_id=self.get_fully_qualified_name())
-        self._publish(self._optimization_pub, msg, stamp)
-
-    def _publish_input_count(self) -> None:
-        self._input_count_pub.publish(UInt64(data=self._counters.snapshot()["taken"]))
 
     # ================================================================ shutdown
     def summary(self) -> dict:
         """Final statistics, latencies, optimisation history and trajectories (the ``summary_path`` JSON)."""
         stats = self.statistics()
         graph = self.backend.graph_copy()
-        snapshot = self.backend.snapshot()
-
-        def poses(R, t):
-            q = se3.rotmat_to_quat(R) if len(R) else R.reshape(0, 4)
-            return [[*p, *qq] for p, qq in zip(t.tolist(), q.tolist())]
-
-        return {
-            **stats,
-            "final_chi2": standard_chi2(graph) if graph.num_edges else 0.0,
-            "latency_seconds": self._latency.summary()["latency_seconds"],
-            "optimization_history": self.backend.optimization_history(),
-            "trajectory": {"stamps_ns": snapshot.stamps.tolist(), "pose_format": "x y z qx qy qz qw",
-                           "optimized": poses(snapshot.rotations, snapshot.translations),
-                           "odometry": poses(snapshot.odometry_rotations, snapshot.odometry_translations)},
-            "parameters": {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS},
-            "logs": self._logs.files(),
-            "tf_broadcast": self._tf is not None,
-            "node_wall_seconds": time.monotonic() - self._started,
-        }
+        return node_summary(
+            stats, standard_chi2(graph) if graph.num_edges else 0.0, self.latency.summary()["latency_seconds"],
+            self.backend.optimization_history(), self.backend.snapshot(), parameters=self._parameter_values(),
+            logs=self.logs.files(), tf_broadcast=self.outputs.tf is not None,
+            node_wall_seconds=time.monotonic() - self._started)
 
     def close(self) -> None:
         """Stop the worker (a running optimisation finishes), write the summary, close the logs."""
-        with self._wake:
-            self._stopping = True
-            waiters, self._waiters = self._waiters, []
-            self._wake.notify_all()
-        for waiter in waiters:
-            waiter.finish(False, "the node is shutting down")
-        self._worker.join()
+        self._worker.stop()
         if self.settings.checkpoint_path:  # the final state, superseding any snapshot not written yet
-            self._write_checkpoint(self.checkpoint_state())
+            self.write_checkpoint(self.checkpoint_state())
         try:
-            self._publish_diagnostics()
+            self.publish_diagnostics()
         except Exception as exc:  # the context may already be shut down
             self.get_logger().warning(f"final diagnostics not published: {exc}")
         if self.settings.summary_path:
@@ -598,7 +586,7 @@ class PgoNode(Node):
                 os.replace(partial, path)  # a reader never sees half a file
             except OSError as exc:
                 self.get_logger().error(f"cannot write the summary {path}: {exc}")
-        self._logs.close()
+        self.logs.close()
 
 
 def main(args: list[str] | None = None) -> int:

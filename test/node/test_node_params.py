@@ -14,7 +14,9 @@ import yaml
 
 from pgo_chordal.backend import NODE_EPSILON, BackendConfig
 from pgo_chordal.backend.bookkeeping import (
+    CheckpointSchedule,
     LatencyTracker,
+    PathSchedule,
     WarningLimiter,
     diagnostic_values,
     node_statistics,
@@ -133,6 +135,30 @@ def test_latency_tracker_records_publication_minus_arrival():
     assert summary["latency_ms_p95"] == pytest.approx(1e3 * np.percentile([3.0, 2.0, 0.5], 95))
     assert summary["latency_ms_max"] == pytest.approx(3000.0)
     assert LatencyTracker().summary()["latency_ms_p95"] is None and percentile([], 50) is None
+
+
+def test_path_schedule_counts_keyframes_not_a_flag():
+    """Due when inputs sealed keyframes the last published path did not hold, and the period passed."""
+    path = PathSchedule(0.5, keyframes=3)
+    assert not path.dirty and path.wait_s(0.0) == 0.5
+    path.sealed(1)
+    assert path.due(0.0)
+    path.published(5, now_s=1.0)  # the snapshot already held a keyframe whose input has not reported it yet
+    assert not path.due(2.0)
+    path.sealed(1)  # ... which it now does: nothing new to publish
+    assert not path.dirty
+    path.sealed(1)  # sealed after the snapshot: due once the period has passed
+    assert path.dirty and not path.due(1.2) and path.due(1.5) and path.wait_s(1.2) == pytest.approx(0.3)
+    assert PathSchedule(0.5, keyframes=0, published=False).due(0.0)  # a resumed graph goes out first
+
+
+def test_checkpoint_schedule_every_k_keyframes():
+    schedule = CheckpointSchedule(40, keyframes=0)
+    assert [k for k in range(0, 130) if schedule.due(k)] == [40, 80, 120]
+    resumed = CheckpointSchedule(40, keyframes=85)
+    assert not resumed.due(85) and resumed.due(121)  # jumped past 120: due, the next at 160
+    assert not resumed.due(159) and resumed.due(160)
+    assert not any(CheckpointSchedule(0, keyframes=0).due(k) for k in range(100))
 
 
 def test_statistics_merge_validation_and_backend_reasons():
