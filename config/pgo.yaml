@@ -1,4 +1,7 @@
 # Parameters of the pgo_chordal node (pgo_node), every one of them, with its default value.
+# Each is defined once, as a field of BackendConfig (pgo_chordal/backend/config.py) or NodeSettings
+# (pgo_chordal/node/params.py), with the same name, unit and default as here; test_node_params checks
+# every key and value of this file against those fields, and that every field is here.
 # Use: ros2 run pgo_chordal pgo_node --ros-args --params-file config/pgo.yaml
 # Units: metres, radians, seconds. Write floats with a decimal point.
 # Tuned for the sample bags in bags/ (20 Hz odometry, loop closures on odometry-sample stamps).
@@ -82,9 +85,10 @@ pgo_chordal:
     # Maximum iterations of one optimisation (warm-started from the current estimate).
     max_iterations: 20
     # Singular-value floor of the 12-D information projection (paper V-E). 1e-6 is the paper's value for
-    # anisotropic noise; with 0.1 every singular value of a centimetre / sub-degree edge's 12-D covariance
-    # is below the floor, every edge gets ~10 I, and the robust kernel cannot tell a wrong loop closure
-    # from bent odometry (garage_outliers.mcap: ATE 4.4 m with 0.1, 0.20 m with 1e-6, as without them).
+    # anisotropic noise (the library's default, which `pgo-chordal optimize` keeps, is 0.1). With 0.1
+    # every singular value of a centimetre / sub-degree edge's 12-D covariance is below the floor, every
+    # edge gets ~10 I, and the robust kernel cannot tell a wrong loop closure from bent odometry
+    # (garage_outliers.mcap: ATE 4.4 m with 0.1, 0.20 m with 1e-6, as without them).
     epsilon: 1.0e-6
 
     # --- wrong loop closures ----------------------------------------------------------------
