@@ -20,6 +20,8 @@ from pgo_chordal.core.initialization import (
 from pgo_chordal.core.solver import ALGORITHMS, ERRORS, Optimizer, SolverOptions, keep_freed_memory
 from pgo_chordal.io.g2o import read_g2o, write_g2o
 
+_DEFAULTS = SolverOptions()  # the library's defaults are the command's
+
 INITIALIZATIONS = {
     "none": None,
     "odometry": odometry_initialization,
@@ -31,16 +33,20 @@ INITIALIZATIONS = {
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", help="input .g2o file")
     parser.add_argument("-o", "--output", help="write the optimised graph to this .g2o file")
-    parser.add_argument("--error", choices=ERRORS, default="chordal", help="error function (default: chordal)")
-    parser.add_argument("--solver", choices=ALGORITHMS, default="gn", help="gn or lm (default: gn)")
+    parser.add_argument("--error", choices=ERRORS, default=_DEFAULTS.error,
+                        help=f"error function (default: {_DEFAULTS.error})")
+    parser.add_argument("--solver", choices=ALGORITHMS, default=_DEFAULTS.algorithm,
+                        help=f"gn or lm (default: {_DEFAULTS.algorithm})")
     parser.add_argument("--init", choices=list(INITIALIZATIONS), default="none",
                         help="initial guess (default: none = the file's vertex estimates)")
-    parser.add_argument("--iterations", type=int, default=30, help="maximum iterations (default: 30)")
-    parser.add_argument("--epsilon", type=float, default=0.1,
-                        help="conditioning of the projected 12x12 information (default: 0.1)")
-    parser.add_argument("--finish-iterations", type=int, default=5,
+    parser.add_argument("--iterations", type=int, default=_DEFAULTS.max_iterations,
+                        help=f"maximum iterations (default: {_DEFAULTS.max_iterations})")
+    parser.add_argument("--epsilon", type=float, default=_DEFAULTS.epsilon,
+                        help=f"conditioning of the projected 12x12 information (default: {_DEFAULTS.epsilon:g})")
+    parser.add_argument("--finish-iterations", type=int, default=_DEFAULTS.finish_iterations,
                         help="standard iterations after the chordal ones for --error chordal-then-standard")
-    parser.add_argument("--linear-solver", choices=["auto", "pardiso", "cholmod", "splu"], default="auto")
+    parser.add_argument("--linear-solver", choices=["auto", "pardiso", "cholmod", "splu"],
+                        default=_DEFAULTS.linear_solver)
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
 
 

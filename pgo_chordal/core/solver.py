@@ -40,6 +40,7 @@ import numpy as np
 from pgo_chordal.core import accel, chordal_error, standard_error
 from pgo_chordal.core.errors import PgoError, SolverError
 from pgo_chordal.core.graph import PoseGraph
+from pgo_chordal.core.information import DEFAULT_EPSILON
 from pgo_chordal.core.linear_solver import NotPositiveDefiniteError, make_solver
 from pgo_chordal.core.normal_equations import NormalEquationsPattern
 from pgo_chordal.core.robust import RobustProblem
@@ -90,7 +91,7 @@ class SolverOptions:
     error: str = "chordal"
     algorithm: str = "gn"
     max_iterations: int = 30
-    epsilon: float = 0.1
+    epsilon: float = DEFAULT_EPSILON
     relative_chi2_tolerance: float = 1e-9
     step_tolerance: float = 1e-9
     linear_solver: str = "auto"
