@@ -152,7 +152,42 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
     Scenario("odometry_spike", "one odometry message 50 m off", odometry_spike),
     Scenario("closures_early", "every loop closure 0.5 s before the odometry of its t_j", closures_early),
     Scenario("duplicated_closure", "one loop closure sent 20 times", duplicated_closure),
+    Scenario("burst_10x", "the drive published at 10x real time, no flow control", clean, ("--rate", "10")),
+    Scenario("burst_100x", "the drive published at 100x real time, no flow control", clean, ("--rate", "100")),
+    Scenario("burst_max", "the drive published as fast as the publishers go, no flow control", clean,
+             ("--rate", "max")),
+    Scenario("burst_max_early", "as fast as possible, every closure 0.5 s before the odometry of its t_j",
+             closures_early, ("--rate", "max")),
 )}
+
+
+def reset_reference_factor(seed: int = SEED) -> float:
+    """ATE of the drive's offline optimum with the reset junction's odometry edge unknown, over the clean one's.
+
+    What "a run where the reset segment is known" can reach: the simulator's keyframe graph optimised
+    (chordal GN, the node's epsilon) with and without the odometry edge across the reset sample.
+    """
+    from pgo_chordal.backend.config import NODE_EPSILON
+    from pgo_chordal.core.graph import EDGE_KIND_ODOMETRY, PoseGraph
+    from pgo_chordal.core.metrics import absolute_trajectory_error
+    from pgo_chordal.core.solver import Optimizer, SolverOptions
+    from pgo_chordal.sim.simulator import graph_from_run
+
+    run = drive(0.0, seed)
+    sim = graph_from_run(run)
+    g = sim.graph
+    junction = int(np.searchsorted(sim.sample_indices, run.num_samples // 2)) - 1  # edge (junction, junction+1)
+    keep = ~((g.edge_kinds == EDGE_KIND_ODOMETRY) & (g.edge_i == junction))
+    options = SolverOptions(error="chordal", epsilon=NODE_EPSILON, max_iterations=50)
+
+    def ate(mask) -> float:
+        h = PoseGraph.from_arrays(g.ids, g.rotations, g.translations, g.fixed, g.ids[g.edge_i[mask]],
+                                  g.ids[g.edge_j[mask]], g.measurement_rotations[mask],
+                                  g.measurement_translations[mask], g.information[mask], g.edge_kinds[mask])
+        r = Optimizer(options).optimize(h)
+        return absolute_trajectory_error(r.rotations, r.translations, sim.gt_R, sim.gt_t).position_rmse_m
+
+    return ate(keep) / ate(np.ones(g.num_edges, dtype=bool))
 
 
 def write_bag(messages: list[Message], path: Path) -> Path:
