@@ -11,7 +11,7 @@
   <maintainer email="pgo_chordal@example.com">pgo_chordal maintainers</maintainer>
   <license>Apache-2.0</license>
 
-  <!-- pgo_chordal/_kernels.c, the solver's per-edge kernels (optional: numpy fallback without it) -->
+  <!-- pgo_chordal/core/accel/_kernels.c, the solver's per-edge kernels (optional: numpy fallback without it) -->
   <build_depend>python3-dev</build_depend>
 
   <exec_depend>rclpy</exec_depend>
@@ -21,6 +21,13 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
+  <!-- map -> odom on /tf (the node falls back to ~/map_to_odom only without them) -->
+  <exec_depend>tf2_ros</exec_depend>
+  <exec_depend>tf2_msgs</exec_depend>
+  <!-- launch/pgo_chordal.launch.py -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
 

@@ -2,7 +2,8 @@
 
 Installed layout (the ROS 2 conventions ``ros2 run`` and ``ament_index`` rely on):
 ``lib/pgo_chordal/{pgo_node,pgo-chordal}`` (see setup.cfg), ``share/pgo_chordal/package.xml``,
-``share/pgo_chordal/config/*.yaml``, ``share/pgo_chordal/bags/...`` (tree kept as is, so
+``share/pgo_chordal/config/*.yaml`` (with the RViz and Foxglove set-ups),
+``share/pgo_chordal/launch/pgo_chordal.launch.py``, ``share/pgo_chordal/bags/...`` (tree kept as is, so
 rosbag2 bag directories stay whole) and the marker
 ``share/ament_index/resource_index/packages/pgo_chordal``.
 """
@@ -65,7 +66,10 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", sorted(p.relative_to(HERE).as_posix() for p in (HERE / "config").glob("*.yaml"))),
+        (f"share/{PACKAGE}/config", sorted(p.relative_to(HERE).as_posix() for p in (HERE / "config").iterdir()
+                                           if p.suffix in (".yaml", ".rviz", ".json"))),
+        (f"share/{PACKAGE}/launch",
+         sorted(p.relative_to(HERE).as_posix() for p in (HERE / "launch").glob("*.launch.py"))),
         *tree_data_files("bags", f"share/{PACKAGE}/bags"),
     ],
     install_requires=["numpy", "scipy", "mcap", "rerun-sdk", "pyyaml", "rosbags"],

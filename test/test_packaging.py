@@ -57,8 +57,10 @@ def test_colcon_installs_package_xml_resource_marker_and_data(colcon_install):
     assert (share / "package.xml").read_bytes() == (REPO / "package.xml").read_bytes()
     marker = prefix / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE
     assert marker.is_file() and marker.read_bytes() == b""
-    for config in (REPO / "config").glob("*.yaml"):
-        assert (share / "config" / config.name).read_bytes() == config.read_bytes()
+    for config in (REPO / "config").iterdir():  # parameter files, the RViz and Foxglove set-ups
+        assert (share / "config" / config.name).read_bytes() == config.read_bytes(), config.name
+    assert (share / "launch" / "pgo_chordal.launch.py").read_bytes() == (REPO / "launch" /
+                                                                        "pgo_chordal.launch.py").read_bytes()
     for bag_file in (p for p in (REPO / "bags").rglob("*") if p.is_file() and not p.name.startswith(".")):
         assert (share / "bags" / bag_file.relative_to(REPO / "bags")).is_file(), bag_file
 
@@ -135,6 +137,8 @@ def minimal_source_tree(root: Path) -> Path:
     (root / "config").mkdir()
     (root / "config" / "default.yaml").write_text("x: 1\n")
     (root / "config" / "notes.txt").write_text("not a parameter file\n")
+    (root / "launch").mkdir()
+    (root / "launch" / "x.launch.py").write_text("")
     return root
 
 
@@ -150,6 +154,7 @@ def test_data_files_keep_rosbag2_directories_and_skip_hidden_files(tmp_path):
         "share/ament_index/resource_index/packages": ["resource/pgo_chordal"],
         "share/pgo_chordal": ["package.xml"],
         "share/pgo_chordal/config": ["config/default.yaml"],
+        "share/pgo_chordal/launch": ["launch/x.launch.py"],
         "share/pgo_chordal/bags": ["bags/single.mcap"],
         "share/pgo_chordal/bags/loop_run": ["bags/loop_run/loop_run_0.mcap", "bags/loop_run/metadata.yaml"],
     }
