@@ -7,6 +7,7 @@ lazy import cannot hide a dependency.
 from __future__ import annotations
 
 import ast
+import re
 import subprocess
 import sys
 
@@ -160,3 +161,21 @@ print(len({modules!r}))
     done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     assert int(done.stdout) == len(modules) > 20
+
+
+# a path of the repository cited in code, tests or docs (generated measurement logs excepted)
+_CITED_PATH = re.compile(r"(?<![\w./-])((?:docs|test|scripts|pgo_chordal|msg_adapters|config|bags|launch)/"
+                         r"[\w/.-]*\w\.(?:py|md|yaml|mcap|c|json|rviz))")
+_CITING_SUFFIXES = (".py", ".md", ".c", ".yaml", ".cfg")
+_FIXTURE_TREES = {"test/test_packaging.py"}  # cites the files of the source tree it builds in a temporary directory
+
+
+def test_every_repository_file_a_docstring_or_doc_cites_exists():
+    tracked = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
+    missing = []
+    for relative in tracked:
+        if not relative.endswith(_CITING_SUFFIXES) or relative in _FIXTURE_TREES or relative == "docs/notebook.md":
+            continue
+        text = (REPO / relative).read_text(errors="replace")
+        missing += [f"{relative}: {cited}" for cited in _CITED_PATH.findall(text) if not (REPO / cited).exists()]
+    assert not missing, "\n".join(sorted(set(missing)))
