@@ -45,6 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"conditioning of the projected 12x12 information (default: {_DEFAULTS.epsilon:g})")
     parser.add_argument("--finish-iterations", type=int, default=_DEFAULTS.finish_iterations,
                         help="standard iterations after the chordal ones for --error chordal-then-standard")
+    parser.add_argument("--g2o-compatible", action="store_true",
+                        help="the standard error's increment exactly as g2o's (|dq| > 1: no rotation, not a half-turn)")
     parser.add_argument("--linear-solver", choices=["auto", "pardiso", "cholmod", "splu"],
                         default=_DEFAULTS.linear_solver)
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
@@ -53,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     options = SolverOptions(error=args.error, algorithm=args.solver, max_iterations=args.iterations,
                             epsilon=args.epsilon, finish_iterations=args.finish_iterations,
-                            linear_solver=args.linear_solver)
+                            linear_solver=args.linear_solver, g2o_compatible=args.g2o_compatible)
     keep_freed_memory()
     optimizer = Optimizer(options)
     t_load = time.perf_counter()

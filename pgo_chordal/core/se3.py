@@ -251,18 +251,27 @@ def t2v_quat(R, t) -> np.ndarray:
     return np.concatenate([np.asarray(t, dtype=float), rotmat_to_quat(R)[..., :3]], axis=-1)
 
 
-def v2t_quat(v: np.ndarray):
-    """g2o ``fromVectorMQT``: ``q_w = sqrt(1 - |q_v|^2)``; a vector part of norm > 1 is normalised."""
+def v2t_quat(v: np.ndarray, g2o_compatible: bool = False):
+    """Pose of a ``(t, q_x, q_y, q_z)`` 6-vector, g2o's ``fromVectorMQT``: ``q_w = sqrt(1 - |q_v|^2)``.
+
+    A vector part of norm > 1 has no such ``q_w``: here it is normalised (``q_w = 0``, the half-turn
+    about it, the nearest unit quaternion); g2o (``fromCompactQuaternion``) returns the identity
+    rotation instead, which ``g2o_compatible=True`` reproduces. Inside the unit ball both agree.
+    """
     v = np.asarray(v, dtype=float)
-    return quat_to_rotmat(quat_from_vector(v[..., 3:6])), v[..., :3].copy()
+    return quat_to_rotmat(quat_from_vector(v[..., 3:6], g2o_compatible)), v[..., :3].copy()
 
 
-def quat_from_vector(qv: np.ndarray) -> np.ndarray:
+def quat_from_vector(qv: np.ndarray, g2o_compatible: bool = False) -> np.ndarray:
     """The quaternion ``(x, y, z, w)`` of :func:`v2t_quat`'s vector part ``qv (..., 3)``."""
     n2 = np.sum(qv * qv, axis=-1, keepdims=True)
     inside = n2 <= 1.0
     qw = np.sqrt(np.where(inside, 1.0 - n2, 0.0))
-    qv = np.where(inside, qv, qv / np.sqrt(np.where(inside, 1.0, n2)))
+    if g2o_compatible:
+        qw = np.where(inside, qw, 1.0)
+        qv = np.where(inside, qv, 0.0)
+    else:
+        qv = np.where(inside, qv, qv / np.sqrt(np.where(inside, 1.0, n2)))
     return np.concatenate([qv, qw], axis=-1)
 
 

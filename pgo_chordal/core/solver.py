@@ -96,6 +96,9 @@ class SolverOptions:
     step_tolerance: float = 1e-9
     linear_solver: str = "auto"
     finish_iterations: int = 5
+    g2o_compatible: bool = False
+    """The standard error's increment exactly as g2o's: ``|dq| > 1`` gives no rotation, not a half-turn
+    (:func:`pgo_chordal.core.se3.v2t_quat`)."""
     # chordal-then-standard: the chordal phase only has to bring the estimate into the standard
     # optimum's basin, so it stops at this relative change of the chordal chi2 (its own optimum
     # is not the target: docs/design.md §3.4), or once the step's quadratic model predicted the
@@ -224,8 +227,9 @@ class _State:
 class _Problem:
     """One error function bound to a graph: chi2, linearisation, assembly, retraction."""
 
-    def __init__(self, error: str, graph: PoseGraph, information: np.ndarray) -> None:
+    def __init__(self, error: str, graph: PoseGraph, information: np.ndarray, g2o_compatible: bool = False) -> None:
         self.error = error
+        self.g2o_compatible = g2o_compatible
         self.graph = graph
         self.information = information
         self.module = chordal_error if error == "chordal" else standard_error
@@ -286,7 +290,7 @@ class _Problem:
     def retract(self, R, t, dx):
         if self.error == "chordal":
             return accel.chordal_retract(R, t, dx)
-        return self.module.retract(R, t, dx)
+        return self.module.retract(R, t, dx, self.g2o_compatible)
 
 
 class _ModuleProblem(_Problem):
@@ -393,7 +397,8 @@ class Optimizer:
             raise SolverError("robust_weights is not available with an error_module")
         error = "standard" if opts.error == "chordal-then-standard" else opts.error
         information = self.information_12d(graph, opts.epsilon) if error == "chordal" else graph.information
-        problem = robust_problem(_Problem(error, graph, information), graph, opts.robust_kernel, opts.robust_delta,
+        problem = robust_problem(_Problem(error, graph, information, opts.g2o_compatible), graph, opts.robust_kernel,
+                                 opts.robust_delta,
                                  opts.robust_edges)
         if not isinstance(problem, RobustProblem) or problem.kernel == "none":
             return np.ones(graph.num_edges)
@@ -448,7 +453,7 @@ class Optimizer:
             # a non-finite or degenerate edge cannot be projected: a numerical failure like any other
             result.suspect_edges = suspect_edges(graph.information)
             return self._fatal(result, f"information projection failed (non-finite or degenerate edge?): {exc}")
-        problem = (_Problem(error, graph, information) if self.error_module is None
+        problem = (_Problem(error, graph, information, opts.g2o_compatible) if self.error_module is None
                    else _ModuleProblem(self.error_module, graph, information))
         problem = robust_problem(problem, graph, opts.robust_kernel, opts.robust_delta, opts.robust_edges)
         with np.errstate(all="ignore"):

@@ -122,13 +122,15 @@ def linearize(Ri, ti, Rj, tj, ZR, Zt) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return e, Ji, Jj
 
 
-def retract(R, t, dx) -> tuple[np.ndarray, np.ndarray]:
+def retract(R, t, dx, g2o_compatible: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """``X <- X v2t_quat(dx)`` (g2o ``VertexSE3::oplusImpl``), ``dx = (dt, dq_xyz)`` of shape ``(N, 6)``.
 
-    The product of two rotation matrices stays orthonormal to rounding; like
-    g2o (which re-orthonormalises only every 1000 updates) no projection is done.
+    An increment with ``|dq| > 1`` is a half-turn here and no rotation in g2o
+    (:func:`pgo_chordal.core.se3.v2t_quat`; ``g2o_compatible``). The product of two rotation
+    matrices stays orthonormal to rounding; like g2o (which re-orthonormalises only every
+    1000 updates) no projection is done.
     """
-    dR, dt = v2t_quat(dx)
+    dR, dt = v2t_quat(dx, g2o_compatible)
     return R @ dR, t + (R @ dt[..., None])[..., 0]
 
 

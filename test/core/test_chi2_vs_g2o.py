@@ -122,3 +122,21 @@ def test_g2o_optimize_reproduces_readme(name, algorithm, final_chi2):
     assert history[0] == pytest.approx(README_INITIAL_CHI2[name], rel=5e-7)
     assert history[-1] == pytest.approx(final_chi2, rel=5e-7)
     assert np.all(np.diff(history) <= 1e-9 * history[0])
+
+
+def test_g2o_compatible_standard_gn_iterates_equal_g2o_from_a_far_start():
+    """smallGrid3D's file estimate is far from the optimum: GN's first increments have ``|dq| > 1``. With g2o's
+    rule (no rotation) every iterate's chi2 equals g2o's to 1e-6; with ours (a half-turn) they part at once."""
+    from pgo_chordal.core.solver import Optimizer, SolverOptions
+
+    graph = read_g2o(dataset_path("smallGrid3D"))
+    reference = g2o_optimize(graph, 10, "gn")
+    chi2 = {}
+    for compatible in (True, False):
+        options = SolverOptions(error="standard", max_iterations=10, relative_chi2_tolerance=0.0,
+                                step_tolerance=0.0, g2o_compatible=compatible)
+        result = Optimizer(options).optimize(graph)
+        chi2[compatible] = np.array([result.initial_chi2] + [it.chi2 for it in result.iterations])
+    assert len(reference) == len(chi2[True]) == 11
+    np.testing.assert_allclose(chi2[True], reference, rtol=1e-6)
+    assert abs(chi2[False][1] / reference[1] - 1) > 1e-3  # the rule matters from the first step
