@@ -15,7 +15,13 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
 .PHONY: setup test lint demo bench clean optima
 
-setup: $(STAMP)
+# setup also builds the ROS 2 interface packages that are not wheels on the registry (scripts/interfaces/:
+# tf2_msgs) with cmake into the venv prefix (scripts/build_interfaces.sh; needs cmake and a C/C++ compiler)
+INTERFACES_STAMP := $(VENV)/.interfaces-installed
+setup: $(STAMP) $(INTERFACES_STAMP)
+
+$(INTERFACES_STAMP): $(STAMP) requirements-interfaces.txt scripts/build_interfaces.sh $(shell find scripts/interfaces -type f)
+	bash scripts/build_interfaces.sh $(VENV)
 
 $(STAMP): requirements.txt requirements-test.txt setup.py
 	$(PYTHON) -m venv $(VENV)
