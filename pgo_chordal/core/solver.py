@@ -304,6 +304,9 @@ class _ModuleProblem(_Problem):
         super().__init__(module.NAME, graph, information)
         self.module = module
 
+    def retract(self, R, t, dx):
+        return self.module.retract(R, t, dx)
+
     def evaluate(self, R, t) -> _State:
         i, j = self.graph.edge_i, self.graph.edge_j
         Ri, ti, Rj, tj = R[i], t[i], R[j], t[j]
