@@ -66,6 +66,29 @@ pgo_chordal:
     # 'message' source: lower bound (Loewner order) of an edge's rotation sigma [rad].
     odometry_message_floor_sigma_rotation_rad: 0.001
 
+    # --- odometry discontinuities: a spike is rejected, a jump / restart / frame change starts a segment --
+    # An odometry step faster than this [m/s] (beyond odometry_jump_tolerance_m) is a discontinuity: rejected
+    # as a spike (odometry_spike) when the next message continues the one before, else a new odometry
+    # segment starts there (bridged to the previous one until loop closures reconnect them); 0 disables.
+    odometry_max_speed_m_s: 50.0
+    # The same for the step's rotation [rad/s] (beyond odometry_jump_tolerance_rad); 0 disables.
+    odometry_max_angular_speed_rad_s: 20.0
+    # Translation [m] a step may always make, whatever its duration (stamp jitter).
+    odometry_jump_tolerance_m: 0.5
+    # Rotation [rad] a step may always make, whatever its duration.
+    odometry_jump_tolerance_rad: 0.5
+    # A position within this [m] of the odometry origin after one that was not: a front-end restart
+    # (a discontinuity, as above); 0 disables.
+    odometry_reset_tolerance_m: 1.0e-6
+    # 'message' source: a cumulative covariance whose trace falls below this fraction of the previous
+    # message's is a front-end restart (a discontinuity, as above); 0 disables.
+    odometry_covariance_reset_ratio: 0.1
+    # The bridge edge between two odometry segments: no motion, this sigma on x, y, z [m]; released (weight
+    # 0) once loop closures reconnect the segments. Also the largest sigma of a 'message' odometry edge.
+    odometry_bridge_sigma_translation_m: 10.0
+    # ... and on roll, pitch, yaw [rad].
+    odometry_bridge_sigma_rotation_rad: 1.0
+
     # --- loop closures ----------------------------------------------------------------------
     # Default covariance of a loop closure sent with an all-zero covariance (used and counted):
     # sigma of x, y, z [m] ...
@@ -74,6 +97,13 @@ pgo_chordal:
     loop_closure_sigma_rotation_rad: [0.05, 0.05, 0.05]
     # Accepted loop closures that make an optimisation due (more arriving during a run are coalesced).
     loop_closures_per_optimization: 1
+    # Loop closures with a stamp ahead of the newest odometry (ROS 2 gives no order between two topics)
+    # are held, at most this many, and placed when the odometry reaches their stamps; when full, the one
+    # furthest ahead is rejected (hold_overflow). 0: not held (rejected as unmatched_stamp_i / _j).
+    loop_closure_hold_max_count: 1000
+    # A loop closure is held for at most this much odometry [s, odometry stamps]: one further ahead of the
+    # newest odometry is rejected (hold_expired) when it arrives (held before any odometry: when that arrives).
+    loop_closure_hold_max_s: 300.0
     # Reject a message whose quaternion norm differs from 1 by more than this.
     quaternion_tolerance: 0.001
 

@@ -2,8 +2,8 @@
 
 from pgo_chordal.backend.config import NODE_EPSILON, BackendConfig
 from pgo_chordal.backend.files import SavedGraph
-from pgo_chordal.backend.inputs import CurrentPose, Outcome
+from pgo_chordal.backend.inputs import ODOMETRY_SEGMENT, CurrentPose, Notice, Outcome
 from pgo_chordal.backend.pose_graph_backend import OptimizationRun, PoseGraphBackend, Snapshot
 
-__all__ = ["NODE_EPSILON", "BackendConfig", "CurrentPose", "OptimizationRun", "Outcome", "PoseGraphBackend",
-           "SavedGraph", "Snapshot"]
+__all__ = ["NODE_EPSILON", "ODOMETRY_SEGMENT", "BackendConfig", "CurrentPose", "Notice", "OptimizationRun", "Outcome",
+           "PoseGraphBackend", "SavedGraph", "Snapshot"]

@@ -212,7 +212,11 @@ def record_text(record) -> str:
             f"chi2 {record['initial_chi2']:.6g} -> {record['final_chi2']:.6g}, {1e3 * record['seconds']:.1f} ms, "
             f"{record['keyframes']} keyframes, {record['edges']} edges"
             + (f", {record['loop_closures_rejected']} of {record['loop_closures_gated']} new loop closures "
-               f"rejected as inconsistent" if record.get("loop_closures_rejected") else ""))
+               f"rejected as inconsistent" if record.get("loop_closures_rejected") else "")
+            + (f", edges {record['edges_isolated']} isolated ({record.get('isolation', '')})"
+               if record.get("edges_isolated") else "")
+            + (f", odometry segments reconnected (bridges {record['bridges_released']} released)"
+               if record.get("bridges_released") else ""))
 
 
 def _poses(R: np.ndarray, t: np.ndarray) -> list[list[float]]:

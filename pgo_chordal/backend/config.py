@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pgo_chordal.backend.parameters import check_fields, setting
+from pgo_chordal.backend.parameters import check_fields, invalid, setting
 from pgo_chordal.core.consistency import DEFAULT_MAX_RATIO, DEFAULT_QUANTILE, GateOptions
 from pgo_chordal.core.errors import PgoError, SolverError
 from pgo_chordal.core.robust import KERNELS
@@ -46,6 +46,7 @@ def _nanoseconds(name: str) -> property:
 
 
 _K, _S, _C, _L = "keyframes", "stamp matching", "odometry edge covariance", "loop closures"
+_D = "odometry discontinuities"
 _SOLVER, _WRONG = "solver", "wrong loop closures"
 
 
@@ -57,7 +58,7 @@ class BackendConfig:
     keyframe_distance_m: float = setting(
         0.3, "New keyframe after this travelled odometry path length [m]; 0 disables.", group=_K, minimum=0)
     keyframe_angle_rad: float = setting(
-        0.26, "New keyframe after this odometry rotation angle [rad]; 0 disables.", group=_K, minimum=0)
+        0.26, "New keyframe after this odometry rotation angle [rad]; 0 disables.", group=_K, minimum=0, maximum=np.pi)
     keyframe_interval_s: float = setting(
         5.0, "New keyframe after this time [s] (a stationary robot); 0 disables.", group=_K, minimum=0)
     seal_delay_s: float = setting(
@@ -70,7 +71,7 @@ class BackendConfig:
         "pending window inserts a keyframe; the odometry at a stamp needs a sample this close.", group=_S, minimum=0)
     loop_closure_match_window_s: float = setting(
         1.0, "Older loop-closure stamps (no insertion possible) match the nearest keyframe at most this far away "
-        "[s]; the offset is compensated with the odometry between them (>= stamp_tolerance_s).", group=_S)
+        "[s]; the offset is compensated with the odometry between them (>= stamp_tolerance_s).", group=_S, minimum=0)
     odometry_buffer_duration_s: float = setting(
         10.0, "Keyframe insertion uses odometry at most this old, back from the newest sample [s] "
         "(>= seal_delay_s).", group=_S, minimum=0)
@@ -78,7 +79,7 @@ class BackendConfig:
         2000, "Keyframe insertion uses at most this many of the newest odometry samples.", group=_S, minimum=2)
     odometry_history_max_samples: int = setting(
         360000, "Odometry samples kept for stamp offset compensation (112 bytes each; 360000 = 5 h at 20 Hz, "
-        "40 MB).", group=_S)
+        "40 MB).", group=_S, minimum=2)
 
     # -- odometry edge covariance (§5.4)
     odometry_covariance_source: str = setting(
@@ -89,9 +90,9 @@ class BackendConfig:
         "distance", "'fixed': the sigmas are per edge; 'distance': per sqrt(metre) of travelled path (random "
         "walk).", group=_C, choices=NOISE_MODELS)
     odometry_sigma_translation_m: tuple[float, float, float] = setting(
-        (0.05, 0.05, 0.02), "Odometry sigma of x, y, z (base frame) [m].", group=_C)
+        (0.05, 0.05, 0.02), "Odometry sigma of x, y, z (base frame) [m].", group=_C, above=0)
     odometry_sigma_rotation_rad: tuple[float, float, float] = setting(
-        (0.01, 0.01, 0.03), "Odometry sigma of roll, pitch, yaw [rad].", group=_C)
+        (0.01, 0.01, 0.03), "Odometry sigma of roll, pitch, yaw [rad].", group=_C, above=0)
     odometry_distance_floor_m: float = setting(
         0.1, "'distance' model: an edge counts as at least this long [m].", group=_C, above=0)
     odometry_message_floor_sigma_translation_m: float = setting(
@@ -99,24 +100,60 @@ class BackendConfig:
     odometry_message_floor_sigma_rotation_rad: float = setting(
         0.001, "'message' source: lower bound (Loewner order) of an edge's rotation sigma [rad].", group=_C, above=0)
 
+    # -- odometry discontinuities (§5.9): spikes are rejected, a discontinuity starts a new odometry segment
+    odometry_max_speed_m_s: float = setting(
+        50.0, "An odometry step faster than this [m/s] (beyond odometry_jump_tolerance_m) is a discontinuity: "
+        "rejected as a spike when the next message continues the one before, else it starts a new odometry "
+        "segment; 0 disables.", group=_D, minimum=0)
+    odometry_max_angular_speed_rad_s: float = setting(
+        20.0, "The same for the step's rotation [rad/s] (beyond odometry_jump_tolerance_rad); 0 disables.",
+        group=_D, minimum=0)
+    odometry_jump_tolerance_m: float = setting(
+        0.5, "Translation [m] an odometry step may always make, whatever its duration (stamp jitter).", group=_D,
+        minimum=0)
+    odometry_jump_tolerance_rad: float = setting(
+        0.5, "Rotation [rad] an odometry step may always make, whatever its duration.", group=_D, minimum=0)
+    odometry_reset_tolerance_m: float = setting(
+        1e-6, "An odometry position within this [m] of the origin after one that was not is a front-end "
+        "restart (a discontinuity, as above); 0 disables.", group=_D, minimum=0)
+    odometry_covariance_reset_ratio: float = setting(
+        0.1, "'message' source: an odometry covariance (cumulative) whose trace falls below this fraction of the "
+        "previous message's is a front-end restart (a discontinuity, as above); 0 disables.", group=_D, minimum=0,
+        below=1)
+    odometry_bridge_sigma_translation_m: float = setting(
+        10.0, "A new odometry segment's first keyframe is tied to the previous segment's last one by a weak "
+        "bridge edge (no motion, this sigma on x, y, z [m]) until loop closures reconnect the segments; also the "
+        "largest sigma of a 'message' odometry edge.",
+        group=_D, above=0)
+    odometry_bridge_sigma_rotation_rad: float = setting(
+        1.0, "Sigma of the bridge edge's roll, pitch, yaw [rad].", group=_D, above=0)
+
     # -- loop closures
     loop_closure_sigma_translation_m: tuple[float, float, float] = setting(
         (0.1, 0.1, 0.1), "Default covariance of a loop closure whose covariance is all zero: sigma of x, y, z [m].",
-        group=_L)
+        group=_L, above=0)
     loop_closure_sigma_rotation_rad: tuple[float, float, float] = setting(
         (0.05, 0.05, 0.05), "Default covariance of a loop closure whose covariance is all zero: sigma of roll, "
-        "pitch, yaw [rad].", group=_L)
+        "pitch, yaw [rad].", group=_L, above=0)
     loop_closures_per_optimization: int = setting(
         1, "Accepted loop closures that make an optimisation due.", group=_L, minimum=1)
+    loop_closure_hold_max_count: int = setting(
+        1000, "Loop closures with a stamp ahead of the newest odometry are held, at most this many, and matched "
+        "when the odometry reaches their stamps; when full, the one furthest ahead is rejected (hold_overflow). "
+        "0: not held (rejected as unmatched_stamp_i / unmatched_stamp_j).", group=_L, minimum=0)
+    loop_closure_hold_max_s: float = setting(
+        300.0, "A loop closure is held for at most this much odometry [s, odometry stamps]: one further ahead of the "
+        "newest odometry is rejected (hold_expired) when it arrives (held before any odometry: when that arrives).",
+        group=_L, minimum=0)
 
     # -- solver (pgo_chordal.core.solver)
     error_function: str = setting("chordal", "Error function of the optimiser.", group=_SOLVER, choices=ERRORS)
     solver: str = setting("gn", "Gauss-Newton ('gn') or Levenberg-Marquardt ('lm').", group=_SOLVER,
                           choices=ALGORITHMS)
-    max_iterations: int = setting(20, "Maximum iterations of one optimisation.", group=_SOLVER)
+    max_iterations: int = setting(20, "Maximum iterations of one optimisation.", group=_SOLVER, minimum=1)
     epsilon: float = setting(
         NODE_EPSILON, "Singular-value floor of the 12-D information projection (paper V-E; 1e-6 for anisotropic "
-        "noise: with 0.1 the robust kernel cannot single out wrong loop closures).", group=_SOLVER)
+        "noise: with 0.1 the robust kernel cannot single out wrong loop closures).", group=_SOLVER, above=0)
 
     # -- wrong loop closures (pgo_chordal.core.robust, pgo_chordal.core.consistency; §5.6)
     robust_kernel: str = setting(
@@ -129,16 +166,18 @@ class BackendConfig:
         True, "Reject a new loop closure whose normalised residual after the robust optimisation exceeds "
         "gate_max_ratio (weight 0, counted as inconsistent), then re-optimise without it.", group=_WRONG)
     gate_quantile: float = setting(
-        DEFAULT_QUANTILE, "Chi2 (6 dof) quantile the gate normalises a loop closure's residual by.", group=_WRONG)
+        DEFAULT_QUANTILE, "Chi2 (6 dof) quantile the gate normalises a loop closure's residual by.", group=_WRONG,
+        above=0, below=1)
     gate_max_ratio: float = setting(
         DEFAULT_MAX_RATIO, "A new loop closure is rejected when its residual exceeds this times the quantile.",
-        group=_WRONG)
+        group=_WRONG, above=0)
 
     keyframe_interval_ns = _nanoseconds("keyframe_interval_s")
     seal_delay_ns = _nanoseconds("seal_delay_s")
     stamp_tolerance_ns = _nanoseconds("stamp_tolerance_s")
     loop_closure_match_window_ns = _nanoseconds("loop_closure_match_window_s")
     odometry_buffer_duration_ns = _nanoseconds("odometry_buffer_duration_s")
+    loop_closure_hold_max_ns = _nanoseconds("loop_closure_hold_max_s")
 
     def solver_options(self) -> SolverOptions:
         """The options of a plain run: with the robust kernel (with the gate, the robust stage's)."""
@@ -151,26 +190,28 @@ class BackendConfig:
                            quantile=self.gate_quantile, max_ratio=self.gate_max_ratio)
 
     def validate(self) -> None:
-        """Raise :class:`PgoError` naming the first invalid field."""
+        """Raise :class:`PgoError` naming the first invalid setting and what it may be.
+
+        The one place every back-end setting is checked: each field against its declaration (type, finite,
+        bounds, choices: :func:`~pgo_chordal.backend.parameters.check_fields`), then the relations between them.
+        The error's ``parameter`` attribute is the setting's name (the first one, for a relation).
+        """
         check_fields(self)
         if not (self.keyframe_distance_m > 0 or self.keyframe_angle_rad > 0 or self.keyframe_interval_ns > 0):
-            raise PgoError("at least one keyframe threshold must be positive")
-        if not self.loop_closure_match_window_ns >= self.stamp_tolerance_ns:
-            raise PgoError(f"loop_closure_match_window_s ({self.loop_closure_match_window_s}) must be >= "
-                           f"stamp_tolerance_s ({self.stamp_tolerance_s})")
-        if self.odometry_history_max_samples < self.odometry_buffer_max_samples:
-            raise PgoError(f"odometry_history_max_samples ({self.odometry_history_max_samples}) must be >= "
-                           f"odometry_buffer_max_samples ({self.odometry_buffer_max_samples})")
-        for name in ("odometry_sigma_translation_m", "odometry_sigma_rotation_rad",
-                     "loop_closure_sigma_translation_m", "loop_closure_sigma_rotation_rad"):
-            value = np.asarray(getattr(self, name), dtype=float)
-            if value.shape != (3,) or not np.all(np.isfinite(value) & (value > 0)):
-                raise PgoError(f"{name} must be three positive numbers, got {getattr(self, name)!r}")
-        if not 0.0 < self.gate_quantile < 1.0:
-            raise PgoError(f"gate_quantile must be in (0, 1), got {self.gate_quantile!r}")
-        if not (np.isfinite(self.gate_max_ratio) and self.gate_max_ratio > 0):
-            raise PgoError(f"gate_max_ratio must be a positive finite number, got {self.gate_max_ratio!r}")
+            raise invalid("keyframe_distance_m", "at least one keyframe threshold (keyframe_distance_m, "
+                          "keyframe_angle_rad, keyframe_interval_s) must be positive")
+        relations = (
+            ("loop_closure_match_window_s", "stamp_tolerance_s",
+             self.loop_closure_match_window_ns >= self.stamp_tolerance_ns),
+            ("odometry_buffer_duration_s", "seal_delay_s", self.odometry_buffer_duration_ns >= self.seal_delay_ns),
+            ("odometry_history_max_samples", "odometry_buffer_max_samples",
+             self.odometry_history_max_samples >= self.odometry_buffer_max_samples),
+        )
+        for name, other, ok in relations:
+            if not ok:
+                raise invalid(name, f"parameter {name} ({getattr(self, name)}) must be >= {other} "
+                                    f"({getattr(self, other)})")
         try:
             self.solver_options().validate()
         except SolverError as exc:
-            raise PgoError(str(exc)) from None
+            raise PgoError(f"solver settings: {exc}") from None

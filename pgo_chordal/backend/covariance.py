@@ -15,7 +15,7 @@ from pgo_chordal.backend.config import BackendConfig
 from pgo_chordal.core import se3
 
 __all__ = ["OdometryNoise", "compensate_loop_closure", "information", "invert_with_covariance", "loewner_max",
-           "standard_covariance"]
+           "loewner_min", "standard_covariance"]
 
 # standard parametrisation (x, y, z, q_x, q_y, q_z) -> right-perturbation twist (rho, phi): phi = 2 q_v
 _STANDARD_TO_TWIST = np.diag([1.0, 1.0, 1.0, 2.0, 2.0, 2.0])
@@ -80,6 +80,15 @@ def loewner_max(covariance: np.ndarray, floor: np.ndarray) -> np.ndarray:
     return W_clipped * np.outer(f, f)
 
 
+def loewner_min(covariance: np.ndarray, ceiling: np.ndarray) -> np.ndarray:
+    """Smallest-change symmetric matrix ``<= ceiling`` (Loewner order) from ``covariance`` (as :func:`loewner_max`:
+    the whitened eigenvalues clipped at 1 from above; ``ceiling`` a positive diagonal matrix)."""
+    S = 0.5 * (covariance + covariance.T)
+    f = np.sqrt(np.diag(ceiling))
+    values, vectors = np.linalg.eigh(S / np.outer(f, f))
+    return ((vectors * np.minimum(values, 1.0)) @ vectors.T) * np.outer(f, f)
+
+
 class OdometryNoise:
     """The configured covariances: of an odometry motion (§5.4), and the loop-closure default."""
 
@@ -90,6 +99,9 @@ class OdometryNoise:
         self._base = standard_covariance(config.odometry_sigma_translation_m, config.odometry_sigma_rotation_rad)
         self._message_floor = standard_covariance(np.full(3, config.odometry_message_floor_sigma_translation_m),
                                                   np.full(3, config.odometry_message_floor_sigma_rotation_rad))
+        self.bridge = standard_covariance(np.full(3, config.odometry_bridge_sigma_translation_m),
+                                          np.full(3, config.odometry_bridge_sigma_rotation_rad))
+        """The bridge edge's covariance (between odometry segments), also the ceiling of a 'message' edge's."""
         self.loop_closure_default = standard_covariance(config.loop_closure_sigma_translation_m,
                                                         config.loop_closure_sigma_rotation_rad)
         """For a loop closure that came without a covariance."""
@@ -101,7 +113,7 @@ class OdometryNoise:
             if cov_a is not None and cov_b is not None:
                 B = np.zeros((6, 6))
                 B[:3, :3] = B[3:, 3:] = R_a.T
-                return loewner_max(B @ (cov_b - cov_a) @ B.T, self._message_floor), False
+                return loewner_min(loewner_max(B @ (cov_b - cov_a) @ B.T, self._message_floor), self.bridge), False
             return self._model(path_a, path_b), True
         return self._model(path_a, path_b), False
 

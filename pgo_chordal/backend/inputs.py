@@ -16,7 +16,8 @@ import numpy as np
 
 from pgo_chordal.core.errors import Reason
 
-__all__ = ["CurrentPose", "Outcome", "covariance_problem", "pose_problem"]
+__all__ = ["ODOMETRY_SEGMENT", "CurrentPose", "Notice", "Outcome", "covariance_problem", "odometry_problem",
+           "pose_problem"]
 
 ROTATION_TOLERANCE = 1e-6
 Problem = tuple[Reason, str]
@@ -37,8 +38,31 @@ class CurrentPose:
 
 
 @dataclass(frozen=True)
+class Notice:
+    """Something an input decided about an *earlier* one, or an event the node should warn about.
+
+    ``key`` is a :class:`Reason` value when an earlier input is rejected now (``odometry_spike``,
+    ``hold_expired``, ``hold_overflow``, or a held loop closure's matching reason), or an event key:
+    :data:`ODOMETRY_SEGMENT` (a new odometry segment started).
+    """
+
+    key: str
+    detail: str
+
+
+ODOMETRY_SEGMENT = "odometry_segment"
+"""A :class:`Notice` key: an odometry discontinuity started a new segment (docs/design.md §5.9)."""
+
+
+@dataclass(frozen=True)
 class Outcome:
-    """What an input did. ``reason`` is a :class:`Reason` (counted), ``detail`` a sentence for the log."""
+    """What an input did. ``reason`` is a :class:`Reason` (counted), ``detail`` a sentence for the log.
+
+    ``accepted`` is false only for a rejected input (``reason`` says why); a loop closure that was
+    merged into an existing edge (``duplicate``) or held until the odometry reaches its stamps
+    (``held``), and an odometry sample held until the next one tells a spike from a new segment
+    (``held``), are accepted.
+    """
 
     accepted: bool
     reason: Reason = Reason.OK
@@ -46,7 +70,26 @@ class Outcome:
     keyframes_sealed: int = 0
     """Keyframes appended to the graph by this call (the node republishes the path when > 0)."""
     current: CurrentPose | None = None
-    """After an accepted odometry input: the corrected current pose it gives."""
+    """After an accepted odometry input: the corrected current pose it gives (``None`` while it is held)."""
+    held: bool = False
+    """Taken, not placed yet (docs/design.md §5.3 and §5.9)."""
+    duplicate: bool = False
+    """A loop closure equal to one taken before (same stamps, same measurement): merged into it, counted."""
+    edge: int | None = None
+    """The loop-closure edge added (its index)."""
+    loop_closures_placed: int = 0
+    """An odometry input: held loop closures it let place, that became edges (an optimisation may be due)."""
+    notices: tuple[Notice, ...] = ()
+    """What this call decided about earlier inputs, or events to warn about (the node logs them)."""
+
+
+def odometry_problem(stamp_ns: int, R, t, covariance, previous_stamp_ns: int | None) -> Problem | None:
+    """Why an odometry input cannot be taken (its values, or a stamp not after ``previous_stamp_ns``), or ``None``."""
+    problem = pose_problem(R, t) or covariance_problem(covariance, need_definite=False)
+    if problem is None and previous_stamp_ns is not None and stamp_ns <= previous_stamp_ns:
+        problem = (Reason.STAMP_NOT_INCREASING,
+                   f"odometry stamp {stamp_ns} is not after the previous one {previous_stamp_ns}")
+    return problem
 
 
 def pose_problem(R, t) -> Problem | None:

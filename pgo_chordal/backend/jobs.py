@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pgo_chordal.backend import bridges
 from pgo_chordal.backend.config import BackendConfig
 from pgo_chordal.backend.keyframes import KeyframeGraph
 from pgo_chordal.core.consistency import GateResult, optimize_with_gate
@@ -32,6 +33,15 @@ from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, PoseGraph
 from pgo_chordal.core.solver import STATUS_FATAL, OptimizationResult, Optimizer
 
 __all__ = ["Jobs", "OptimizationJob"]
+
+
+def _usable(job: OptimizationJob, result: OptimizationResult) -> bool:
+    """Whether a result can be applied: not fatal, of the snapshot's shape, finite."""
+    n = job.num_vertices
+    return bool(result.status != STATUS_FATAL
+                and np.shape(result.rotations) == (n, 3, 3) and np.shape(result.translations) == (n, 3)
+                and np.all(np.isfinite(result.rotations)) and np.all(np.isfinite(result.translations))
+                and np.isfinite(result.final_chi2))
 
 
 @dataclass
@@ -54,6 +64,17 @@ class OptimizationJob:
     """The gate's decisions, set by :meth:`Jobs.run` (``None``: not gated)."""
     run_seconds: float = 0.0
     """Wall time of :meth:`Jobs.run` (includes the information projection of new edges)."""
+    isolated: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64), repr=False)
+    """Edges disabled after a first, unusable attempt (the run was retried without them; docs/design.md §5.5)."""
+    isolation: str = ""
+    """Why: the first attempt's message and which edges were named."""
+    segment_of_vertex: np.ndarray | None = field(default=None, repr=False)
+    num_segments: int = 1
+    released: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64), repr=False)
+    """Bridge edges released for this run (reconnected odometry segments, :mod:`pgo_chordal.backend.bridges`)."""
+    original: tuple | None = field(default=None, repr=False)
+    """The warm start before the reconnected segments were moved (for a run again with the bridges)."""
+    candidate_weights: np.ndarray | None = field(default=None, repr=False)
 
 
 class Jobs:
@@ -85,24 +106,36 @@ class Jobs:
             return False
         return self.requested or self.loop_closures_pending >= self.config.loop_closures_per_optimization
 
-    def start(self, graph: PoseGraph, force: bool = False) -> OptimizationJob | None:
-        """Snapshot for a run, or ``None`` when one is running or (unless ``force``) none is due."""
+    def start(self, graph: PoseGraph, force: bool = False, segment_of_vertex: np.ndarray | None = None,
+              num_segments: int = 1) -> OptimizationJob | None:
+        """Snapshot for a run, or ``None`` when one is running or (unless ``force``) none is due.
+
+        ``segment_of_vertex`` (``(N,)``, with ``num_segments`` odometry segments): the bridges the run's new loop
+        closures reconnect are released for it and the reconnected segments' warm start moved onto them
+        (:mod:`pgo_chordal.backend.bridges`).
+        """
         if self.running is not None or graph.num_vertices < 2:
             return None
         if not (force or self.due(graph)):
             return None
         self._sync_solver_graph(graph)
         self.sequence += 1
-        candidates = np.zeros(0, dtype=np.int64)
-        if self.config.consistency_gate:
-            new = np.arange(self.edges_gated, graph.num_edges)
-            candidates = new[(graph.edge_kinds[new] == EDGE_KIND_LOOP_CLOSURE) & (graph.edge_weights[new] > 0)]
+        new = np.arange(self.edges_gated, graph.num_edges)
+        new = new[(graph.edge_kinds[new] == EDGE_KIND_LOOP_CLOSURE) & (graph.edge_weights[new] > 0)]
+        candidates = new if self.config.consistency_gate else np.zeros(0, dtype=np.int64)
+        R, t = graph.rotations.copy(), graph.translations.copy()
         job = OptimizationJob(
-            sequence=self.sequence, graph=self._solver_graph,
-            rotations=graph.rotations.copy(), translations=graph.translations.copy(),
+            sequence=self.sequence, graph=self._solver_graph, rotations=R, translations=t,
             num_vertices=graph.num_vertices, num_edges=graph.num_edges,
             loop_closures_coalesced=self.loop_closures_pending, arrivals=tuple(self._arrivals),
-            gate_candidates=candidates)
+            gate_candidates=candidates, segment_of_vertex=segment_of_vertex, num_segments=num_segments,
+            original=(R, t), candidate_weights=graph.edge_weights[candidates].copy())
+        if segment_of_vertex is not None and num_segments > 1:
+            bridge_plan = bridges.plan(graph, segment_of_vertex, num_segments, new, R, t)
+            if bridge_plan.release.size:
+                job.released = bridge_plan.release
+                job.rotations, job.translations = bridge_plan.rotations, bridge_plan.translations
+                self._solver_graph.set_edge_weight(job.released, 0.0)
         self.loop_closures_pending = 0
         self._arrivals = []
         self.requested = False
@@ -127,8 +160,50 @@ class Jobs:
             self._synced_weights_version = live.edge_weights_version
 
     def run(self, job: OptimizationJob) -> OptimizationResult:
-        """Optimise the job's snapshot (no lock: any thread; touches only the job and the solver). Never raises."""
+        """Optimise the job's snapshot (no lock: any thread; touches only the job and the solver). Never raises.
+
+        An unusable first attempt (fatal, non-finite, or the optimiser raised) is retried once without the edges
+        to blame (:meth:`_to_isolate`), which :meth:`finish` disables for good when the retry is usable.
+        """
         start = time.perf_counter()
+        try:
+            result = self._attempt(job)
+            if job.released.size and not (_usable(job, result) and bridges.holds(
+                    job.graph, job.segment_of_vertex, job.num_segments, job.released,
+                    np.zeros(0, dtype=np.int64) if job.gate is None else job.gate.rejected_indices)):
+                # the reconnecting closures did not hold: run again with the bridges, from the warm start
+                why = f"the run was {result.status}" if not _usable(job, result) else "the gate rejected them"
+                job.isolation = (f"released bridges {job.released.tolist()} for reconnecting loop closures, but {why}; "
+                                 "run again with the bridges")
+                self._reset_attempt(job)
+                job.graph.set_edge_weight(job.released, 1.0)
+                job.released = np.zeros(0, dtype=np.int64)
+                job.rotations, job.translations = job.original
+                result = self._attempt(job)
+            if not _usable(job, result):
+                suspects, named = self._to_isolate(job, result)
+                if suspects.size:
+                    job.isolated = suspects
+                    which = "the edges it named" if named else "the loop closures added since the last applied run"
+                    job.isolation += ("; " if job.isolation else "") + (
+                        f"attempt {result.status}: {result.message}; retried without {which} {suspects.tolist()}")
+                    self._reset_attempt(job)
+                    job.graph.set_edge_weight(suspects, 0.0)
+                    keep = ~np.isin(job.gate_candidates, suspects)
+                    job.gate_candidates, job.candidate_weights = job.gate_candidates[keep], job.candidate_weights[keep]
+                    result = self._attempt(job)
+            return result
+        finally:
+            job.run_seconds = time.perf_counter() - start
+
+    @staticmethod
+    def _reset_attempt(job: OptimizationJob) -> None:
+        """Undo what an attempt did to the mirror: the gate's rejections."""
+        for w in np.unique(job.candidate_weights):
+            job.graph.set_edge_weight(job.gate_candidates[job.candidate_weights == w], float(w))
+        job.gate = None
+
+    def _attempt(self, job: OptimizationJob) -> OptimizationResult:
         config = self.config
         try:
             if not config.consistency_gate:
@@ -145,8 +220,19 @@ class Jobs:
                 error=config.error_function, algorithm=config.solver, backend="",
                 initial_chi2=float("nan"), final_chi2=float("nan"), initial_error_chi2=float("nan"),
                 final_error_chi2=float("nan"), rotations=job.rotations, translations=job.translations)
-        finally:
-            job.run_seconds = time.perf_counter() - start
+
+    def _to_isolate(self, job: OptimizationJob, result: OptimizationResult) -> tuple[np.ndarray, bool]:
+        """The edges to disable after an unusable attempt, and whether the solver named them: the edges whose terms
+        are not finite (``suspect_edges``), else the loop closures added since the last applied run."""
+        m = job.num_edges
+        weights = job.graph.edge_weights[:m]
+        named = np.asarray(result.suspect_edges, dtype=np.int64)
+        named = named[(named >= 0) & (named < m)]
+        named = named[weights[named] > 0]
+        if named.size:
+            return named, True
+        new = np.arange(min(self.edges_gated, m), m)
+        return new[(job.graph.edge_kinds[new] == EDGE_KIND_LOOP_CLOSURE) & (weights[new] > 0)], False
 
     def finish(self, job: OptimizationJob, result: OptimizationResult, keyframes: KeyframeGraph) -> dict:
         """Apply ``result`` to the live estimate (carrying over newer keyframes); returns the run record."""
@@ -154,14 +240,17 @@ class Jobs:
             raise PgoError(f"job {job.sequence} is not the running job")
         self.running = None
         n = job.num_vertices
-        usable = (result.status != STATUS_FATAL
-                  and np.shape(result.rotations) == (n, 3, 3) and np.shape(result.translations) == (n, 3)
-                  and np.all(np.isfinite(result.rotations)) and np.all(np.isfinite(result.translations))
-                  and np.isfinite(result.final_chi2))
+        usable = _usable(job, result)
         carried = keyframes.graph.num_vertices - n
+        isolated = job.isolated if usable else np.zeros(0, dtype=np.int64)
         if usable:
             keyframes.apply_estimate(result.rotations, result.translations)
             self._counts["optimizations"] += 1
+            self._isolate(isolated, keyframes.graph)
+            if job.released.size:
+                keyframes.graph.set_edge_weight(job.released, 0.0)
+                self._synced_weights_version = keyframes.graph.edge_weights_version  # the mirror has them
+                self._counts["bridges_released"] += int(job.released.size)
             rejected = self._apply_gate(job, keyframes.graph)
         else:
             self._counts["optimizations_fatal"] += 1
@@ -175,10 +264,24 @@ class Jobs:
             "loop_closures_coalesced": job.loop_closures_coalesced, "keyframes_carried_over": carried,
             "loop_closures_gated": int(job.gate_candidates.size) if usable else 0,
             "loop_closures_rejected": int(rejected.size), "rejected_edges": rejected.tolist(),
+            "edges_isolated": isolated.tolist(), "isolation": job.isolation,
+            "bridges_released": job.released.tolist() if usable else [],
             "wall_time": time.time(),
         }
         self.history.append(record)
         return record
+
+    def _isolate(self, edges: np.ndarray, graph: PoseGraph) -> None:
+        """After a usable retry: disable the edges it ran without (live graph) and count them; a loop closure among
+        them moves from ``loop_closures_accepted`` to ``loop_closures_rejected_by_reason["isolated"]``."""
+        if edges.size == 0:
+            return
+        graph.set_edge_weight(edges, 0.0)
+        self._synced_weights_version = graph.edge_weights_version  # the mirror has them already
+        self._counts["edges_isolated"] += int(edges.size)
+        closures = int(np.count_nonzero(graph.edge_kinds[edges] == EDGE_KIND_LOOP_CLOSURE))
+        self._counts["loop_closures_accepted"] -= closures
+        self._loop_rejected[Reason.ISOLATED.value] += closures
 
     def _apply_gate(self, job: OptimizationJob, graph: PoseGraph) -> np.ndarray:
         """After an applied run: disable the loop closures the gate rejected (live graph) and count them."""

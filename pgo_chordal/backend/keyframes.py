@@ -8,7 +8,14 @@ graph yet, so a loop-closure stamp can still be inserted before it) until it is 
 older than the newest odometry or a loop closure needs it; then it is **sealed**, a vertex with the
 odometry edge from the previous one (§5.2). A loop-closure stamp is matched to a keyframe, or a
 keyframe is inserted at it from the odometry history, and an offset between the stamp and its
-keyframe is compensated with the odometry between them (§5.3). Not thread-safe: the facade's lock
+keyframe is compensated with the odometry between them (§5.3).
+
+Odometry segments (§5.9): after a discontinuity (decided by :mod:`~pgo_chordal.backend.discontinuities`)
+the odometry goes on in another frame. The segment's first keyframe has no odometry edge to the
+previous one but a weak *bridge* edge (kind :data:`EDGE_KIND_BRIDGE`: no motion, the
+``odometry_bridge_sigma_*`` covariance) from the previous segment's last sample, which becomes a
+keyframe first; stamps are matched, compensated and interpolated within their own segment only, and
+the carry-over of keyframes sealed during a run is per segment. Not thread-safe: the facade's lock
 guards it.
 """
 
@@ -21,15 +28,23 @@ from dataclasses import dataclass
 import numpy as np
 
 from pgo_chordal.backend.config import BackendConfig
-from pgo_chordal.backend.covariance import OdometryNoise, compensate_loop_closure, information, invert_with_covariance
-from pgo_chordal.backend.inputs import CurrentPose, Outcome, covariance_problem, pose_problem
+from pgo_chordal.backend.covariance import (
+    OdometryNoise,
+    compensate_loop_closure,
+    information,
+    invert_with_covariance,
+)
+from pgo_chordal.backend.inputs import CurrentPose, Outcome
 from pgo_chordal.backend.odometry_history import OdometryHistory, OdometryPose
 from pgo_chordal.core import se3
 from pgo_chordal.core.errors import Reason
-from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, PoseGraph
+from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, EDGE_KIND_OTHER, PoseGraph
 from pgo_chordal.io.tum import stamp_text
 
-__all__ = ["KeyframeGraph"]
+__all__ = ["EDGE_KIND_BRIDGE", "KeyframeGraph", "Segment"]
+
+EDGE_KIND_BRIDGE = EDGE_KIND_OTHER
+"""The kind of a bridge edge between two odometry segments (neither odometry nor a loop closure)."""
 
 
 @dataclass(eq=False)  # identity: two keyframes are never the same object's copies
@@ -53,6 +68,17 @@ class _Match:
     """``None``: the stamp is the keyframe's own (or no odometry is known there: uncompensated)."""
 
 
+@dataclass(frozen=True)
+class Segment:
+    """A stretch of odometry in one frame: from its first sample (``start_ns``) to the next segment's."""
+
+    start_ns: int
+    first_vertex: int
+    """The vertex id of its first keyframe (its first sample)."""
+    cause: str
+    """Why it started: ``"start"`` (the first odometry) or the discontinuity (``discontinuities.CAUSES``)."""
+
+
 def _keyframe(pose: OdometryPose, inserted: bool = False) -> _Keyframe:
     return _Keyframe(pose.stamp_ns, pose.R, pose.t, pose.covariance, pose.path_length_m, inserted=inserted)
 
@@ -63,6 +89,7 @@ class KeyframeGraph:
     def __init__(self, config: BackendConfig, counts: Counter) -> None:
         self.config = config
         self._noise = OdometryNoise(config)
+        self._bridge_information = information(self._noise.bridge)
         self._counts = counts  # the back-end's event counters (statistics), shared
         self.graph = PoseGraph()
         self.sealed: list[_Keyframe] = []
@@ -73,6 +100,8 @@ class KeyframeGraph:
         self.odometry = OdometryHistory(config.odometry_history_max_samples,
                                         keep_covariances=config.odometry_covariance_source == "message")
         self.latest: OdometryPose | None = None
+        self.segments: list[Segment] = []
+        self._segment_starts: list[int] = []  # their start stamps, increasing
 
     @property
     def stamps(self) -> np.ndarray:
@@ -80,7 +109,7 @@ class KeyframeGraph:
 
     @property
     def odom_R(self) -> np.ndarray:
-        """Raw odometry rotations of the sealed keyframes (a view)."""
+        """Raw odometry rotations of the sealed keyframes (a view), each in its segment's odometry frame."""
         return self._odom_R_store[: len(self.sealed)]
 
     @property
@@ -88,30 +117,37 @@ class KeyframeGraph:
         return self._odom_t_store[: len(self.sealed)]
 
     # ================================================================== odometry
-    def add_odometry(self, stamp_ns: int, R, t, covariance=None) -> Outcome:
-        """One cumulative odometry pose: kept in the history, maybe a new keyframe, the due ones sealed."""
-        problem = pose_problem(R, t) or covariance_problem(covariance, need_definite=False)
-        if problem is None and self.latest is not None and stamp_ns <= self.latest.stamp_ns:
-            problem = (Reason.STAMP_NOT_INCREASING,
-                       f"odometry stamp {stamp_ns} is not after the previous one {self.latest.stamp_ns}")
-        if problem is not None:
-            return Outcome(False, *problem)
-        R = se3.project_to_so3(np.asarray(R, dtype=float))
-        t = np.array(t, dtype=float)
-        cov = None if covariance is None else np.array(covariance, dtype=float)
-        path_length = 0.0 if self.latest is None else (
-            self.latest.path_length_m + float(np.linalg.norm(t - self.latest.t)))
-        sample = OdometryPose(stamp_ns, R, t, path_length, cov)
-        self.latest = sample
-        self.odometry.append(stamp_ns, R, t, path_length, cov)
+    def add_odometry(self, stamp_ns: int, R: np.ndarray, t: np.ndarray, covariance: np.ndarray | None = None,
+                     new_segment: str | None = None) -> int:
+        """One cumulative odometry pose (checked and projected onto SO(3) already, stamps increasing): kept in the
+        history, maybe a new keyframe, the due ones sealed. ``new_segment`` (a cause): the sample starts a new
+        odometry segment. Returns the number of keyframes sealed."""
         sealed_before = len(self.sealed)
-        if not self.sealed:
-            self._seal(_keyframe(sample))
+        starts = new_segment is not None and self.latest is not None
+        if starts:
+            self._end_segment()
+        path_length = 0.0 if self.latest is None else self.latest.path_length_m + (
+            0.0 if starts else float(np.linalg.norm(t - self.latest.t)))
+        sample = OdometryPose(stamp_ns, R, t, path_length, covariance)
+        self.latest = sample
+        self.odometry.append(stamp_ns, R, t, path_length, covariance)
+        if not self.sealed or starts:
+            self.segments.append(Segment(stamp_ns, len(self.sealed), "start" if not self.sealed else new_segment))
+            self._segment_starts.append(stamp_ns)
+            self._seal(_keyframe(sample), bridge=bool(self.sealed))
         elif self._keyframe_due(sample):
             self.pending.append(_keyframe(sample))
         while self.pending and stamp_ns - self.pending[0].stamp_ns >= self.config.seal_delay_ns:
             self._seal(self.pending.pop(0))
-        return Outcome(True, keyframes_sealed=len(self.sealed) - sealed_before, current=self.current_pose())
+        return len(self.sealed) - sealed_before
+
+    def _end_segment(self) -> None:
+        """Before a new segment: the last sample of this one becomes a keyframe, and every pending one is sealed."""
+        last = self.pending[-1] if self.pending else self.sealed[-1]
+        if last.stamp_ns != self.latest.stamp_ns:
+            self.pending.append(_keyframe(self.latest))
+        while self.pending:
+            self._seal(self.pending.pop(0))
 
     def _keyframe_due(self, sample: OdometryPose) -> bool:
         cfg = self.config
@@ -124,11 +160,16 @@ class KeyframeGraph:
                 return True
         return cfg.keyframe_interval_ns > 0 and sample.stamp_ns - ref.stamp_ns >= cfg.keyframe_interval_ns
 
-    def _seal(self, keyframe: _Keyframe) -> None:
-        """Append ``keyframe`` to the graph, placed by odometry from the previous sealed one."""
+    def _seal(self, keyframe: _Keyframe, bridge: bool = False) -> None:
+        """Append ``keyframe`` to the graph, placed by odometry from the previous sealed one (``bridge``: at it,
+        joined by the bridge edge, the first keyframe of a new segment)."""
         vertex_id = len(self.sealed)
         if vertex_id == 0:
             self.graph.add_vertex(0, keyframe.odom_R, keyframe.odom_t, fixed=True)
+        elif bridge:
+            a = vertex_id - 1
+            self.graph.add_vertex(vertex_id, self.graph.rotations[a].copy(), self.graph.translations[a].copy())
+            self.graph.add_edge(a, vertex_id, np.eye(3), np.zeros(3), self._bridge_information, kind=EDGE_KIND_BRIDGE)
         else:
             prev = self.sealed[-1]
             R, t = self._carry(vertex_id - 1, keyframe.odom_R, keyframe.odom_t)
@@ -149,17 +190,42 @@ class KeyframeGraph:
         self._odom_t_store[vertex_id] = keyframe.odom_t
 
     def _carry(self, anchor: int, odom_R, odom_t):
-        """``X_anchor odom_anchor^-1 odom``: a pose placed by odometry relative to the estimate."""
+        """``X_anchor odom_anchor^-1 odom``: a pose placed by odometry relative to the estimate (same segment)."""
         Rc, tc = se3.compose(self.graph.rotations[anchor], self.graph.translations[anchor],
                              *se3.inverse(self.odom_R[anchor], self.odom_t[anchor]))
         return se3.compose(Rc, tc, odom_R, odom_t)
 
+    # ================================================================== segments
+    def segment_of(self, stamp_ns: int) -> int:
+        """Index of the odometry segment a stamp belongs to (the last one started at or before it; 0 before all)."""
+        return max(bisect.bisect_right(self._segment_starts, stamp_ns) - 1, 0)
+
+    def _segment_vertices(self, segment: int) -> tuple[int, int]:
+        """Vertex ids ``[first, stop)`` of a segment's sealed keyframes."""
+        stop = self.segments[segment + 1].first_vertex if segment + 1 < len(self.segments) else len(self.sealed)
+        return self.segments[segment].first_vertex, stop
+
+    def _segment_samples(self, segment: int) -> tuple[int, int]:
+        """Indices ``[first, stop)`` (0 = oldest held) of a segment's odometry samples in the history."""
+        history = self.odometry
+        first = history.first_index_since(self.segments[segment].start_ns)
+        stop = (history.first_index_since(self.segments[segment + 1].start_ns) if segment + 1 < len(self.segments)
+                else len(history))
+        return first, stop
+
+    def segment_ids(self) -> np.ndarray:
+        """``(N,)`` the segment index of every sealed keyframe."""
+        ids = np.zeros(len(self.sealed), dtype=np.int64)
+        for k, segment in enumerate(self.segments[1:], 1):
+            ids[segment.first_vertex:] = k
+        return ids
+
     # ============================================================= loop closures
     def add_loop_closure(self, stamp_i: int, stamp_j: int, R, t, covariance=None) -> Outcome:
-        """The edge ``kf(t_i) -> kf(t_j)`` (inserting and sealing keyframes as needed), or nothing and why."""
-        problem = pose_problem(R, t) or covariance_problem(covariance, need_definite=True)
-        if problem is not None:
-            return Outcome(False, *problem)
+        """The edge ``kf(t_i) -> kf(t_j)`` (inserting and sealing keyframes as needed), or nothing and why.
+
+        The pose and covariance are checked already (:func:`~pgo_chordal.backend.inputs.pose_problem`).
+        """
         if not self.sealed:
             return Outcome(False, Reason.NO_ODOMETRY, "no odometry received yet")
         match_i, why_i = self._match(stamp_i)
@@ -195,8 +261,9 @@ class KeyframeGraph:
         if before is not None or after is not None:
             ZR, Zt, covariance = compensate_loop_closure(ZR, Zt, covariance, before, after)
             self._counts["loop_closure_stamps_compensated"] += (before is not None) + (after is not None)
-        self.graph.add_edge(id_i, id_j, ZR, Zt, information(covariance), kind=EDGE_KIND_LOOP_CLOSURE)
-        return Outcome(True, detail=f"edge {id_i} -> {id_j}", keyframes_sealed=len(self.sealed) - sealed_before)
+        edge = self.graph.add_edge(id_i, id_j, ZR, Zt, information(covariance), kind=EDGE_KIND_LOOP_CLOSURE)
+        return Outcome(True, detail=f"edge {id_i} -> {id_j}", keyframes_sealed=len(self.sealed) - sealed_before,
+                       edge=edge)
 
     def _offset_motion(self, keyframe: _Keyframe, at: OdometryPose):
         """``D = odom_k^-1 odom(t)`` and its covariance (the odometry model over the offset, in either direction)."""
@@ -213,33 +280,44 @@ class KeyframeGraph:
     def _match(self, stamp: int, also: _Keyframe | None = None) -> tuple[_Match | None, str]:
         """Where ``stamp`` goes (docs/design.md §5.3), or ``None`` and why.
 
-        Candidates are the sealed and pending keyframes and ``also`` (one not inserted yet).
-        Nothing is modified: an inserted keyframe is returned, not inserted.
+        Candidates are the sealed and pending keyframes of the stamp's odometry segment and ``also`` (one not
+        inserted yet); the odometry at the stamp is that of its segment. Nothing is modified: an inserted
+        keyframe is returned, not inserted.
         """
         cfg = self.config
         tol, window = cfg.stamp_tolerance_ns, cfg.loop_closure_match_window_ns
-        k = bisect.bisect_left(self._stamps, stamp)
-        candidates = [self.sealed[c] for c in (k - 1, k) if 0 <= c < len(self.sealed)]
-        candidates += self.pending + ([] if also is None else [also])
+        segment = self.segment_of(stamp)
+        last_segment = segment == len(self.segments) - 1
+        lo, hi = self._segment_vertices(segment)
+        k = bisect.bisect_left(self._stamps, stamp, lo, hi)
+        candidates = [self.sealed[c] for c in (k - 1, k) if lo <= c < hi]
+        if last_segment:
+            candidates += self.pending
+        if also is not None and self.segment_of(also.stamp_ns) == segment:
+            candidates.append(also)
         best = min(candidates, key=lambda keyframe: abs(keyframe.stamp_ns - stamp))
         best_gap = abs(best.stamp_ns - stamp)
         if best_gap == 0:
             return _Match(best), ""
         history = self.odometry
+        first, stop = self._segment_samples(segment)
         if best_gap <= tol:
-            return _Match(best, history.pose_at(stamp, tol)), ""
-        if stamp > self._stamps[-1]:
+            return _Match(best, history.pose_at(stamp, tol, first, stop)), ""
+        insertable = last_segment and stamp > self._stamps[-1]
+        if insertable and len(history):
             newest = history.sample(-1).stamp_ns
-            first = max(history.first_index_since(newest - cfg.odometry_buffer_duration_ns),
+            start = max(first, history.first_index_since(newest - cfg.odometry_buffer_duration_ns),
                         len(history) - cfg.odometry_buffer_max_samples)
-            at = history.pose_at(stamp, tol, first)
+            at = history.pose_at(stamp, tol, start, stop)
             if at is not None:
                 return _Match(_keyframe(at, inserted=True)), ""
-        if best_gap > window:
+        at = history.pose_at(stamp, tol, first, stop)
+        if best_gap > window and not (at is not None and self._within_resolution(best, at)):
             return None, (f"no keyframe within {window} ns (nearest {best_gap} ns away)"
-                          + ("" if stamp > self._stamps[-1] else
+                          + ("" if at is None or cfg.keyframe_distance_m <= 0 else
+                             ", nor within half the keyframe spacing of odometry motion")
+                          + ("" if insertable else
                              "; a keyframe can only be inserted after the last sealed keyframe"))
-        at = history.pose_at(stamp, tol)
         if at is None:
             span = (f"{stamp_text(int(history.stamps[0]))} .. {stamp_text(int(history.stamps[-1]))}"
                     if len(history) else "nothing")
@@ -247,21 +325,44 @@ class KeyframeGraph:
                           f"of the stamp to compensate the offset (odometry history spans {span})")
         return _Match(best, at), ""
 
+    def _within_resolution(self, keyframe: _Keyframe, at: OdometryPose) -> bool:
+        """The odometry moved at most half the keyframe spacing between ``keyframe`` and ``at``: half of
+        ``keyframe_distance_m`` of path and, when set, half of ``keyframe_angle_rad`` -- the graph's resolution,
+        whatever the time between them (a robot standing still). Never without a distance threshold."""
+        cfg = self.config
+        path = abs(at.path_length_m - keyframe.path_length_m)
+        if cfg.keyframe_distance_m <= 0 or path > 0.5 * cfg.keyframe_distance_m:
+            return False
+        if cfg.keyframe_angle_rad <= 0:
+            return True
+        return float(np.linalg.norm(se3.log_so3(keyframe.odom_R.T @ at.R))) <= 0.5 * cfg.keyframe_angle_rad
+
     # ================================================================== estimate
     def apply_estimate(self, R: np.ndarray, t: np.ndarray) -> int:
         """The first ``len(R)`` vertices take ``R, t``; later ones are carried over by odometry (§5.5).
 
-        ``X_new = X*_a odom_a^-1 odom_new`` with ``a`` the last of the given vertices. Returns how many
-        were carried over.
+        ``X_new = X*_a odom_a^-1 odom_new`` with ``a`` the last of the given vertices in ``new``'s odometry
+        segment; a segment that starts after them starts at the (carried) last keyframe of the one before
+        (its bridge edge: no motion). Returns how many were carried over.
         """
         n = R.shape[0]
         rotations, translations = self.graph.rotations.copy(), self.graph.translations.copy()
         rotations[:n], translations[:n] = R, t
         carried = self.graph.num_vertices - n
         if carried:
+            segment_ids = self.segment_ids()
             a = n - 1
-            Rc, tc = se3.compose(R[a], t[a], *se3.inverse(self.odom_R[a], self.odom_t[a]))
-            rotations[n:], translations[n:] = se3.compose(Rc, tc, self.odom_R[n:], self.odom_t[n:])
+            start = n
+            while start < self.graph.num_vertices:
+                segment = int(segment_ids[start])
+                stop = self._segment_vertices(segment)[1]
+                if segment_ids[a] != segment:  # a new segment: its first keyframe at the last one before it
+                    rotations[start], translations[start] = rotations[start - 1], translations[start - 1]
+                    a, start = start, start + 1
+                Rc, tc = se3.compose(rotations[a], translations[a], *se3.inverse(self.odom_R[a], self.odom_t[a]))
+                rotations[start:stop], translations[start:stop] = se3.compose(
+                    Rc, tc, self.odom_R[start:stop], self.odom_t[start:stop])
+                a, start = stop - 1, stop
         self.graph.set_poses(rotations, translations)
         return carried
 
@@ -298,6 +399,9 @@ class KeyframeGraph:
             "keyframe_covariance": np.array([np.full((6, 6), np.nan) if k.covariance is None else k.covariance
                                              for k in keyframes]).reshape(-1, 6, 6),
             "keyframe_inserted": np.array([k.inserted for k in keyframes], dtype=bool),
+            "segment_start_stamp": np.array([seg.start_ns for seg in self.segments], dtype=np.int64),
+            "segment_first_vertex": np.array([seg.first_vertex for seg in self.segments], dtype=np.int64),
+            "segment_cause": np.array([seg.cause for seg in self.segments], dtype=str),
         }
         arrays.update({f"odometry_{name}": value for name, value in self.odometry.state().items()})
         return arrays
@@ -346,3 +450,15 @@ class KeyframeGraph:
             raise ValueError("keyframes but no odometry history")
         if n and self._stamps[-1] > self.latest.stamp_ns:
             raise ValueError("a keyframe is newer than the newest odometry")
+        if "segment_start_stamp" in arrays:  # (a checkpoint of before odometry segments: one segment)
+            starts = np.asarray(arrays["segment_start_stamp"], dtype=np.int64)
+            first = np.asarray(arrays["segment_first_vertex"], dtype=np.int64)
+            causes = [str(c) for c in np.asarray(arrays["segment_cause"])]
+            self.segments = [Segment(int(a), int(b), c) for a, b, c in zip(starts, first, causes, strict=True)]
+        else:
+            self.segments = [Segment(int(stamps[0]), 0, "start")] if n else []
+        self._segment_starts = [seg.start_ns for seg in self.segments]
+        if n and not (self.segments and self.segments[0].first_vertex == 0 and all(
+                0 < b.first_vertex < n and b.start_ns == self._stamps[b.first_vertex] and a.start_ns < b.start_ns
+                for a, b in zip(self.segments, self.segments[1:]))):
+            raise ValueError("inconsistent odometry segments")

@@ -146,9 +146,11 @@ class OdometryHistory:
         """Index (0 = oldest held) of the first sample with a stamp ``>= stamp_ns``."""
         return int(np.searchsorted(self.stamps, stamp_ns, side="left"))
 
-    def pose_at(self, stamp_ns: int, tolerance_ns: int, first: int = 0) -> OdometryPose | None:
-        """The odometry at ``stamp_ns`` from samples ``first ..`` (module docstring); ``None`` if none is close."""
-        stamps = self.stamps[first:]
+    def pose_at(self, stamp_ns: int, tolerance_ns: int, first: int = 0,
+                stop: int | None = None) -> OdometryPose | None:
+        """The odometry at ``stamp_ns`` from samples ``first .. stop - 1`` (module docstring: never interpolated
+        across ``first`` or ``stop``, e.g. an odometry segment's ends); ``None`` if none is close."""
+        stamps = self.stamps[first:stop]
         if stamps.shape[0] == 0:
             return None
         k = int(np.searchsorted(stamps, stamp_ns, side="left"))

@@ -15,8 +15,10 @@ from dataclasses import asdict
 import numpy as np
 
 from pgo_chordal.backend.config import BackendConfig
+from pgo_chordal.backend.discontinuities import CAUSES, DiscontinuityFilter
+from pgo_chordal.backend.intake import LoopClosureIntake
 from pgo_chordal.backend.jobs import Jobs
-from pgo_chordal.backend.keyframes import KeyframeGraph
+from pgo_chordal.backend.keyframes import EDGE_KIND_BRIDGE, KeyframeGraph
 from pgo_chordal.core.errors import Reason
 from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY
 
@@ -36,12 +38,15 @@ class Counts:
         if not accepted:
             self.odometry_rejected[reason.value] += 1
 
-    def loop_closure(self, accepted: bool, reason: Reason) -> None:
+    def loop_closure_received(self) -> None:
         self.events["loop_closures_received"] += 1
-        if accepted:
-            self.events["loop_closures_accepted"] += 1
-        else:
-            self.loop_closures_rejected[reason.value] += 1
+
+    def loop_closure_accepted(self) -> None:
+        """Placed: an edge (maybe after being held)."""
+        self.events["loop_closures_accepted"] += 1
+
+    def loop_closure_rejected(self, reason: Reason) -> None:
+        self.loop_closures_rejected[Reason(reason).value] += 1
 
     def state(self) -> dict:
         """JSON-ready (checkpoint ``meta``)."""
@@ -57,13 +62,20 @@ class Counts:
         self.loop_closures_rejected.update(meta["loop_closures_rejected"])
 
 
-def statistics(keyframes: KeyframeGraph, jobs: Jobs, counts: Counts, config: BackendConfig) -> dict:
-    """Counters and the last optimisation's figures, JSON-ready (call under the back-end's lock)."""
+def statistics(keyframes: KeyframeGraph, jobs: Jobs, counts: Counts, config: BackendConfig,
+               intake: LoopClosureIntake, discontinuities: DiscontinuityFilter) -> dict:
+    """Counters and the last optimisation's figures, JSON-ready (call under the back-end's lock).
+
+    Loop closures: ``loop_closures_received`` = ``loop_closures_accepted`` (edges in use) +
+    ``loop_closures_rejected`` + ``loop_closures_duplicate`` (merged into one taken before) +
+    ``loop_closures_held`` (now; ``loop_closures_held_total`` were ever held).
+    """
     graph = keyframes.graph
     kinds = graph.edge_kinds
     history = jobs.history
     last = history[-1] if history else None
     events = counts.events
+    causes = Counter(segment.cause for segment in keyframes.segments[1:])
     return {
         "keyframes": graph.num_vertices,
         "keyframes_pending": len(keyframes.pending),
@@ -79,6 +91,14 @@ def statistics(keyframes: KeyframeGraph, jobs: Jobs, counts: Counts, config: Bac
         "loop_closures_rejected": sum(counts.loop_closures_rejected.values()),
         "loop_closures_rejected_by_reason": dict(counts.loop_closures_rejected),
         "loop_closures_pending": jobs.loop_closures_pending,
+        "loop_closures_held": len(intake.held),
+        "loop_closures_held_total": events["loop_closures_held_total"],
+        "loop_closures_duplicate": events["loop_closures_duplicate"],
+        "odometry_segments": len(keyframes.segments),
+        "odometry_segments_by_cause": {cause: causes[cause] for cause in CAUSES if causes[cause]},
+        "odometry_held": int(discontinuities.suspect is not None),
+        "bridge_edges": int(np.count_nonzero(kinds == EDGE_KIND_BRIDGE)),
+        "edges_isolated": events["edges_isolated"],
         "loop_closure_stamps_compensated": events["loop_closure_stamps_compensated"],
         "loop_closure_stamps_uncompensated": events["loop_closure_stamps_uncompensated"],
         "odometry_history_samples": len(keyframes.odometry),

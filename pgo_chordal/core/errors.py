@@ -44,6 +44,15 @@ class Reason(StrEnum):
     SAME_KEYFRAME = "same_keyframe"
     INCONSISTENT = "inconsistent"
     """A loop closure the consistency gate rejected after an optimisation."""
+    ODOMETRY_SPIKE = "odometry_spike"
+    """One odometry message off the motion before and after it (a spike): not used, no new segment."""
+    HOLD_EXPIRED = "hold_expired"
+    """A loop closure held for odometry that did not reach its stamps within ``loop_closure_hold_max_s``."""
+    HOLD_OVERFLOW = "hold_overflow"
+    """A loop closure that did not fit into the ``loop_closure_hold_max_count`` held ones (the furthest ahead)."""
+    ISOLATED = "isolated"
+    """A loop closure disabled after an optimisation went fatal with its terms not finite (or, when none was
+    named, one of those added since the last applied run), so that the runs after it are not."""
     # the node: a handler raised
     INTERNAL_ERROR = "internal_error"
 

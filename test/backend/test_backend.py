@@ -344,9 +344,10 @@ def test_loewner_max_is_above_both_and_keeps_a_dominating_covariance(rng):
 def test_unmatched_and_invalid_loop_closures_are_rejected_counted_and_change_nothing():
     # keyframes 5 s apart: a stamp half-way between two is 2.5 s from both, beyond the 1 s match window
     # (closer ones are matched with their offset compensated, see the compensation tests below)
+    # (loop_closure_hold_max_count 0: closures ahead of the odometry are rejected, not held; holding: test_intake.py)
     run = circle_run(30.2)
     cfg = BackendConfig(odometry_buffer_duration_s=5.0, seal_delay_s=0.0, keyframe_distance_m=0.0,
-                        keyframe_angle_rad=0.0, keyframe_interval_s=5.0)
+                        keyframe_angle_rad=0.0, keyframe_interval_s=5.0, loop_closure_hold_max_count=0)
     backend = PoseGraphBackend(cfg)
     assert backend.add_loop_closure(START_NS, START_NS + NS, np.eye(3), np.zeros(3)).reason == "no_odometry"
     feed(backend, run)
@@ -482,9 +483,10 @@ def test_keyframe_inserted_from_buffered_odometry_splits_nothing():
 
 
 def test_insertion_just_after_the_newest_odometry_uses_the_newest_sample():
+    """Without holding (loop_closure_hold_max_count 0); held, the closure waits for the next sample (test_intake)."""
     run = circle_run(10.0)
     backend = PoseGraphBackend(BackendConfig(keyframe_distance_m=100.0, keyframe_angle_rad=0.0,
-                                             keyframe_interval_s=0.0))
+                                             keyframe_interval_s=0.0, loop_closure_hold_max_count=0))
     feed(backend, run)
     last = int(run.stamps[-1])
     outcome = backend.add_loop_closure(START_NS, last + 30_000_000, np.eye(3), np.zeros(3), LOOP_COV)
