@@ -104,11 +104,13 @@ def big_covariance(run: SimulatedRun) -> list[Message]:
 
 
 def planar_covariance(run: SimulatedRun) -> list[Message]:
-    """Every loop closure claims variance 1e4 on z, roll and pitch, as a 2-D front-end does for what it cannot see."""
+    """One correct loop closure (the middle one) claims variance 1e4 on z, roll and pitch, as a 2-D front-end
+    does for the axes it does not observe."""
     cov = run.loop_closures.covariance_standard.copy()
+    m = len(cov) // 2
     for k in (2, 3, 4):
-        cov[:, k, :] = cov[:, :, k] = 0.0
-        cov[:, k, k] = 1e4 if k == 2 else 1e4 / 4  # standard parametrisation: q_v ~ rot / 2
+        cov[m, k, :] = cov[m, :, k] = 0.0
+        cov[m, k, k] = 1e4 if k == 2 else 1e4 / 4  # standard parametrisation: q_v ~ rot / 2
     return in_order(odometry_messages(run), truth_messages(run), loop_messages(run, cov))
 
 
@@ -147,7 +149,7 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
     Scenario("wrong_10", "10% of the loop closures wrong (metres, tens of degrees off)", clean, wrong_fraction=0.1),
     Scenario("wrong_30", "30% of the loop closures wrong", clean, wrong_fraction=0.3),
     Scenario("big_covariance", "one correct loop closure with variance 1e6 on every axis", big_covariance),
-    Scenario("planar_covariance", "every loop closure with variance 1e4 on z, roll, pitch", planar_covariance),
+    Scenario("planar_covariance", "one correct loop closure with variance 1e4 on z, roll, pitch", planar_covariance),
     Scenario("odometry_reset", "odometry restarts at the identity half-way", odometry_reset),
     Scenario("odometry_spike", "one odometry message 50 m off", odometry_spike),
     Scenario("closures_early", "every loop closure 0.5 s before the odometry of its t_j", closures_early),

@@ -66,14 +66,14 @@ def test_a_closure_with_a_huge_covariance_changes_almost_nothing(name, out, clea
 
 def test_an_odometry_reset_starts_a_segment_that_loop_closures_reconnect(out, clean):
     row = _run("odometry_reset", out)
-    assert row["odometry_discontinuities"] >= 1
+    assert row["odometry_segments"] == 2  # the reset started a second segment
     reference = clean["ate_position_m_optimized"] * max(1.0, fi.reset_reference_factor())
     assert row["ate_position_m_optimized"] <= ATE_TOLERANCE * reference
 
 
 def test_an_odometry_spike_is_rejected_and_counted(out, clean):
     row = _run("odometry_spike", out)
-    assert sum(row["odometry_rejected_by_reason"].values()) >= 1
+    assert row["odometry_rejected_by_reason"].get("odometry_spike") == 1
     assert row["ate_position_m_optimized"] <= ATE_TOLERANCE * clean["ate_position_m_optimized"]
 
 
