@@ -149,8 +149,6 @@ pgo_chordal:
     diagnostics_period_s: 1.0
     # Period [s, steady clock] of ~/input_count (messages taken so far; replay paces itself by it).
     input_count_period_s: 0.02
-    # History depth of the reliable odom / loop_closure subscriptions (no drops below it).
-    qos_depth: 1000
     # Per-reason rate limit [s] of the warnings about rejected messages.
     warning_throttle_s: 5.0
 

@@ -12,16 +12,22 @@ What it does, in order:
    -p log_backend:=... -p summary_path:=...`` and waits until its subscriptions, its
    ``~/input_count`` and its services are matched;
 4. publishes every message (with ``--resume-from FILE`` only those after the checkpoint,
-   :func:`messages_after_checkpoint`) through real rclpy publishers, with ``/clock`` set to each
-   message's log time first: at ``--rate`` times real time (1.0 by default) or as fast as
-   the node takes them (``--fast``). It **never drops**: reliable QoS, history deeper than
-   the window, and at most ``--window`` messages in flight, counted against the node's
-   ``~/input_count`` (messages it has fully processed). It also keeps the bag's order
-   *across* topics: each topic is a separate DDS stream the node's executor serves in its
-   own order, so at every topic switch (before and after each loop closure) the replayer
-   waits until the node has taken everything sent before. With ``--settle`` it also waits,
-   after each loop closure, until the node is idle: the optimisation schedule then depends on
-   the bag only (what makes a resumed run end like an uninterrupted one);
+   :func:`messages_after_checkpoint`) through real rclpy publishers (reliable, keep-all), with
+   ``/clock`` set to each message's log time first, in one of two ways (:class:`Playback`):
+
+   * **flow-controlled** (``--fast``: as fast as the node takes them; ``--paced R``: at R times
+     real time, the default with R = 1): at most ``--window`` messages in flight, counted
+     against the node's ``~/input_count`` (messages it has fully processed), and the bag's
+     order kept *across* topics: each topic is a separate DDS stream the node's executor serves
+     in its own order, so at every topic switch (before and after each loop closure) the
+     replayer waits until the node has taken everything sent before. With ``--settle`` it also
+     waits, after each loop closure, until the node is idle: the optimisation schedule then
+     depends on the bag only (what makes a resumed run end like an uninterrupted one);
+   * **no flow control** (``--rate R``: at R times real time; ``--rate max``: as fast as the
+     publishers go), like ``ros2 bag play``: the node gets what a live front-end at that speed
+     would send, bursts and loop closures overtaking their odometry included. Afterwards the
+     replayer waits until the node has taken (or lost, by its ``*_lost`` counters) every message:
+     after :data:`QUIET_S` without progress the rest is reported as ``unaccounted``;
 5. waits until the node is idle (its ``/diagnostics`` say every message sent was taken,
    no optimisation is running or due and the path is published). Loop closures that
    arrived during a run are optimised by the node itself (coalesced into its next run);
@@ -31,7 +37,9 @@ What it does, in order:
    run are carried over by odometry (zero residual), so they need no run;
 6. calls ``~/save_graph`` with ``--save-graph DIR`` (the node's ``output_directory``);
 7. stops the node with SIGINT, reads the JSON summary it writes on shutdown, computes the
-   ATE against ``/ground_truth`` and prints a table (or one JSON object with ``--json``).
+   ATE against ``/ground_truth`` and prints a table (or one JSON object with ``--json``): with
+   every counter of the node's statistics, whatever the back-end counts (taken, held,
+   duplicate, rejected by reason, lost, ...), under the node's own key.
 
 ATE: the ground truth is interpolated at the keyframe stamps (slerp / linear, exact at
 sample stamps; keyframes outside its span are left out), then
@@ -60,6 +68,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -71,6 +80,7 @@ __all__ = [
     "DOMAIN_RANGE",
     "BagContents",
     "NodeProcess",
+    "Playback",
     "ReplayClient",
     "ReplayError",
     "default_params_file",
@@ -83,12 +93,29 @@ __all__ = [
 
 DOMAIN_RANGE = (120, 220)
 """Private ``ROS_DOMAIN_ID`` values drawn from (Fast DDS accepts up to 232)."""
+QUIET_S = 10.0
+"""Without flow control: after the last message, the node taking (or losing) none for this long [s] ends the
+wait; what it has not accounted for is reported as ``unaccounted``."""
 NODE_NAME = "pgo_chordal"
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 class ReplayError(PgoError):
     """The replay could not complete (node died, timeout, nothing to play)."""
+
+
+class Playback(NamedTuple):
+    """How messages are played: ``rate`` times real time (``None``: as fast as possible), with or without flow
+    control (the window and the topic-switch waits of :meth:`ReplayClient.play`)."""
+
+    rate: float | None
+    flow_control: bool = True
+
+    @property
+    def name(self) -> str:
+        if self.flow_control:
+            return "fast" if self.rate is None else f"paced {self.rate:g}"
+        return "rate max" if self.rate is None else f"rate {self.rate:g}"
 
 
 # =============================================================================== bag
@@ -321,8 +348,9 @@ class ReplayClient:
 
         self._executor = SingleThreadedExecutor(context=self.context)
         self._executor.add_node(self.node)
-        depth = max(1000, 2 * self.window)
-        reliable = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
+        # keep-all: without flow control a keep-last history would drop what the node has not acknowledged yet;
+        # keep-all makes a publisher wait instead (DDS's own back-pressure, "as fast as the publishers go")
+        reliable = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
                               durability=DurabilityPolicy.VOLATILE)
         self._publishers = {topic: self.node.create_publisher(message_class(type_name), topic, reliable)
                             for topic, type_name in topics.items()}
@@ -337,6 +365,8 @@ class ReplayClient:
         self._save_graph = self.node.create_client(Trigger, f"/{node_name}/save_graph")
         self._trigger = Trigger
         self.published = 0
+        self.taken_at_end_of_play: int | None = None
+        """``~/input_count`` when the last message had been published (far below it without flow control)."""
         self._last_clock = -1
         self._node_name = node_name
 
@@ -383,18 +413,25 @@ class ReplayClient:
                 node.check_alive()
 
     def play(self, messages, rate: float | None, node: NodeProcess | None = None, progress=None,
-             stall_timeout_s: float = 120.0, settle_after: str | None = None, on_published=None) -> None:
-        """Publish ``messages`` (raw CDR) with ``/clock``; ``rate=None`` is as fast as the node takes them.
+             stall_timeout_s: float = 120.0, settle_after: str | None = None, on_published=None,
+             flow_control: bool = True) -> None:
+        """Publish ``messages`` (raw CDR) with ``/clock`` at ``rate`` times real time (``None``: as fast as possible).
 
-        ``settle_after`` (a topic, e.g. the loop closures'): after each message of it, wait until the
+        With ``flow_control`` (the default) "as fast as possible" is as fast as the node takes them: at most
+        :attr:`window` messages not yet taken, and at each topic switch everything before taken (module
+        docstring). ``settle_after`` (a topic, e.g. the loop closures'): after each message of it, wait until the
         node is idle (:meth:`wait_idle`) before the next one, so every optimisation runs on exactly the
         messages before it and nothing arrives during a run: the optimisation schedule, hence the
-        result, depends on the bag only, not on timing. ``on_published(count)`` after each message.
+        result, depends on the bag only, not on timing. Without ``flow_control`` (``ros2 bag play``) nothing
+        waits for the node: the messages go out on the bag's schedule, or as fast as the publishers go.
+        ``on_published(count)`` after each message.
         """
         from msg_adapters.stamps import ns_to_stamp
 
         if not messages:
             return
+        if not flow_control and settle_after is not None:
+            raise ReplayError("settling after each loop closure is flow control: not without it")
         first_stamp, start = messages[0].stamp_ns, time.monotonic()
         previous_topic = None
         for message in messages:
@@ -402,15 +439,19 @@ class ReplayClient:
                 due = start + (message.stamp_ns - first_stamp) * 1e-9 / rate
                 while (remaining := due - time.monotonic()) > 0:
                     self.spin_once(min(remaining, 0.05))
-            # Each topic is its own DDS stream and the node's executor serves them in its own order, so the
-            # bag's order across topics holds only if a topic switch waits until everything before it is taken.
-            switch = previous_topic is not None and message.topic != previous_topic
-            self._wait_window(node, stall_timeout_s, limit=1 if switch else self.window)
+            if flow_control:
+                # Each topic is its own DDS stream and the node's executor serves them in its own order, so the
+                # bag's order across topics holds only if a topic switch waits until everything before it is taken.
+                switch = previous_topic is not None and message.topic != previous_topic
+                self._wait_window(node, stall_timeout_s, limit=1 if switch else self.window)
+            elif self.published % 200 == 0:  # keep ~/input_count (progress) current; costs one wait-set round
+                self.spin_once(0.0)
             previous_topic = message.topic
             if message.stamp_ns > self._last_clock:
-                self._clock_pub.publish(self._clock_type(clock=ns_to_stamp(message.stamp_ns)))
+                self._publish(self._clock_pub, self._clock_type(clock=ns_to_stamp(message.stamp_ns)), node,
+                              stall_timeout_s)
                 self._last_clock = message.stamp_ns
-            self._publishers[message.topic].publish(message.data)
+            self._publish(self._publishers[message.topic], message.data, node, stall_timeout_s)
             self.published += 1
             if on_published is not None:
                 on_published(self.published)
@@ -419,6 +460,52 @@ class ReplayClient:
                 self.wait_idle(node, stall_timeout_s)
             if progress is not None:
                 progress(self.published, len(messages), message.stamp_ns - first_stamp, self.taken)
+        self.spin_once(0.0)
+        self.taken_at_end_of_play = self.taken
+
+    def _publish(self, publisher, data, node: NodeProcess | None, stall_timeout_s: float) -> None:
+        """Publish; a keep-all publisher whose history is full may time out: retry until the node makes room."""
+        deadline = time.monotonic() + stall_timeout_s
+        while True:
+            try:
+                publisher.publish(data)
+                return
+            except Exception as exc:  # rclpy's RCLError "failed to publish" (history full past max_blocking_time)
+                if time.monotonic() > deadline:
+                    raise ReplayError(f"cannot publish on {publisher.topic_name} for {stall_timeout_s:.0f} s: "
+                                      f"{exc}") from None
+                if node is not None:
+                    node.check_alive()
+                self.spin_once(0.01)
+
+    def accounted(self, values: dict[str, str] | None = None) -> tuple[int, int]:
+        """``(taken, lost)``: messages the node has taken (``~/input_count``, or ``values``' count when higher) and
+        those its ``/diagnostics`` (``values``, default the latest) count as lost (every ``*_lost`` key)."""
+        values = self.diagnostics if values is None else values
+        taken, lost = self.taken, 0
+        if values:
+            taken = max(taken, _int(values.get("input_messages_taken")))
+            lost = sum(_int(v) for k, v in values.items() if k.endswith("_lost"))
+        return taken, lost
+
+    def wait_accounted(self, node: NodeProcess | None, quiet_s: float = QUIET_S,
+                       timeout_s: float = 3600.0) -> tuple[int, int]:
+        """Until the node has taken or lost every message published, or done neither for ``quiet_s``.
+
+        Without flow control the node may still be working through a backlog when the last message is out.
+        Returns :meth:`accounted`; ``published - taken - lost`` of it is what the node never accounted for.
+        """
+        deadline = time.monotonic() + timeout_s
+        last, last_change = None, time.monotonic()
+        while True:
+            values = self._fresh_diagnostics(node, deadline)
+            now = self.accounted(values)
+            if sum(now) >= self.published:
+                return now
+            if now != last:
+                last, last_change = now, time.monotonic()
+            elif time.monotonic() - last_change > quiet_s:
+                return now
 
     def wait_taken(self, node: NodeProcess | None, timeout_s: float) -> None:
         """Until the node has taken every message published."""
@@ -440,16 +527,18 @@ class ReplayClient:
             self.spin_once(0.05)
         return self.diagnostics
 
-    def wait_idle(self, node: NodeProcess | None, timeout_s: float) -> dict[str, str]:
-        """Until ``/diagnostics`` say: every message sent taken, idle, no loop closure pending.
+    def wait_idle(self, node: NodeProcess | None, timeout_s: float, expected: int | None = None) -> dict[str, str]:
+        """Until ``/diagnostics`` say: ``expected`` messages (default: every message sent) taken, idle, no loop
+        closure pending.
 
         Pending loop closures (below ``loop_closures_per_optimization``) get one ``~/optimize``.
         Returns the last diagnostics' values.
         """
         deadline = time.monotonic() + timeout_s
+        expected = self.published if expected is None else expected
         while True:
             values = self._fresh_diagnostics(node, deadline)
-            if int(values.get("input_messages_taken", -1)) >= self.published and values.get("idle") == "true":
+            if int(values.get("input_messages_taken", -1)) >= expected and values.get("idle") == "true":
                 if int(values.get("loop_closures_pending", "0")) == 0:
                     return values
                 self.call(self._optimize, max(deadline - time.monotonic(), 1.0))
@@ -480,13 +569,59 @@ class ReplayClient:
             self._rclpy.try_shutdown(context=self.context)
 
 
+def _int(text) -> int:
+    try:
+        return int(text)
+    except (TypeError, ValueError):  # "" (not counted), None
+        return 0
+
+
 # =============================================================================== command
+def _rate(text: str) -> float | None:
+    """``--rate``'s value: a positive number, or ``max`` (``None``: as fast as the publishers go)."""
+    if text.strip().lower() == "max":
+        return None
+    try:
+        rate = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number or max, got {text!r}") from None
+    if not (rate > 0 and rate < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number or max, got {text!r}")
+    return rate
+
+
+def _positive(text: str) -> float:
+    rate = _rate(text)
+    if rate is None:
+        raise argparse.ArgumentTypeError("expected a positive number (as fast as possible with flow control: --fast)")
+    return rate
+
+
+def playback(args: argparse.Namespace) -> Playback:
+    """The :class:`Playback` of ``--rate`` / ``--paced`` / ``--fast`` (default: paced at real time)."""
+    if args.fast:
+        return Playback(None, flow_control=True)
+    if args.rate is not _UNSET:
+        return Playback(args.rate, flow_control=False)
+    return Playback(1.0 if args.paced is None else args.paced, flow_control=True)
+
+
+_UNSET = object()
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bag", help="rosbag2 MCAP bag: a .mcap file or a bag directory with metadata.yaml")
     parser.add_argument("--params", help="node parameter file (default: config/pgo.yaml)")
     speed = parser.add_mutually_exclusive_group()
-    speed.add_argument("--rate", type=float, default=1.0, help="playback speed, 1.0 = real time (default)")
-    speed.add_argument("--fast", action="store_true", help="as fast as the node takes the messages (never drops)")
+    speed.add_argument("--rate", type=_rate, default=_UNSET, metavar="R|max",
+                       help="publish like ros2 bag play, with no flow control: at R times real time, or as fast as "
+                            "the publishers go (max); then wait for the node and report what it took, held, "
+                            "rejected and lost")
+    speed.add_argument("--paced", type=_positive, metavar="R",
+                       help="R times real time, flow-controlled like --fast (the default, with R = 1)")
+    speed.add_argument("--fast", action="store_true",
+                       help="flow-controlled: as fast as the node takes the messages, the bag's order kept across "
+                            "topics (never drops)")
     parser.add_argument("--mcap", help="write the node's MCAP log here (.mcap file or bag directory)")
     parser.add_argument("--rerun", help="write the node's Rerun recording here (.rrd) or stream to a viewer URL")
     parser.add_argument("--save-graph", metavar="DIR", help="call ~/save_graph at the end: graph.g2o, trajectory.tum")
@@ -494,12 +629,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
                         help="extra node parameter override (repeatable)")
     parser.add_argument("--window", type=int, default=100,
-                        help="messages in flight at most (not yet taken by the node; default 100)")
+                        help="flow control: messages in flight at most (not yet taken by the node; default 100)")
     parser.add_argument("--timeout", type=float, default=300.0, help="seconds to wait for the node at each phase")
     parser.add_argument("--node-log", help="write the node's log output to this file (default: stderr)")
     parser.add_argument("--settle", action="store_true",
-                        help="after each loop closure wait until the node is idle: a deterministic optimisation "
-                             "schedule (the result depends on the bag only)")
+                        help="flow control: after each loop closure wait until the node is idle: a deterministic "
+                             "optimisation schedule (the result depends on the bag only)")
     parser.add_argument("--checkpoint", metavar="FILE", help="the node checkpoints its graph to FILE (checkpoint_path)")
     parser.add_argument("--resume-from", metavar="FILE",
                         help="start the node from this checkpoint and play only the rest of the bag")
@@ -557,10 +692,16 @@ def _ate(summary: dict, bag: BagContents) -> dict:
     return out
 
 
+SUMMARY_LEFT_OUT = frozenset({"trajectory", "optimization_history", "latency_seconds", "parameters", "logs",
+                               "last_optimization", "config", "node_wall_seconds", "tf_broadcast"})
+"""Keys of the node's summary the replay's result does not copy (bulky, or reported otherwise)."""
+
+
 def replay(args: argparse.Namespace) -> dict:
     """Run a replay (module docstring) and return the summary (the ``--json`` object)."""
-    if not args.fast and not args.rate > 0:
-        raise ReplayError(f"--rate must be positive, got {args.rate}")
+    mode = playback(args)
+    if args.settle and not mode.flow_control:
+        raise ReplayError("--settle is flow control: use it with --fast or --paced, not --rate")
     bag = load_bag(args.bag, args.odom_topic, args.loop_closure_topic, args.ground_truth_topic)
     if not bag.messages:
         raise ReplayError(f"{args.bag}: nothing to play")
@@ -601,11 +742,17 @@ def replay(args: argparse.Namespace) -> dict:
             client.wait_for_node(node, args.timeout)
             play_start = time.monotonic()
             if messages:
-                client.play(messages, None if args.fast else args.rate, node, _Progress(), args.timeout,
-                            settle_after=args.loop_closure_topic if args.settle else None)
-            client.wait_taken(node, args.timeout)
+                client.play(messages, mode.rate, node, _Progress(), args.timeout,
+                            settle_after=args.loop_closure_topic if args.settle else None,
+                            flow_control=mode.flow_control)
+            sent_seconds = time.monotonic() - play_start
+            if mode.flow_control:
+                client.wait_taken(node, args.timeout)
+                taken, lost = client.published, 0
+            else:  # the node may be working through a backlog, and may have lost some (its *_lost counters)
+                taken, lost = client.wait_accounted(node, QUIET_S, args.timeout)
             play_seconds = time.monotonic() - play_start
-            client.wait_idle(node, args.timeout)
+            client.wait_idle(node, args.timeout, expected=taken)
             saved = None
             if args.save_graph:
                 response = client.save_graph(args.timeout)
@@ -624,11 +771,19 @@ def replay(args: argparse.Namespace) -> dict:
         if not summary_path.is_file():
             raise ReplayError("pgo_node wrote no summary")
         summary = json.loads(summary_path.read_text())
+    taken = summary.get("input_messages_taken", taken)
+    lost = sum(v for k, v in summary.items() if k.endswith("_lost") and isinstance(v, int))
     result = {
         "bag": str(args.bag),
-        "mode": "fast" if args.fast else f"rate {args.rate:g}",
+        "mode": mode.name,
+        "flow_control": mode.flow_control,
         "messages_published": published,
+        "input_messages_taken": taken,
+        "messages_lost": lost,
+        "messages_unaccounted": max(published - taken - lost, 0),
+        "taken_at_end_of_play": client.taken_at_end_of_play,
         "replay_wall_seconds": time.monotonic() - started,
+        "send_wall_seconds": sent_seconds,
         "play_wall_seconds": play_seconds,
         "ros_domain_id": int(env["ROS_DOMAIN_ID"]),
     }
@@ -638,6 +793,10 @@ def replay(args: argparse.Namespace) -> dict:
                 "optimizations", "optimizations_fatal", "optimization_seconds", "final_chi2", "last_iterations",
                 "latency_ms_p50", "latency_ms_p95", "latency_ms_max"):
         result[key] = summary.get(key)
+    # every other counter of the node's statistics (held, duplicate, discontinuities, lost, ...): whatever exists
+    for key, value in summary.items():
+        if key not in result and key not in SUMMARY_LEFT_OUT:
+            result[key] = value
     result.update(_ate(summary, bag))
     result["logs"] = summary.get("logs", {})
     if saved is not None:
@@ -645,19 +804,46 @@ def replay(args: argparse.Namespace) -> dict:
     return result
 
 
+_INPUT_KEYS_SHOWN = ("received", "accepted", "rejected", "rejected_by_reason", "edges", "history_samples",
+                     "history_dropped")
+
+
+def _more_counters(result: dict, prefix: str) -> str:
+    """``"held 3, duplicate 0, ..."``: every other integer counter named ``PREFIX_*`` (the back-end's as they come)."""
+    items = []
+    for key, value in result.items():
+        if key.startswith(prefix) and isinstance(value, int) and not isinstance(value, bool):
+            name = key[len(prefix):]
+            if name not in _INPUT_KEYS_SHOWN:
+                items.append(f"{name.replace('_', ' ')} {value}")
+    return ", ".join(items)
+
+
 def _table(result: dict) -> str:
     def ms(v):
         return "-" if v is None else f"{v:.1f} ms"
 
     seconds = result["optimization_seconds"] or []
-    rejected = ", ".join(f"{k} {v}" for k, v in (result["loop_closures_rejected_by_reason"] or {}).items())
+
+    def reasons(key: str) -> str:
+        text = ", ".join(f"{k} {v}" for k, v in (result.get(key) or {}).items())
+        return f"; rejected: {text}" if text else ""
+
+    def more(prefix: str) -> str:
+        text = _more_counters(result, prefix)
+        return f"; {text}" if text else ""
+
+    unaccounted = result.get("messages_unaccounted") or 0
     rows = [
         ("bag", f"{result['bag']} ({result['messages_published']} messages, {result['mode']}, "
                 f"{result['play_wall_seconds']:.1f} s played, {result['replay_wall_seconds']:.1f} s total)"),
-        ("keyframes", f"{result['keyframes']} ({result['edges']} edges)"),
-        ("odometry messages", f"{result['odometry_received']} ({result['odometry_rejected']} rejected)"),
+        ("inputs taken", f"{result['input_messages_taken']} of {result['messages_published']} published, "
+                         f"{result['messages_lost']} lost" + (f", {unaccounted} unaccounted" if unaccounted else "")),
+        ("keyframes", f"{result['keyframes']} ({result['edges']} edges{more('edges_')})"),
+        ("odometry messages", f"{result['odometry_received']} received, {result['odometry_rejected']} rejected"
+                              + reasons("odometry_rejected_by_reason") + more("odometry_")),
         ("loop closures", f"{result['loop_closures_accepted']} of {result['loop_closures_received']} accepted"
-                          + (f" (rejected: {rejected})" if rejected else "")),
+                          + reasons("loop_closures_rejected_by_reason") + more("loop_closures_")),
         ("optimisations", f"{result['optimizations']}"
                           + (f", total {sum(seconds):.2f} s, mean {1e3 * np.mean(seconds):.1f} ms, "
                              f"max {1e3 * max(seconds):.1f} ms" if seconds else "")),

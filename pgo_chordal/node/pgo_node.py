@@ -9,16 +9,25 @@ subscription -> ``msg_adapters.loop_closure.parse_loop_closure`` ->
 published as ``~/path``; the back-end does its own locking. Topics, services, parameters and the
 behaviour (threads, time, latency, crash safety) are documented once, in docs/ros_interface.md.
 
-Three classes: :class:`PgoNode` (parameters, subscriptions, services, timers, checkpoints),
-:class:`_Outputs` (the publishers, each message also logged) and :class:`_Worker` (the optimiser
+Four classes: :class:`PgoNode` (parameters, subscriptions, services, timers, checkpoints),
+:class:`_Outputs` (the publishers, each message also logged), :class:`_Worker` (the optimiser
 thread: runs what is due and publishes after it, publishes the path when new keyframes make it due,
-answers ``~/optimize``, writes the checkpoints the executor snapshotted). They share this module,
-the one that imports rclpy, which is why it is a little over 600 lines. A rejected message (any
-:class:`~pgo_chordal.core.errors.Reason`) is counted per reason, warned about (rate-limited per
-reason) and changes nothing in the graph.
+answers ``~/optimize``, writes the checkpoints the executor snapshotted) and :class:`_Saver` (the
+``~/save_graph`` thread). They share this module, the one that imports rclpy, which is why it is
+longer than a module should be. A rejected message (any :class:`~pgo_chordal.core.errors.Reason`)
+is counted per reason, warned about (rate-limited per reason) and changes nothing in the graph.
+
+Nothing a front-end sends stops the executor: the inputs are reliable and keep-all (a burst waits in
+the subscription's history instead of overwriting it; what a publisher drops before we had it, the
+middleware reports and :meth:`PgoNode.statistics` counts as ``*_lost``), a backlog is taken in slices
+(:data:`BACKLOG_SLICE_S`) without a wait-set round per message, and the services answer from their
+threads: a service callback is a coroutine awaiting a :class:`_Request` that the worker or the saver
+finish, so a flood of calls costs one run or one save for all waiting, never a blocked executor.
 """
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import json
 import os
 import signal
@@ -34,10 +43,13 @@ from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMessage
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_policy_name_from_kind
 from rclpy.serialization import deserialize_message, serialize_message
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import UInt64
@@ -63,12 +75,21 @@ from pgo_chordal.backend.bookkeeping import (
     record_text,
 )
 from pgo_chordal.core import accel
-from pgo_chordal.core.errors import PgoError, Reason
+from pgo_chordal.core.errors import BagError, PgoError, Reason
 from pgo_chordal.core.metrics import standard_chi2
 from pgo_chordal.core.solver import keep_freed_memory
 from pgo_chordal.io.checkpoint import read_checkpoint, write_checkpoint
 from pgo_chordal.node.logs import NodeLogs
-from pgo_chordal.node.params import PARAMETERS, PARENT_PID_VARIABLE, NodeSettings, settings_from_values
+from pgo_chordal.node.params import (
+    PARAMETERS,
+    PARENT_PID_VARIABLE,
+    NodeSettings,
+    ParameterError,
+    as_parameter_error,
+    check_node_settings,
+    settings_from_values,
+    similar_parameters,
+)
 
 try:  # not in the pip venv (no tf2 wheels): ~/map_to_odom is always published, /tf only with tf2_ros
     import tf2_ros
@@ -82,19 +103,47 @@ NODE_NAME = "pgo_chordal"
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 LOOP_CLOSURE_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
 OPTIMIZE_TIMEOUT_S = 300.0
+SAVE_TIMEOUT_S = 300.0
+BACKLOG_SLICE_S = 0.02
+"""A backlog of one input is taken for at most this long [s] at a time, then the executor serves the rest."""
+KEEP_ALL = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+"""The inputs' and the services' QoS: reliable, keep-all (docs/ros_interface.md, "Inputs, losses and services
+under load").
+
+Keep-last would let a burst overwrite what is queued, silently: Fast DDS reports no loss for it.
+Keep-all never drops what the subscription holds; when it is full the writer keeps the rest (a
+keep-all writer waits, a keep-last one drops its oldest, which Fast DDS reports as lost). The same for
+the services: keep-last 10 (ROS's default) dropped all but about 10 of 20 simultaneous requests."""
 
 
-class _Waiter:
-    """A ``~/optimize`` request waiting for the worker."""
+class _Request:
+    """A service request answered from another thread: ``await request`` in the service's coroutine.
 
-    def __init__(self) -> None:
-        self.event = threading.Event()
-        self.success = False
-        self.message = ""
+    :meth:`finish` (any thread; the first answer counts) stores the answer and wakes the executor,
+    which resumes the coroutine, which returns the response. Past ``timeout_s`` it answers itself.
+    """
+
+    def __init__(self, wake, timeout_s: float) -> None:
+        self._wake, self._lock = wake, threading.Lock()
+        self._deadline = time.monotonic() + timeout_s
+        self._timeout_s = timeout_s
+        self.answer: tuple[bool, str] | None = None
 
     def finish(self, success: bool, message: str) -> None:
-        self.success, self.message = success, message
-        self.event.set()
+        with self._lock:
+            if self.answer is not None:
+                return
+            self.answer = (bool(success), str(message))
+        self._wake()
+
+    def __await__(self):
+        while self.answer is None:
+            if time.monotonic() > self._deadline:
+                self.finish(False, f"no result within {self._timeout_s:.0f} s")
+                break
+            yield
+        return self.answer
 
 
 def _qos(depth: int, durability: DurabilityPolicy = DurabilityPolicy.VOLATILE) -> QoSProfile:
@@ -222,7 +271,7 @@ class _Worker:
     def __init__(self, node: PgoNode, published: bool) -> None:
         self._node, self._backend, self._out = node, node.backend, node.outputs
         self._wake = threading.Condition()
-        self._waiters: list[_Waiter] = []
+        self._waiters: list[_Request] = []
         self._path = PathSchedule(node.settings.path_publish_period_s, self._backend.num_keyframes, published)
         self._checkpoint: tuple[dict, dict] | None = None
         self._busy = False
@@ -237,19 +286,17 @@ class _Worker:
                 self._path.sealed(count)
                 self._wake.notify()
 
-    def optimize(self, shutdown: threading.Event) -> tuple[bool, str]:
-        """A forced run, when the worker gets to it; ``(success, message)`` once its path is published."""
-        waiter = _Waiter()
+    def optimize(self, request: _Request) -> None:
+        """A forced run when the worker gets to it: ``request`` is finished once its path is published.
+
+        Every request waiting when a run starts is answered by that run (they all asked for the current graph).
+        """
         with self._wake:
             if self._stopping:
-                waiter.finish(False, "the node is shutting down")
-            self._waiters.append(waiter)
+                request.finish(False, "the node is shutting down")
+                return
+            self._waiters.append(request)
             self._wake.notify()
-        deadline = time.monotonic() + OPTIMIZE_TIMEOUT_S
-        while not waiter.event.wait(0.1):
-            if shutdown.is_set() or time.monotonic() > deadline:
-                waiter.finish(False, "no result: the node is shutting down or the optimisation timed out")
-        return waiter.success, waiter.message
 
     def write_checkpoint(self, snapshot: tuple[dict, dict]) -> None:
         with self._wake:
@@ -303,7 +350,7 @@ class _Worker:
             self._path.published(len(snapshot.stamps), time.monotonic())
         return self._out.graph(snapshot)
 
-    def _work_once(self, waiters: list[_Waiter]) -> None:
+    def _work_once(self, waiters: list[_Request]) -> None:
         run = self._backend.optimize_pending(force=bool(waiters))  # None: nothing was due
         if run is None:
             for waiter in waiters:
@@ -330,38 +377,110 @@ class _Worker:
             self._node.get_logger().info(text)
         else:
             self._node.get_logger().warning(f"{text} (not applied: {record['message']})")
+        if record.get("isolation"):  # edges disabled (or bridges kept) after an unusable first attempt
+            self._node.get_logger().warning(f"optimisation {record['sequence']} [isolated]: {record['isolation']}")
         for waiter in waiters:
             waiter.finish(run.applied, text)
+
+
+class _Saver:
+    """The ``~/save_graph`` thread: one save answers every request waiting when it starts.
+
+    They all asked for the current state, so a flood of requests costs a few saves; the executor never
+    waits for the disk, and one thread writes the files, so they are always written whole.
+    """
+
+    def __init__(self, node: PgoNode) -> None:
+        self._node = node
+        self._wake = threading.Condition()
+        self._requests: list[_Request] = []
+        self._stopping = False
+        self._thread = threading.Thread(target=self._loop, name="pgo_chordal save_graph", daemon=True)
+        self._thread.start()
+
+    def save(self, request: _Request) -> None:
+        with self._wake:
+            if self._stopping:
+                request.finish(False, "the node is shutting down")
+                return
+            self._requests.append(request)
+            self._wake.notify()
+
+    def stop(self) -> None:
+        """Answer the requests waiting, let a running save finish, end the thread."""
+        with self._wake:
+            self._stopping = True
+            requests, self._requests = self._requests, []
+            self._wake.notify_all()
+        for request in requests:
+            request.finish(False, "the node is shutting down")
+        self._thread.join()
+
+    def _loop(self) -> None:
+        while True:
+            with self._wake:
+                while not self._stopping and not self._requests:
+                    self._wake.wait()
+                if self._stopping:
+                    return
+                requests, self._requests = self._requests, []
+            try:
+                success, message = self._node.save_graph()
+            except Exception as exc:  # the thread must answer, not die
+                success, message = False, f"save failed: {type(exc).__name__}: {exc}"
+            for request in requests:
+                request.finish(success, message)
 
 
 class PgoNode(Node):
     """The pose-graph back-end node (module docstring): parameters, topics, services, the worker."""
 
     def __init__(self, **kwargs) -> None:
+        """Raises :class:`ParameterError` (a parameter that cannot work) or :class:`PgoError`; every parameter is
+        checked before a file is opened, a thread started or a topic subscribed (``main`` prints one line and
+        exits with 2)."""
         super().__init__(NODE_NAME, **kwargs)
         self.settings: NodeSettings = self._read_parameters()
         s = self.settings
         self.shutdown_requested = threading.Event()
         self._started = time.monotonic()
         self._counters = InputCounters()
-        self.backend = self._start_backend()
+        self._lost_lock = threading.Lock()
+        self._lost = {name: 0 for name in ("odometry", "loop_closure")}
+        self._lost_counted = {name: True for name in self._lost}
+        self._incompatible = {name: 0 for name in self._lost}
+        self._pending_pose: CurrentPose | None = None
+        self._sealed_in_slice, self._placed_in_slice = 0, 0
+        # the back-end starts a new odometry segment when the frames change (a front-end reset): it takes them
+        # from this keyword, which older back-ends do not have (then frames are not passed)
+        self._odometry_frames = "frame_id" in inspect.signature(PoseGraphBackend.add_odometry).parameters
+        try:
+            self.backend = self._start_backend()
+        except PgoError as exc:
+            raise ParameterError("resume_from", str(exc)) if s.resume_from else exc from None
         self._checkpoints = CheckpointSchedule(s.checkpoint_every_keyframes if s.checkpoint_path else 0,
                                                self.backend.num_keyframes)
         self._checkpoints_written = 0
         self._last_checkpoint_keyframes: int | None = None
         self.latency = LatencyTracker()
         self._warnings = WarningLimiter(s.warning_throttle_s)
-        self.logs = NodeLogs(s, self.get_logger().warning)
+        self.logs = self._open_logs()
         self.outputs = _Outputs(self, s, self.logs)
 
-        inputs = _qos(s.qos_depth)
-        self._odom_sub = self.create_subscription(Odometry, "odom", self._on_odometry, inputs, raw=True)
-        self._loop_sub = self.create_subscription(PoseWithCovarianceStamped, "loop_closure", self._on_loop_closure,
-                                                  inputs, raw=True)
+        self._odom_sub = self._subscribe(Odometry, "odom", "odometry", self._on_odometry)
+        self._loop_sub = self._subscribe(PoseWithCovarianceStamped, "loop_closure", "loop_closure",
+                                         self._on_loop_closure)
         for subscription, type_name in ((self._odom_sub, ODOMETRY_TYPE), (self._loop_sub, LOOP_CLOSURE_TYPE)):
             self.logs.register_topic(subscription.topic_name, type_name)
-        self.create_service(Trigger, "~/optimize", self._on_optimize)
-        self.create_service(Trigger, "~/save_graph", self._on_save_graph)
+        # Answers come from the worker / saver threads; the guard condition wakes the executor to send them.
+        # Reentrant: a service coroutine waiting for its answer holds its callback group, and the default group
+        # (mutually exclusive) would then hold up the inputs, the timers and every other request.
+        services = ReentrantCallbackGroup()
+        self._wake_guard = self.create_guard_condition(lambda: None, callback_group=services)
+        self._requests_open = 0
+        self.create_service(Trigger, "~/optimize", self._on_optimize, qos_profile=KEEP_ALL, callback_group=services)
+        self.create_service(Trigger, "~/save_graph", self._on_save_graph, qos_profile=KEEP_ALL,
+                            callback_group=services)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(s.diagnostics_period_s, self._publish_diagnostics_guarded, clock=steady)
         self.create_timer(s.input_count_period_s, lambda: self.outputs.input_count(self._counters.snapshot()["taken"]),
@@ -370,6 +489,7 @@ class PgoNode(Node):
             self.create_timer(self.logs.flush_check_period_s, self.logs.flush_if_due, clock=steady)
         # a resumed graph's path goes out (latched) before any new input
         self._worker = _Worker(self, published=not s.resume_from)
+        self._saver = _Saver(self)
         self.get_logger().info(
             f"listening on {self._odom_sub.topic_name} and {self._loop_sub.topic_name}; "
             f"{s.backend.error_function} {s.backend.solver}, log_backend={s.log_backend}"
@@ -387,11 +507,42 @@ class PgoNode(Node):
                 isinstance(spec.default, list) and all(isinstance(x, float) for x in spec.default))
             descriptor = ParameterDescriptor(description=spec.text, read_only=True, dynamic_typing=floating,
                                              additional_constraints=", ".join(spec.choices))
-            self.declare_parameter(spec.name, spec.default, descriptor)
-        return settings_from_values(self._parameter_values())
+            try:
+                self.declare_parameter(spec.name, spec.default, descriptor)
+            except ParameterException as exc:  # e.g. "-p checkpoint_every_keyframes:=2.5": not an integer
+                raise ParameterError(spec.name, _rclpy_parameter_problem(exc, spec.name)) from None
+        self._warn_undeclared_overrides()
+        try:
+            settings = settings_from_values(self._parameter_values())
+        except ParameterError:
+            raise
+        except PgoError as exc:  # the settings' own checks name the parameter in their message
+            raise as_parameter_error(exc) or exc from None
+        check_node_settings(settings)
+        return settings
+
+    def _warn_undeclared_overrides(self) -> None:
+        """A ``-p name:=value`` or parameter-file entry for a name this node does not declare does nothing:
+        say so, by name (rclpy keeps every override it was given for this node in ``_parameter_overrides``)."""
+        for name in sorted(getattr(self, "_parameter_overrides", {})):
+            if self.has_parameter(name):
+                continue
+            close = similar_parameters(name)
+            self.get_logger().warning(
+                f"parameter {name} is not a parameter of {NODE_NAME}: its value is ignored"
+                + (f" (did you mean {' or '.join(close)}?)" if close else ""))
 
     def _parameter_values(self) -> dict:
         return {spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS}
+
+    def _open_logs(self) -> NodeLogs:
+        """The logs of ``log_backend`` (their paths checked already); a sink that cannot open is a parameter error."""
+        s = self.settings
+        try:
+            return NodeLogs(s, self.get_logger().warning)
+        except Exception as exc:  # BagError, the Rerun SDK's own errors, OSError
+            name = "mcap_path" if s.log_mcap and (not s.log_rerun or isinstance(exc, BagError)) else "rerun_target"
+            raise ParameterError(name, f"cannot open the log: {type(exc).__name__}: {exc}") from None
 
     # ================================================================ checkpoints
     def _start_backend(self) -> PoseGraphBackend:
@@ -435,14 +586,105 @@ class PgoNode(Node):
         self._last_checkpoint_keyframes = int(meta["keyframes_sealed"])
 
     # ================================================================ inputs
+    def _subscribe(self, message_type, topic: str, name: str, callback):
+        """A raw, reliable, keep-all subscription whose losses (as the middleware reports them) are counted."""
+        events = SubscriptionEventCallbacks(message_lost=lambda info: self._on_lost(name, info),
+                                            incompatible_qos=lambda info: self._on_incompatible_qos(name, info))
+        try:
+            return self.create_subscription(message_type, topic, callback, KEEP_ALL, raw=True,
+                                            event_callbacks=events)
+        except UnsupportedEventTypeError:  # an rmw without the message-lost event: losses cannot be counted
+            self._lost_counted[name] = False
+            self.get_logger().warning(f"the middleware does not report lost {name} messages: *_lost stays empty")
+            return self.create_subscription(message_type, topic, callback, KEEP_ALL, raw=True)
+
+    def _on_lost(self, name: str, info) -> None:
+        """The middleware lost messages of ``name`` before we had them (Fast DDS: a keep-last publisher dropped
+        them from its history before delivering them, or a best-effort one's sequence gap)."""
+        try:
+            change = int(info.total_count_change)
+            with self._lost_lock:
+                self._lost[name] += change
+                total = self._lost[name]
+            self._warn(name, "lost", f"{change} {name} messages lost before they reached the node ({total} so far; "
+                                     "the publisher's history was outrun: publish reliable with keep-all or a deeper "
+                                     "history)")
+        except Exception as exc:  # an event callback must not take the executor down
+            self.get_logger().error(f"lost-message event not counted: {type(exc).__name__}: {exc}")
+
+    def _on_incompatible_qos(self, name: str, info) -> None:
+        try:
+            with self._lost_lock:
+                self._incompatible[name] += int(info.total_count_change)
+            policy = qos_policy_name_from_kind(info.last_policy_kind)
+            self._warn(name, "incompatible_qos", f"a publisher on {name} offers QoS incompatible with the node's "
+                                                 f"(policy {policy}): none of its messages is received")
+        except Exception as exc:
+            self.get_logger().error(f"incompatible-QoS event not handled: {type(exc).__name__}: {exc}")
+
+    def _warn(self, name: str, reason: str, text: str) -> None:
+        """A warning about input ``name``, rate-limited per ``(name, reason)``."""
+        emit, suppressed = self._warnings.check((name, reason), time.monotonic())
+        if emit:
+            self.get_logger().warning(text + (f" ({suppressed} more suppressed)" if suppressed else ""))
+
     def _reject(self, name: str, reason: Reason, detail: str, counted: bool = False) -> None:
         """Count (unless the back-end did) and warn, rate-limited per reason."""
         if not counted:
             self._counters.count_rejected(name, reason)
-        emit, suppressed = self._warnings.check((name, reason), time.monotonic())
-        if emit:
-            more = f" ({suppressed} more suppressed)" if suppressed else ""
-            self.get_logger().warning(f"rejected {name} message [{reason}]: {detail}{more}")
+        self._warn(name, reason, f"rejected {name} message [{reason}]: {detail}")
+
+    def _outcome(self, name: str, outcome) -> bool:
+        """Report a back-end :class:`~pgo_chordal.backend.inputs.Outcome`; whether the input was accepted.
+
+        Rejected: counted by the back-end, warned about as ``rejected NAME message [reason]``. Taken but not
+        simply used, by its reason (other than ``ok``) or its flags (``held`` until the odometry reaches a
+        loop closure's stamps or tells a spike from a new segment, ``duplicate`` of one taken before):
+        ``NAME message [what]: detail``. What the input decided about earlier ones or started (its
+        ``notices``: a spike rejected, a new odometry segment, a held closure expired): ``[key] detail``.
+        Every warning is rate-limited per reason, flag or key; all of them generically, as the back-end
+        names them.
+        """
+        reason = outcome.reason
+        value = getattr(reason, "value", reason)
+        if not outcome.accepted and getattr(reason, "rejects", True):
+            self._reject(name, reason, outcome.detail, counted=True)
+        else:
+            what = [] if value in (Reason.OK.value, Reason.COVARIANCE_ALL_ZERO.value) else [value]
+            if dataclasses.is_dataclass(outcome):
+                what += [f.name for f in dataclasses.fields(outcome)
+                         if f.name != "accepted" and getattr(outcome, f.name) is True]
+            for key in what:
+                self._warn(name, key, f"{name} message [{key}]: {outcome.detail or key}")
+        for notice in getattr(outcome, "notices", ()):
+            key = getattr(notice, "key", "notice")
+            self._warn("notice", key, f"[{key}] {getattr(notice, 'detail', notice)}")
+        return bool(outcome.accepted)
+
+    def _take_backlog(self, subscription, name: str, data: bytes, take) -> None:
+        """``take(data)``, then the messages queued behind it for up to :data:`BACKLOG_SLICE_S`.
+
+        rclpy's executor builds a wait set for every message it takes (about as long as processing an
+        odometry message); taking a backlog in slices halves the cost of a burst and still lets timers,
+        the other input and the services in between slices.
+        """
+        deadline = time.monotonic() + BACKLOG_SLICE_S
+        while data is not None:
+            self._counters.count_received(name)
+            self._guarded(name, take, data)
+            if time.monotonic() > deadline:
+                break
+            data = self._take_queued(subscription)
+
+    @staticmethod
+    def _take_queued(subscription) -> bytes | None:
+        """The next message waiting in ``subscription`` (raw), as the executor takes it; ``None`` if none."""
+        try:
+            with subscription.handle:
+                taken = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+        except Exception:  # destroyed at shutdown
+            return None
+        return None if taken is None else taken[0]
 
     def _guarded(self, name: str, take, *args) -> None:
         """Run an input handler; an unexpected exception is counted and logged, never raised into the executor."""
@@ -471,8 +713,19 @@ class PgoNode(Node):
         return msg
 
     def _on_odometry(self, data: bytes) -> None:
-        self._counters.count_received("odometry")
-        self._guarded("odometry", self._take_odometry, data)
+        """The executor's odometry message and its backlog; then the newest corrected pose goes out, once."""
+        self._pending_pose, self._sealed_in_slice, self._placed_in_slice = None, 0, 0
+        try:
+            self._take_backlog(self._odom_sub, "odometry", data, self._take_odometry)
+        finally:
+            current, sealed, placed = self._pending_pose, self._sealed_in_slice, self._placed_in_slice
+            self._pending_pose, self._sealed_in_slice, self._placed_in_slice = None, 0, 0
+            try:
+                self.outputs.current_pose(current)
+                # wake: held loop closures placed by this odometry may make a run due
+                self._worker.keyframes_sealed(sealed, wake=placed > 0)
+            except Exception as exc:  # the inputs are taken; an output failing must not stop the executor
+                self.get_logger().error(f"current pose not published: {type(exc).__name__}: {exc}")
 
     def _take_odometry(self, data: bytes) -> None:
         msg = self._deserialized("odometry", data, Odometry, self._odom_sub.topic_name, ODOMETRY_TYPE)
@@ -484,20 +737,19 @@ class PgoNode(Node):
             return
         if result.reason is Reason.COVARIANCE_ALL_ZERO:
             self._counters.count_all_zero_covariance("odometry")
+        frames = {"frame_id": f"{msg.header.frame_id}/{msg.child_frame_id}"} if self._odometry_frames else {}
         outcome = self.backend.add_odometry(sample.stamp_ns, sample.rotation, sample.translation,
-                                            sample.covariance_standard)
-        if not outcome.accepted:
-            self._reject("odometry", outcome.reason, outcome.detail, counted=True)
-            return
-        self.outputs.current_pose(outcome.current)
-        self._worker.keyframes_sealed(outcome.keyframes_sealed)
+                                            sample.covariance_standard, **frames)
+        self._sealed_in_slice += outcome.keyframes_sealed
+        self._placed_in_slice += int(getattr(outcome, "loop_closures_placed", 0) or 0)
+        if self._outcome("odometry", outcome) and outcome.current is not None:
+            self._pending_pose = outcome.current
 
     def _on_loop_closure(self, data: bytes) -> None:
-        arrival = time.monotonic()
-        self._counters.count_received("loop_closure")
-        self._guarded("loop_closure", self._take_loop_closure, data, arrival)
+        self._take_backlog(self._loop_sub, "loop_closure", data, self._take_loop_closure)
 
-    def _take_loop_closure(self, data: bytes, arrival: float) -> None:
+    def _take_loop_closure(self, data: bytes) -> None:
+        arrival = time.monotonic()
         msg = self._deserialized("loop_closure", data, PoseWithCovarianceStamped, self._loop_sub.topic_name,
                                  LOOP_CLOSURE_TYPE)
         if msg is None:
@@ -513,26 +765,49 @@ class PgoNode(Node):
             self._counters.count_all_zero_covariance("loop_closure")
         outcome = self.backend.add_loop_closure(closure.stamp_i_ns, closure.stamp_j_ns, closure.rotation,
                                                 closure.translation, closure.covariance_standard, arrival=arrival)
-        if not outcome.accepted:
-            self._reject("loop_closure", outcome.reason, outcome.detail, counted=True)
-            return
-        self._worker.keyframes_sealed(outcome.keyframes_sealed, wake=True)  # wake: a run may be due
+        self._outcome("loop_closure", outcome)
+        # wake even when not accepted: a held closure may have released others, and a run may be due
+        self._worker.keyframes_sealed(outcome.keyframes_sealed, wake=True)
 
     # ================================================================ services
-    def _on_optimize(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        response.success, response.message = self._worker.optimize(self.shutdown_requested)
+    def _wake_executor(self) -> None:
+        """From any thread: an answer is ready (the executor resumes the service coroutines)."""
+        try:
+            self._wake_guard.trigger()
+        except Exception:  # destroyed at shutdown: nothing is waiting any more
+            pass
+
+    async def _answer(self, start, timeout_s: float, response: Trigger.Response) -> Trigger.Response:
+        """Hand a :class:`_Request` to ``start`` (a thread's queue) and answer once it is finished."""
+        request = _Request(self._wake_executor, timeout_s)
+        self._requests_open += 1
+        try:
+            start(request)
+            response.success, response.message = await request
+        finally:
+            self._requests_open -= 1
         return response
 
-    def _on_save_graph(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+    async def _on_optimize(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        return await self._answer(self._worker.optimize, OPTIMIZE_TIMEOUT_S, response)
+
+    async def _on_save_graph(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        return await self._answer(self._saver.save, SAVE_TIMEOUT_S, response)
+
+    def save_graph(self) -> tuple[bool, str]:
+        """Write ``output_directory/graph.g2o`` and ``trajectory.tum`` of the current state (the saver thread)."""
         directory = Path(self.settings.output_directory)
         try:
             saved = self.backend.save(directory)  # the g2o file and the TUM trajectory of the same state
-        except Exception as exc:  # OSError, PgoError, anything: an answer, not a dead executor
-            response.success, response.message = False, f"cannot save the graph in {directory}: {exc}"
-            return response
-        response.success, response.message = True, str(saved)
-        self.get_logger().info(response.message)
-        return response
+        except Exception as exc:  # OSError, PgoError, anything: an answer, not a dead thread
+            return False, f"cannot save the graph in {directory}: {exc}"
+        self.get_logger().info(str(saved))
+        return True, str(saved)
+
+    @property
+    def requests_open(self) -> int:
+        """Service requests not answered yet."""
+        return self._requests_open
 
     # ================================================================ statistics
     def statistics(self) -> dict:
@@ -545,6 +820,10 @@ class PgoNode(Node):
         stats = node_statistics(backend_stats, inputs, self.latency.summary(), idle)
         stats["checkpoints_written"] = self._checkpoints_written
         stats["last_checkpoint_keyframes"] = self._last_checkpoint_keyframes
+        with self._lost_lock:  # this process's, like input_messages_taken; None: the middleware cannot say
+            for name, prefix in (("odometry", "odometry"), ("loop_closure", "loop_closures")):
+                stats[f"{prefix}_lost"] = self._lost[name] if self._lost_counted[name] else None
+                stats[f"{prefix}_incompatible_publishers"] = self._incompatible[name]
         return stats
 
     def publish_diagnostics(self) -> None:
@@ -568,9 +847,14 @@ class PgoNode(Node):
             logs=self.logs.files(), tf_broadcast=self.outputs.tf is not None,
             node_wall_seconds=time.monotonic() - self._started)
 
-    def close(self) -> None:
-        """Stop the worker (a running optimisation finishes), write the summary, close the logs."""
+    def stop_threads(self) -> None:
+        """Stop the worker (a running optimisation finishes) and the saver; the requests waiting are answered."""
         self._worker.stop()
+        self._saver.stop()
+
+    def close(self) -> None:
+        """Stop the threads (:meth:`stop_threads`), write the final checkpoint and summary, close the logs."""
+        self.stop_threads()
         if self.settings.checkpoint_path:  # the final state, superseding any snapshot not written yet
             self.write_checkpoint(self.checkpoint_state())
         try:
@@ -589,16 +873,42 @@ class PgoNode(Node):
         self.logs.close()
 
 
-def main(args: list[str] | None = None) -> int:
-    """Run the node until SIGINT / SIGTERM, then shut down cleanly (worker, summary, logs)."""
-    rclpy.init(args=sys.argv if args is None else args, signal_handler_options=SignalHandlerOptions.NO)
-    keep_freed_memory()  # a long-lived process re-optimising the same sizes: keep the freed blocks
+def _rclpy_parameter_problem(exc: Exception, name: str) -> str:
+    """rclpy's words for a parameter it refused, without its repetition of the name at the end."""
+    text = str(exc).strip().removesuffix(f": {name}")
+    return text[0].lower() + text[1:] if text else type(exc).__name__
+
+
+def _start(args: list[str] | None) -> PgoNode | int:
+    """rclpy and the node, or the exit status after one line on stderr: 2 for bad arguments or parameters."""
     try:
-        node = PgoNode()
-    except PgoError as exc:
-        print(f"pgo_node: cannot start: {exc}", file=sys.stderr)
-        rclpy.try_shutdown()
+        rclpy.init(args=sys.argv if args is None else args, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # rcl's parser: "-p name:=[1, 2" and the like
+        print(f"pgo_node: invalid arguments: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    try:
+        return PgoNode()
+    except ParameterError as exc:
+        message = f"pgo_node: {exc}"
+    except PgoError as exc:
+        message = f"pgo_node: cannot start: {exc}"
+    except Exception as exc:  # whatever a library raised: one line, no traceback
+        message = f"pgo_node: cannot start: {type(exc).__name__}: {exc}"
+    print(" ".join(message.split()), file=sys.stderr)
+    rclpy.try_shutdown()
+    return 2
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the node until SIGINT / SIGTERM, then shut down cleanly (worker, summary, logs).
+
+    Exit status 0; 2 with one line ``pgo_node: invalid parameter NAME: reason`` (or ``pgo_node: cannot start:
+    ...``) when it cannot start. A callback that raises is logged (rate-limited) and the executor goes on.
+    """
+    node = _start(args)
+    if isinstance(node, int):
+        return node
+    keep_freed_memory()  # a long-lived process re-optimising the same sizes: keep the freed blocks
 
     def request_shutdown(signum, frame) -> None:
         node.shutdown_requested.set()
@@ -608,14 +918,30 @@ def main(args: list[str] | None = None) -> int:
     parent = os.environ.get(PARENT_PID_VARIABLE, "")
     executor = SingleThreadedExecutor()
     executor.add_node(node)
+    errors = WarningLimiter(5.0)
     try:
         while not node.shutdown_requested.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
+            try:
+                executor.spin_once(timeout_sec=0.1)
+            except (ExternalShutdownException, KeyboardInterrupt):
+                break
+            except Exception as exc:  # a callback (or sending an answer to a client that left) raised
+                emit, suppressed = errors.check(type(exc).__name__, time.monotonic())
+                if emit:
+                    node.get_logger().error(f"executor: {type(exc).__name__}: {exc}"
+                                            + (f" ({suppressed} more suppressed)" if suppressed else ""))
             if parent and os.getppid() != int(parent):  # the replay that started us is gone
                 node.get_logger().warning(f"parent process {parent} exited")
                 node.shutdown_requested.set()
     finally:
         node.get_logger().info("shutting down")
+        node.stop_threads()  # the requests still waiting get their answer ("shutting down") ...
+        deadline = time.monotonic() + 1.0
+        while node.requests_open and time.monotonic() < deadline and rclpy.ok():
+            try:  # ... sent here
+                executor.spin_once(timeout_sec=0.05)
+            except Exception:
+                break
         node.close()
         executor.remove_node(node)
         node.destroy_node()

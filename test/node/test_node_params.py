@@ -83,7 +83,7 @@ def test_settings_convert_seconds_and_keep_the_backend_fields():
     assert (backend.error_function, backend.solver, backend.max_iterations) == ("standard", "lm", 7)
     assert backend.keyframe_interval_s == 3.0 and isinstance(backend.keyframe_interval_s, float)
     assert backend.odometry_sigma_translation_m == (0.05, 0.05, 0.02)
-    assert isinstance(settings.qos_depth, int) and isinstance(settings.path_publish_period_s, float)
+    assert isinstance(settings.checkpoint_every_keyframes, int) and isinstance(settings.path_publish_period_s, float)
 
 
 def test_the_node_defaults_are_the_config_defaults_defined_once():
@@ -96,7 +96,7 @@ def test_the_node_defaults_are_the_config_defaults_defined_once():
 
 
 @pytest.mark.parametrize("bad", [{"log_backend": "files"}, {"solver": "newton"}, {"no_such_parameter": 1},
-                                 {"keyframe_distance_m": -1.0}, {"qos_depth": 0}, {"diagnostics_period_s": 0.0},
+                                 {"keyframe_distance_m": -1.0}, {"qos_depth": 1000}, {"diagnostics_period_s": 0.0},
                                  {"odometry_sigma_rotation_rad": [0.1, 0.1]}, {"epsilon": 0.0},
                                  {"epsilon": "abc"}, {"odometry_sigma_translation_m": 0.1}])
 def test_invalid_settings_are_refused(bad):

@@ -132,7 +132,7 @@ def test_well_typed_bag_loads_everything(tmp_path, capsys):
 def test_odometry_flood_at_ten_times_the_rate_drops_nothing(ros_env, tmp_path):
     n_odom, started = 3000, time.monotonic()
     node, log = start_node(ros_env, tmp_path, seal_delay_s=0.0)
-    client = ReplayClient(TOPICS, window=500)  # publisher depth 1000 = the node's qos_depth
+    client = ReplayClient(TOPICS, window=500)  # keep-all publishers and subscriptions: the window is the limit
     try:
         client.wait_for_node(node, 30)
         messages = [BagMessage("/odom", ODOM_TYPE, stamp(k), serialize_message(odom(k))) for k in range(n_odom)]
