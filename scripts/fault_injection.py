@@ -244,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("out/fault_injection"))
     parser.add_argument("--scenarios", default=",".join(SCENARIOS))
     parser.add_argument("--markdown", type=Path, help="rewrite the table between the markers of this file")
+    parser.add_argument("--from-json", type=Path, metavar="DIR",
+                        help="table the rows a previous run wrote into DIR (its --out, or the test's)")
     args = parser.parse_args(argv)
     names = [n for n in args.scenarios.split(",") if n]
     unknown = sorted(set(names) - set(SCENARIOS))
@@ -251,6 +253,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown scenarios: {', '.join(unknown)} (known: {', '.join(SCENARIOS)})")
     rows = []
     for k, name in enumerate(names, 1):
+        if args.from_json:
+            if (args.from_json / f"{name}.json").is_file():
+                rows.append(json.loads((args.from_json / f"{name}.json").read_text()))
+            continue
         print(f"[{k}/{len(names)}] {name}: {SCENARIOS[name].sent}", file=sys.stderr, flush=True)
         rows.append(run_scenario(name, args.out))
     table = markdown(rows)
