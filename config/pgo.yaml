@@ -137,7 +137,7 @@ pgo_chordal:
     gate_max_ratio: 1.0
 
     # --- outputs ----------------------------------------------------------------------------
-    # Also broadcast map -> odom on /tf (only when tf2_ros is importable; ~/map_to_odom always).
+    # Also publish map -> odom on /tf (tf2_msgs/TFMessage; make setup builds it into the venv; ~/map_to_odom always).
     publish_tf: true
     # Publish ~/graph_markers (MarkerArray: keyframes, odometry and loop-closure edges).
     publish_markers: true

@@ -57,7 +57,8 @@ class NodeSettings:
         above=0)
 
     # -- outputs
-    publish_tf: bool = setting(True, "Also broadcast map -> odom on /tf (when tf2_ros is importable).", group=_OUT)
+    publish_tf: bool = setting(
+        True, "Also publish map -> odom on /tf (tf2_msgs/TFMessage, with each corrected pose).", group=_OUT)
     publish_markers: bool = setting(
         True, "Publish ~/graph_markers (MarkerArray: keyframes, odometry and loop-closure edges).", group=_OUT)
     path_publish_period_s: float = setting(

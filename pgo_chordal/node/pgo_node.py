@@ -91,11 +91,13 @@ from pgo_chordal.node.params import (
     similar_parameters,
 )
 
-try:  # not in the pip venv (no tf2 wheels): ~/map_to_odom is always published, /tf only with tf2_ros
-    import tf2_ros
+try:  # a ROS install's, or the interface package `make setup` builds into the venv (scripts/build_interfaces.sh)
     from tf2_msgs.msg import TFMessage
 except ImportError:
-    tf2_ros = None
+    TFMessage = None
+# /tf as tf2_ros.TransformBroadcaster publishes it (its QoS: reliable, volatile, keep-last 100): a plain publisher
+# of tf2_msgs/TFMessage needs no tf2_ros, which has no wheel on the registry
+_TF_QOS_DEPTH = 100
 
 __all__ = ["NODE_NAME", "PgoNode", "main"]
 
@@ -165,7 +167,8 @@ class _Outputs:
         self._diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", _qos(10))
         self._optimization = node.create_publisher(DiagnosticArray, "~/optimization", _qos(100))
         self._input_count = node.create_publisher(UInt64, "~/input_count", _qos(10))
-        self.tf = tf2_ros.TransformBroadcaster(node) if (tf2_ros is not None and settings.publish_tf) else None
+        self.tf = (node.create_publisher(TFMessage, "/tf", _qos(_TF_QOS_DEPTH))
+                   if (TFMessage is not None and settings.publish_tf) else None)
         logs.register_topic(self._path.topic_name, "nav_msgs/msg/Path", durability="transient_local")
 
     def log_stamp(self, fallback_ns: int) -> int:
@@ -206,8 +209,7 @@ class _Outputs:
         transform = outputs.transform_stamped(stamp, current.map_R, current.map_t, s.map_frame, s.odom_frame)
         self._publish(self._map_to_odom, transform, stamp)
         if self.tf is not None:
-            self.tf.sendTransform(transform)
-            self._logs.write("/tf", TFMessage(transforms=[transform]), self.log_stamp(stamp))
+            self._publish(self.tf, TFMessage(transforms=[transform]), stamp)
 
     def graph(self, snapshot: Snapshot) -> float:
         """Path, pose, map -> odom and markers of one snapshot; returns when the path went out."""
@@ -496,7 +498,7 @@ class PgoNode(Node):
             # the numpy fallback is several times slower: say so where a user of the node looks
             + ("" if accel.ACTIVE == "compiled" else "; per-edge kernels: numpy fallback, several times slower "
                "(C extension not built or stale, or PGO_CHORDAL_KERNELS=numpy)")
-            + ("" if self.outputs.tf is not None or not s.publish_tf else "; tf2_ros not importable, no /tf broadcast"))
+            + ("" if self.outputs.tf is not None or not s.publish_tf else "; tf2_msgs not importable, no /tf"))
 
     # ================================================================ parameters
     def _read_parameters(self) -> NodeSettings:
