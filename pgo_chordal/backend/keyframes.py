@@ -1,5 +1,9 @@
 """The live pose graph and its keyframes: policy, pending then sealed, stamp matching, loop-closure edges.
 
+(:class:`KeyframeGraph` is longer than a class should be: sealing, stamp matching and odometry
+segments all move the same pending/sealed boundary, which one class keeps consistent under the
+facade's lock; the intake and discontinuity rules are in their own modules.)
+
 Conventions (docs/design.md §5.1-§5.4): stamps are integer nanoseconds; an odometry input is the
 cumulative pose ``odom_T_base`` at its stamp; vertex ids are keyframe indices in stamp order, and
 keyframe 0 (the first odometry) is the fixed gauge, so ``map`` and ``odom`` coincide until the first

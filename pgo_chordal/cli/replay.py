@@ -1,5 +1,9 @@
 """``pgo-chordal replay BAG``: play a rosbag2 MCAP bag into ``pgo_node`` (a separate process) and summarise.
 
+(Longer than a module should be: the node process, the rclpy client with its three playing modes and
+the summary are one protocol with the node -- what the client waits for is what the node publishes --
+and the tests drive its parts directly; split, each part would import the others' state.)
+
 What it does, in order:
 
 1. reads the bag (a ``.mcap`` file or a bag directory, :func:`msg_adapters.bag.read_bag`):
