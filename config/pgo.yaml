@@ -137,8 +137,12 @@ pgo_chordal:
     gate_max_ratio: 1.0
 
     # --- outputs ----------------------------------------------------------------------------
-    # Also publish map -> odom on /tf (tf2_msgs/TFMessage; make setup builds it into the venv; ~/map_to_odom always).
+    # Publish map -> odom on /tf (tf2_msgs/TFMessage; make setup builds it into the venv; ~/map_to_odom always).
     publish_tf: true
+    # Period [s] of map -> odom on /tf, and after every optimisation (0: with every corrected pose).
+    transform_publish_period_s: 0.05
+    # /tf is stamped with the newest odometry stamp plus this [s], as slam_toolbox's transform_timeout.
+    transform_timeout_s: 0.1
     # Publish ~/graph_markers (MarkerArray: keyframes, odometry and loop-closure edges).
     publish_markers: true
     # Minimum wall time [s] between ~/path (and ~/graph_markers) publications caused by new keyframes

@@ -1,11 +1,13 @@
 """Fault injection: a front-end of our own attacks ``pgo_node`` (real processes, real DDS) and the results are tabled.
 
-The drive is the simulator's figure-eight (:data:`pgo_chordal.sim.simulator.FIGURE_EIGHT_CONFIG`: three laps,
-301 m, 20 Hz drifting odometry, about 60 correct loop closures), not the garage of the sample bags. Each
-scenario changes what the front-end sends (:data:`SCENARIOS`), writes it as a bag and plays it through
-``pgo-chordal replay`` (flow-controlled, so the bag order is the arrival order, unless the scenario says
-otherwise); the row reports whether the node stayed alive, its counters and the ATE of the optimised path
-against the ground truth, next to the clean run's.
+Three drives (:data:`DRIVES`): the simulator's figure-eight (:data:`pgo_chordal.sim.simulator.FIGURE_EIGHT_CONFIG`:
+three laps, 301 m, 20 Hz drifting odometry, about 60 correct loop closures; most scenarios), the garage of
+the sample bag (``bags/garage_sim.mcap``'s simulation) and a long figure-eight (nine laps, 311 s, about 240
+closures) for the bursts. Each scenario changes what the front-end sends (:data:`SCENARIOS`), writes it as a
+bag and plays it through ``pgo-chordal replay`` (flow-controlled, so the bag order is the arrival order,
+unless the scenario says otherwise); the row reports whether the node stayed alive, its counters and the
+ATE of the optimised path against the ground truth, next to its reference run's (the clean, paced run of
+the same drive).
 
     python scripts/fault_injection.py --out out/fault_injection [--scenarios clean,big_covariance] [--markdown F]
 
@@ -22,6 +24,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -33,9 +36,15 @@ from msg_adapters.bag import BagWriter  # noqa: E402
 from msg_adapters.loop_closure import loop_closure_message  # noqa: E402
 from msg_adapters.odometry import odometry_message  # noqa: E402
 from pgo_chordal.core import se3  # noqa: E402
-from pgo_chordal.sim.simulator import FIGURE_EIGHT_CONFIG, SimulatedRun, simulate  # noqa: E402
+from pgo_chordal.sim.simulator import FIGURE_EIGHT_CONFIG, SimConfig, SimulatedRun, simulate  # noqa: E402
 
 SEED = 11
+# name -> (simulation, seed); "garage" is the sample bag's (pgo-chordal make-bag: SimConfig(), seed 7)
+DRIVES: dict[str, tuple[SimConfig, int]] = {
+    "eight": (FIGURE_EIGHT_CONFIG, SEED),
+    "garage": (SimConfig(), 7),
+    "long": (dataclasses.replace(FIGURE_EIGHT_CONFIG, route=("eight",) * 9), SEED),
+}
 ODOM, LOOP, TRUTH = "/odom", "/loop_closure", "/ground_truth"
 TYPES = {ODOM: "nav_msgs/msg/Odometry", LOOP: "geometry_msgs/msg/PoseWithCovarianceStamped",
          TRUTH: "nav_msgs/msg/Odometry"}
@@ -57,11 +66,16 @@ class Scenario:
     build: Callable[[SimulatedRun], list[Message]]
     replay_args: tuple[str, ...] = ("--fast",)
     wrong_fraction: float = 0.0
+    drive: str = "eight"  # a key of DRIVES
+    reference: str = "clean"  # the scenario whose ATE this one's is compared with
 
 
 # ------------------------------------------------------------------------------------------ messages
-def drive(wrong_fraction: float = 0.0, seed: int = SEED) -> SimulatedRun:
-    return simulate(dataclasses.replace(FIGURE_EIGHT_CONFIG, wrong_loop_closure_fraction=wrong_fraction), seed)
+@lru_cache(maxsize=4)
+def drive(wrong_fraction: float = 0.0, seed: int | None = None, name: str = "eight") -> SimulatedRun:
+    config, default_seed = DRIVES[name]
+    return simulate(dataclasses.replace(config, wrong_loop_closure_fraction=wrong_fraction),
+                    default_seed if seed is None else seed)
 
 
 def odometry_messages(run: SimulatedRun, R=None, t=None) -> list[Message]:
@@ -144,6 +158,57 @@ def duplicated_closure(run: SimulatedRun) -> list[Message]:
     return in_order(odometry_messages(run), truth_messages(run), loops, [middle] * 19)
 
 
+def malformed(run: SimulatedRun) -> list[Message]:
+    """Every 40th odometry message and every 5th loop closure is sent a second time, broken one way each
+    (NaN, Inf, a zero or non-unit quaternion, a non-symmetric, negative or all-zero covariance, an empty
+    frame): each must be rejected with its reason, the good copy taken."""
+    def break_pose(pose, k: int) -> None:
+        kind = k % 8
+        if kind == 0:
+            pose.pose.position.x = float("nan")
+        elif kind == 1:
+            pose.pose.orientation.w = float("inf")
+        elif kind == 2:
+            pose.pose.orientation.x = pose.pose.orientation.y = pose.pose.orientation.z = 0.0
+            pose.pose.orientation.w = 0.0
+        elif kind == 3:
+            pose.pose.orientation.w *= 1.5
+        elif kind == 4:
+            cov = list(pose.covariance)
+            cov[1] += 1.0
+            pose.covariance = cov
+        elif kind == 5:
+            pose.covariance = [-abs(c) for c in pose.covariance]
+        elif kind == 6:
+            pose.covariance = [0.0] * 36
+        else:
+            pose.pose.position.y = float("-inf")
+
+    broken = []
+    for k, m in enumerate(odometry_messages(run)[5::40]):
+        break_pose(m.msg.pose, k)
+        broken.append(m)
+    for k, m in enumerate(loop_messages(run)[::5]):
+        break_pose(m.msg.pose, k)
+        if k % 4 == 3:
+            m.msg.header.frame_id = ""
+        broken.append(m)
+    return in_order(odometry_messages(run), truth_messages(run), loop_messages(run), broken)
+
+
+def backwards_stamps(run: SimulatedRun) -> list[Message]:
+    """Every 50th odometry message is followed by a copy of the one 10 before it (a stamp going backwards)."""
+    odometry = odometry_messages(run)
+    stale = [Message(ODOM, odometry[k].stamp_ns, odometry[k - 10].msg) for k in range(50, len(odometry), 50)]
+    return in_order(odometry, truth_messages(run), loop_messages(run), stale)
+
+
+def duplicated_stamps(run: SimulatedRun) -> list[Message]:
+    """Every 50th odometry message is sent twice."""
+    odometry = odometry_messages(run)
+    return in_order(odometry, truth_messages(run), loop_messages(run), odometry[::50])
+
+
 SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
     Scenario("clean", "the drive as it is", clean),
     Scenario("wrong_10", "10% of the loop closures wrong (metres, tens of degrees off)", clean, wrong_fraction=0.1),
@@ -160,6 +225,29 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
              ("--rate", "max")),
     Scenario("burst_max_early", "as fast as possible, every closure 0.5 s before the odometry of its t_j",
              closures_early, ("--rate", "max")),
+    Scenario("malformed", "every 40th odometry message and every 5th loop closure also sent broken (NaN, Inf, "
+             "bad quaternion, bad covariance, empty frame)", malformed),
+    Scenario("backwards_stamps", "every 50th odometry message followed by a stale one (stamp going back)",
+             backwards_stamps),
+    Scenario("duplicated_stamps", "every 50th odometry message sent twice", duplicated_stamps),
+    Scenario("garage_paced", "the sample bag's drive, flow-controlled", clean, drive="garage",
+             reference="garage_paced"),
+    Scenario("garage_burst_10x", "the sample bag's drive at 10x, no flow control", clean, ("--rate", "10"),
+             drive="garage", reference="garage_paced"),
+    Scenario("garage_burst_100x", "the sample bag's drive at 100x, no flow control", clean, ("--rate", "100"),
+             drive="garage", reference="garage_paced"),
+    Scenario("garage_early_100x", "the sample bag's drive at 100x, every closure 0.5 s early", closures_early,
+             ("--rate", "100"), drive="garage", reference="garage_paced"),
+    Scenario("long_paced", "a 311 s drive (nine figure-eight laps), flow-controlled", clean, drive="long",
+             reference="long_paced"),
+    Scenario("long_burst_10x", "the 311 s drive at 10x, no flow control", clean, ("--rate", "10"), drive="long",
+             reference="long_paced"),
+    Scenario("long_burst_100x", "the 311 s drive at 100x, no flow control", clean, ("--rate", "100"),
+             drive="long", reference="long_paced"),
+    Scenario("long_early_10x", "the 311 s drive at 10x, every closure 0.5 s early", closures_early,
+             ("--rate", "10"), drive="long", reference="long_paced"),
+    Scenario("long_early_100x", "the 311 s drive at 100x, every closure 0.5 s early", closures_early,
+             ("--rate", "100"), drive="long", reference="long_paced"),
 )}
 
 
@@ -206,12 +294,12 @@ def write_bag(messages: list[Message], path: Path) -> Path:
 def run_scenario(name: str, out: Path, timeout: float = 600.0, extra: tuple[str, ...] = ()) -> dict:
     """Play scenario ``name`` through a fresh node; the replay summary plus ``alive`` and ``wall_s``."""
     scenario = SCENARIOS[name]
-    bag = write_bag(scenario.build(drive(scenario.wrong_fraction)), out / f"{name}.mcap")
+    bag = write_bag(scenario.build(drive(scenario.wrong_fraction, name=scenario.drive)), out / f"{name}.mcap")
     command = [sys.executable, "-m", "pgo_chordal.cli", "replay", str(bag), "--json", "--timeout", "120",
                "--node-log", str(out / f"{name}.node.log"), *scenario.replay_args, *extra]
     start = time.monotonic()
     done = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=timeout)
-    row = {"scenario": name, "sent": scenario.sent, "alive": done.returncode == 0,
+    row = {"scenario": name, "sent": scenario.sent, "reference": scenario.reference, "alive": done.returncode == 0,
            "wall_s": time.monotonic() - start}
     if done.returncode == 0:
         row.update(json.loads(done.stdout))
@@ -222,16 +310,21 @@ def run_scenario(name: str, out: Path, timeout: float = 600.0, extra: tuple[str,
 
 
 def markdown(rows: list[dict]) -> str:
-    clean_ate = next((r.get("ate_position_m_optimized") for r in rows if r["scenario"] == "clean"), None)
-    lines = ["| scenario | what the front-end sent | node alive | loop closures accepted / received | "
-             "rejected by reason | optimisations (fatal) | ATE optimised (odometry) | ATE / clean |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    ates = {r["scenario"]: r.get("ate_position_m_optimized") for r in rows}
+    lines = ["| scenario | what the front-end sent | node alive | odometry rejected by reason | loop closures "
+             "accepted / received | rejected by reason | optimisations (fatal) | ATE optimised (odometry) | "
+             "ATE / reference |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         ate = r.get("ate_position_m_optimized")
-        ratio = f"{ate / clean_ate:.2f}" if ate is not None and clean_ate else "-"
+        reference_name = r.get("reference", "clean")
+        reference = ates.get(reference_name)
+        ratio = f"{ate / reference:.2f} ({reference_name})" if ate is not None and reference else "-"
         reasons = ", ".join(f"{k} {v}" for k, v in (r.get("loop_closures_rejected_by_reason") or {}).items() if v)
+        odometry = ", ".join(f"{k} {v}" for k, v in (r.get("odometry_rejected_by_reason") or {}).items() if v)
         lines.append(
             f"| {r['scenario']} | {r['sent']} | {'yes' if r['alive'] else 'no: ' + r.get('error', '')} | "
+            f"{odometry or '-'} | "
             f"{r.get('loop_closures_accepted', '-')} / {r.get('loop_closures_received', '-')} | {reasons or '-'} | "
             f"{r.get('optimizations', '-')} ({r.get('optimizations_fatal', '-')}) | "
             + (f"{ate:.3f} m ({r.get('ate_position_m_odometry', float('nan')):.3f} m)" if ate is not None else "-")

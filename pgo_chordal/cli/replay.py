@@ -77,7 +77,7 @@ from typing import NamedTuple
 import numpy as np
 
 from pgo_chordal.core import se3
-from pgo_chordal.core.errors import PgoError
+from pgo_chordal.core.errors import BagError, PgoError
 from pgo_chordal.node.params import PARENT_PID_VARIABLE
 
 __all__ = [
@@ -803,9 +803,26 @@ def replay(args: argparse.Namespace) -> dict:
             result[key] = value
     result.update(_ate(summary, bag))
     result["logs"] = summary.get("logs", {})
+    result["mcap_log_topics"] = _mcap_topics(result["logs"].get("mcap"))
     if saved is not None:
         result["saved_graph"] = {"directory": str(Path(args.save_graph).resolve()), "message": saved}
     return result
+
+
+def _mcap_topics(path: str | None) -> dict[str, int]:
+    """``topic -> messages`` of the node's MCAP log (its summary's statistics); empty without one."""
+    if not path or not Path(path).is_file():
+        return {}
+    from msg_adapters.bag import inspect_bag  # lazily, as load_bag: msg_adapters imports rclpy
+
+    try:
+        channels = inspect_bag(path).channels
+    except BagError:  # a log the node could not finish: its table row says so by its absence
+        return {}
+    counts: dict[str, int] = {}
+    for channel in channels:
+        counts[channel.topic] = counts.get(channel.topic, 0) + (channel.message_count or 0)
+    return dict(sorted(counts.items()))
 
 
 _INPUT_KEYS_SHOWN = ("received", "accepted", "rejected", "rejected_by_reason", "edges", "history_samples",
@@ -860,6 +877,9 @@ def _table(result: dict) -> str:
                                                   f"({result['ate_keyframes']} keyframes)"))
     for name, location in result["logs"].items():
         rows.append((f"{name} log", location))
+        if name == "mcap" and result.get("mcap_log_topics"):
+            rows.append(("mcap log topics", ", ".join(f"{topic} ({count})"
+                                                      for topic, count in result["mcap_log_topics"].items())))
     if "saved_graph" in result:
         rows.append(("saved graph", result["saved_graph"]["message"]))
     width = max(len(name) for name, _ in rows)

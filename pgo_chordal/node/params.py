@@ -58,7 +58,16 @@ class NodeSettings:
 
     # -- outputs
     publish_tf: bool = setting(
-        True, "Also publish map -> odom on /tf (tf2_msgs/TFMessage, with each corrected pose).", group=_OUT)
+        True, "Publish map -> odom on /tf (tf2_msgs/TFMessage): every transform_publish_period_s and after every "
+        "optimisation.", group=_OUT)
+    transform_publish_period_s: float = setting(
+        0.05, "Period [s, steady clock] of map -> odom on /tf (as slam_toolbox's transform_publish_period; a "
+        "transform unchanged since the last one, same stamp, is not sent again). 0: with every corrected pose.",
+        group=_OUT, minimum=0)
+    transform_timeout_s: float = setting(
+        0.1, "/tf's map -> odom is stamped with the newest odometry stamp plus this [s] (slam_toolbox's "
+        "transform_timeout), so a lookup at the newest odometry time finds it; ~/map_to_odom keeps the odometry "
+        "stamp.", group=_OUT, minimum=0)
     publish_markers: bool = setting(
         True, "Publish ~/graph_markers (MarkerArray: keyframes, odometry and loop-closure edges).", group=_OUT)
     path_publish_period_s: float = setting(

@@ -37,6 +37,7 @@ import time
 import traceback
 from pathlib import Path
 
+import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
@@ -169,6 +170,10 @@ class _Outputs:
         self._input_count = node.create_publisher(UInt64, "~/input_count", _qos(10))
         self.tf = (node.create_publisher(TFMessage, "/tf", _qos(_TF_QOS_DEPTH))
                    if (TFMessage is not None and settings.publish_tf) else None)
+        # the newest map -> odom (stamp, R, t) and what /tf last sent: the executor's timer and the worker both send
+        self._tf_lock = threading.RLock()
+        self._tf_latest: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._tf_sent: tuple[int, np.ndarray, np.ndarray] | None = None
         logs.register_topic(self._path.topic_name, "nav_msgs/msg/Path", durability="transient_local")
 
     def log_stamp(self, fallback_ns: int) -> int:
@@ -199,16 +204,38 @@ class _Outputs:
             self._logs.write_serialized(publisher.topic_name, type_name_of(msg), data, log_stamp)
         return published
 
-    def current_pose(self, current: CurrentPose | None) -> None:
-        """``~/pose``, ``~/map_to_odom`` (and ``/tf``)."""
+    def current_pose(self, current: CurrentPose | None, *, send_tf: bool = False) -> None:
+        """``~/pose`` and ``~/map_to_odom``; ``/tf`` when ``send_tf`` (after an optimisation) or when
+        ``transform_publish_period_s`` is 0, else the timer's (:meth:`transform_due`) sends it."""
         if current is None:
             return
         stamp, s = current.stamp_ns, self._settings
-        self._publish(self._pose, outputs.pose_with_covariance_message(stamp, current.R, current.t, s.map_frame),
-                      stamp)
+        pose = outputs.pose_with_covariance_message(stamp, current.R, current.t, s.map_frame)
         transform = outputs.transform_stamped(stamp, current.map_R, current.map_t, s.map_frame, s.odom_frame)
-        self._publish(self._map_to_odom, transform, stamp)
-        if self.tf is not None:
+        with self._tf_lock:  # the executor and the worker both publish: ~/pose and /tf go out in the same order
+            self._publish(self._pose, pose, stamp)
+            self._publish(self._map_to_odom, transform, stamp)
+            self._tf_latest = (stamp, current.map_R, current.map_t)
+            if send_tf or s.transform_publish_period_s == 0:
+                self.transform_due(force=True)
+
+    def transform_due(self, force: bool = False) -> None:
+        """``/tf``: the newest map -> odom, stamped with its odometry stamp plus ``transform_timeout_s``.
+
+        Not sent again while stamp and transform are the ones /tf last carried (unless ``force``): tf2's
+        buffer drops a repeated stamp of a frame pair with a TF_REPEATED_DATA warning."""
+        if self.tf is None:
+            return
+        with self._tf_lock:
+            latest, sent = self._tf_latest, self._tf_sent
+            if latest is None or (not force and sent is not None and sent[0] == latest[0]
+                                  and np.array_equal(sent[1], latest[1]) and np.array_equal(sent[2], latest[2])):
+                return
+            self._tf_sent = latest
+            stamp, map_R, map_t = latest
+            s = self._settings
+            tf_stamp = stamp + round(s.transform_timeout_s * 1e9)
+            transform = outputs.transform_stamped(tf_stamp, map_R, map_t, s.map_frame, s.odom_frame)
             self._publish(self.tf, TFMessage(transforms=[transform]), stamp)
 
     def graph(self, snapshot: Snapshot) -> float:
@@ -222,7 +249,7 @@ class _Outputs:
         self._path.publish(path_data)
         path_published = time.monotonic()
         self._logs.write_serialized(self._path.topic_name, "nav_msgs/msg/Path", path_data, self.log_stamp(stamp))
-        self.current_pose(snapshot.current)
+        self.current_pose(snapshot.current, send_tf=True)
         if self._markers is not None:
             # CDR from the arrays as for the path: one Point object per keyframe and edge end held this thread
             # (and the GIL) for ~30 ms at 2000 keyframes
@@ -485,6 +512,8 @@ class PgoNode(Node):
                             callback_group=services)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(s.diagnostics_period_s, self._publish_diagnostics_guarded, clock=steady)
+        if self.outputs.tf is not None and s.transform_publish_period_s > 0:
+            self.create_timer(s.transform_publish_period_s, self._publish_transform_guarded, clock=steady)
         self.create_timer(s.input_count_period_s, lambda: self.outputs.input_count(self._counters.snapshot()["taken"]),
                           clock=steady)
         if self.logs.flush_check_period_s is not None:
@@ -831,6 +860,12 @@ class PgoNode(Node):
     def publish_diagnostics(self) -> None:
         current = self.backend.current_pose()
         self.outputs.diagnostics(self.statistics(), 0 if current is None else current.stamp_ns)
+
+    def _publish_transform_guarded(self) -> None:
+        try:
+            self.outputs.transform_due()
+        except Exception as exc:  # a timer callback must not take the executor down
+            self.get_logger().error(f"/tf not published: {type(exc).__name__}: {exc}")
 
     def _publish_diagnostics_guarded(self) -> None:
         try:

@@ -96,3 +96,47 @@ def test_a_burst_loses_nothing_and_gives_the_paced_result(name, out, clean):
     assert row["odometry_received"] == clean["odometry_received"]
     assert row["loop_closures_accepted"] >= 0.99 * clean["loop_closures_accepted"]
     assert row["ate_position_m_optimized"] <= PACE_TOLERANCE * clean["ate_position_m_optimized"]
+
+
+# ------------------------------------------------------------------------- what held before, still holds
+def test_malformed_messages_are_rejected_by_reason_and_the_good_copies_taken(out, clean):
+    row = _run("malformed", out)
+    run = fi.drive()
+    broken_odometry = len(range(5, run.num_samples, 40))
+    broken_loops = list(range(0, len(run.loop_closures), 5))
+    # the all-zero covariance (ROS's "unknown") is taken with the configured model, not rejected
+    all_zero_loops = sum(1 for k, _ in enumerate(broken_loops) if k % 8 == 6)
+    assert sum(row["odometry_rejected_by_reason"].values()) == broken_odometry
+    assert sum(row["loop_closures_rejected_by_reason"].values()) == len(broken_loops) - all_zero_loops
+    assert row["all_zero_covariances"]["loop_closure"] == all_zero_loops
+    assert {"non_finite", "quaternion_not_unit", "covariance_not_symmetric", "bad_frame_id"} <= set(
+        row["loop_closures_rejected_by_reason"])
+    assert row["loop_closures_accepted"] >= clean["loop_closures_accepted"]
+    assert row["ate_position_m_optimized"] <= ATE_TOLERANCE * clean["ate_position_m_optimized"]
+
+
+@pytest.mark.parametrize("name", ["backwards_stamps", "duplicated_stamps"])
+def test_odometry_stamps_that_do_not_advance_are_rejected_and_nothing_else_changes(name, out, clean):
+    row = _run(name, out)
+    extra = row["odometry_received"] - clean["odometry_received"]
+    assert extra > 0 and row["odometry_rejected_by_reason"] == {"stamp_not_increasing": extra}
+    assert row["loop_closures_accepted"] == clean["loop_closures_accepted"]
+    assert row["ate_position_m_optimized"] <= PACE_TOLERANCE * clean["ate_position_m_optimized"]
+
+
+# ------------------------------------------- the sample bag's drive and a 311 s one, bursts and early closures
+@pytest.fixture(scope="module")
+def paced(out) -> dict:
+    return {name: _run(f"{name}_paced", out) for name in ("garage", "long")}
+
+
+@pytest.mark.parametrize("name", ["garage_burst_10x", "garage_burst_100x", "garage_early_100x", "long_burst_10x",
+                                  "long_burst_100x", "long_early_10x", "long_early_100x"])
+def test_longer_drives_published_as_bursts_or_with_early_closures_give_the_paced_result(name, out, paced):
+    reference = paced[fi.SCENARIOS[name].drive]
+    assert reference["loop_closures_accepted"] == reference["loop_closures_received"] >= (
+        150 if name.startswith("long") else 40)
+    row = _run(name, out)
+    assert row["messages_lost"] == 0 and row["odometry_received"] == reference["odometry_received"]
+    assert row["loop_closures_accepted"] >= 0.99 * reference["loop_closures_accepted"]
+    assert row["ate_position_m_optimized"] <= PACE_TOLERANCE * reference["ate_position_m_optimized"]

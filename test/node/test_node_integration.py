@@ -230,7 +230,8 @@ def test_replay_fast_reaches_the_offline_optimum_of_the_saved_graph(ros_env, tmp
     """
     out = tmp_path / "saved"
     done = subprocess.run([sys.executable, "-m", "pgo_chordal.cli", "replay", str(DEFAULT_BAG), "--fast", "--json",
-                           "--save-graph", str(out), "--node-log", str(tmp_path / "node.log")],
+                           "--save-graph", str(out), "--node-log", str(tmp_path / "node.log"),
+                           "--mcap", str(tmp_path / "demo.mcap")],  # as make demo runs it
                           env={**ros_env, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads(done.stdout)
@@ -244,6 +245,10 @@ def test_replay_fast_reaches_the_offline_optimum_of_the_saved_graph(ros_env, tmp
     assert len(result["optimization_seconds"]) == result["optimizations"] >= 1
     assert result["ate_position_m_optimized"] <= 0.5 * result["ate_position_m_odometry"]
     assert "[replay]" in done.stderr  # progress line
+    # the summary lists the log's topics (make demo shows /tf among them), counted from the file itself
+    topics = result["mcap_log_topics"]
+    assert topics["/odom"] == 5497 and topics["/loop_closure"] == 45 and topics["/tf"] >= 1
+    assert topics["/pgo_chordal/optimization"] == result["optimizations"]
     offline = subprocess.run([sys.executable, "-m", "pgo_chordal.cli", "optimize", str(out / "graph.g2o"),
                               "--init", "odometry", "--error", "chordal", "--solver", "gn", "--epsilon", "1e-6",
                               "--iterations", "100", "--json"],
