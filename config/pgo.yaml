@@ -114,12 +114,11 @@ pgo_chordal:
     solver: gn
     # Maximum iterations of one optimisation (warm-started from the current estimate).
     max_iterations: 20
-    # Singular-value floor of the 12-D information projection (paper V-E). 1e-6 is the paper's value for
-    # anisotropic noise (the library's default, which `pgo-chordal optimize` keeps, is 0.1). With 0.1
-    # every singular value of a centimetre / sub-degree edge's 12-D covariance is below the floor, every
-    # edge gets ~10 I, and the robust kernel cannot tell a wrong loop closure from bent odometry
-    # (garage_outliers.mcap: ATE 4.4 m with 0.1, 0.20 m with 1e-6, as without them).
-    epsilon: 1.0e-6
+    # Absolute singular-value floor of the 12-D information projection (the paper's, V-E); 0: the relative
+    # floor, relative_epsilon times each edge's own weakest measured singular value (docs/optima.md, "Epsilon").
+    epsilon: 0.0
+    # The relative floor's factor (while epsilon is 0); the library's and pgo-chordal optimize's default too.
+    relative_epsilon: 1.0
 
     # --- wrong loop closures ----------------------------------------------------------------
     # Robust kernel on the loop closures: dcs (dynamic covariance scaling) | huber | cauchy | none.

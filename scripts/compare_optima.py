@@ -3,7 +3,7 @@
 
 For each dataset: the standard optimum (standard GN, 30 iterations, from the file's
 state), the chordal optimum (chordal GN, 100 iterations, from the standard optimum and
-from the chordal initialisation, epsilon = 0.1), both scored with the standard chi2,
+from the chordal initialisation, the default epsilon: relative, factor 1), both scored with the standard chi2,
 their gap, and the ATE between the two solutions (rigid alignment, no scale).
 
 Usage: python scripts/compare_optima.py [--datasets DIR] [--out docs/optima.md]
@@ -59,7 +59,8 @@ def main() -> None:
         "",
         "* standard optimum: the lower of standard GN (30 iterations) from the file's vertex estimates and",
         "  from the chordal initialisation;",
-        "* chordal optimum: chordal GN (epsilon = 0.1), 100 iterations max, from the standard optimum;",
+        "* chordal optimum: chordal GN (the default epsilon: relative, factor 1; docs/defaults.md), 100 iterations "
+        "max, from the standard optimum;",
         "* chordal from c-init: chordal GN from the chordal initialisation (the acceptance test asks this to",
         "  be within 1% of the chordal optimum);",
         "* gap: standard chi2 of the chordal optimum relative to the standard optimum;",

@@ -255,9 +255,9 @@ def reset_reference_factor(seed: int = SEED) -> float:
     """ATE of the drive's offline optimum with the reset junction's odometry edge unknown, over the clean one's.
 
     What "a run where the reset segment is known" can reach: the simulator's keyframe graph optimised
-    (chordal GN, the node's epsilon) with and without the odometry edge across the reset sample.
+    (chordal GN, the node's epsilon rule) with and without the odometry edge across the reset sample.
     """
-    from pgo_chordal.backend.config import NODE_EPSILON
+    from pgo_chordal.backend.config import BackendConfig
     from pgo_chordal.core.graph import EDGE_KIND_ODOMETRY, PoseGraph
     from pgo_chordal.core.metrics import absolute_trajectory_error
     from pgo_chordal.core.solver import Optimizer, SolverOptions
@@ -268,7 +268,7 @@ def reset_reference_factor(seed: int = SEED) -> float:
     g = sim.graph
     junction = int(np.searchsorted(sim.sample_indices, run.num_samples // 2)) - 1  # edge (junction, junction+1)
     keep = ~((g.edge_kinds == EDGE_KIND_ODOMETRY) & (g.edge_i == junction))
-    options = SolverOptions(error="chordal", epsilon=NODE_EPSILON, max_iterations=50)
+    options = SolverOptions(error="chordal", epsilon=BackendConfig().epsilon_rule, max_iterations=50)
 
     def ate(mask) -> float:
         h = PoseGraph.from_arrays(g.ids, g.rotations, g.translations, g.fixed, g.ids[g.edge_i[mask]],

@@ -490,6 +490,22 @@ def _scan_channels(file: Path) -> tuple[list, dict[int, int]]:
     return [(schemas.get(c.schema_id) if c.schema_id else None, c) for c in channels.values()], counts
 
 
+def bag_metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    """The MCAP metadata records of a (finished) bag, ``name -> {key: value}`` (a later file's record of the
+    same name wins), the writer's ``rosbag2`` record included. :class:`BagError` as :func:`inspect_bag`."""
+    records: dict[str, dict[str, str]] = {}
+    for file in _bag_files(Path(path)):
+        stream, _summary, _size = _open_complete(file)
+        try:
+            reader = SeekingReader(stream, validate_crcs=True)
+            records.update({record.name: dict(record.metadata) for record in reader.iter_metadata()})
+        except Exception as exc:  # the mcap reader has no common base class for damaged input
+            raise BagError(str(file), f"corrupt MCAP metadata: {_describe(exc)}") from None
+        finally:
+            stream.close()
+    return records
+
+
 def bag_topics(path: str | Path) -> dict[str, str]:
     """``topic -> pkg/msg/Type`` of every usable channel in a (finished) bag, in channel order."""
     return inspect_bag(path).topics()

@@ -17,22 +17,16 @@ import numpy as np
 from pgo_chordal.backend.parameters import check_fields, invalid, setting
 from pgo_chordal.core.consistency import DEFAULT_MAX_RATIO, DEFAULT_QUANTILE, GateOptions
 from pgo_chordal.core.errors import PgoError, SolverError
+from pgo_chordal.core.information import DEFAULT_EPSILON, Epsilon, RelativeEpsilon
 from pgo_chordal.core.robust import KERNELS
 from pgo_chordal.core.solver import ALGORITHMS, ERRORS, SolverOptions
 
-__all__ = ["COVARIANCE_SOURCES", "NODE_EPSILON", "NOISE_MODELS", "NS_PER_S", "BackendConfig", "seconds_to_ns"]
+__all__ = ["COVARIANCE_SOURCES", "NOISE_MODELS", "NS_PER_S", "BackendConfig", "seconds_to_ns"]
 
 COVARIANCE_SOURCES = ("config", "message")
 NOISE_MODELS = ("fixed", "distance")
 NS_PER_S = 1_000_000_000
 
-# The node's epsilon is not the library's (pgo_chordal.core.information.DEFAULT_EPSILON, 0.1, the
-# paper's value for isotropic benchmark noise, which `pgo-chordal optimize` keeps). The node's inputs
-# are anisotropic, centimetre / sub-degree odometry: with 0.1 every singular value of such an edge's
-# 12-D covariance is below the floor, every edge gets ~10 I, and the robust kernel cannot tell a wrong
-# loop closure from bent odometry (garage_outliers.mcap: ATE 4.4 m with 0.1, 0.20 m with 1e-6). 1e-6 is
-# the paper's value for anisotropic noise (Section V-E).
-NODE_EPSILON = 1e-6
 
 
 def seconds_to_ns(seconds: float) -> int:
@@ -152,8 +146,12 @@ class BackendConfig:
                           choices=ALGORITHMS)
     max_iterations: int = setting(20, "Maximum iterations of one optimisation.", group=_SOLVER, minimum=1)
     epsilon: float = setting(
-        NODE_EPSILON, "Singular-value floor of the 12-D information projection (paper V-E; 1e-6 for anisotropic "
-        "noise: with 0.1 the robust kernel cannot single out wrong loop closures).", group=_SOLVER, above=0)
+        0.0, "Absolute singular-value floor of the 12-D information projection (the paper's, V-E); 0: the "
+        "relative floor, relative_epsilon times each edge's own weakest measured singular value.",
+        group=_SOLVER, minimum=0)
+    relative_epsilon: float = setting(
+        DEFAULT_EPSILON.factor, "The relative floor's factor (used while epsilon is 0); the library's and "
+        "pgo-chordal optimize's default too.", group=_SOLVER, above=0, maximum=1)
 
     # -- wrong loop closures (pgo_chordal.core.robust, pgo_chordal.core.consistency; §5.6)
     robust_kernel: str = setting(
@@ -179,10 +177,15 @@ class BackendConfig:
     odometry_buffer_duration_ns = _nanoseconds("odometry_buffer_duration_s")
     loop_closure_hold_max_ns = _nanoseconds("loop_closure_hold_max_s")
 
+    @property
+    def epsilon_rule(self) -> Epsilon:
+        """The projection's floor: ``epsilon`` when it is set, else the relative one."""
+        return self.epsilon if self.epsilon > 0 else RelativeEpsilon(self.relative_epsilon)
+
     def solver_options(self) -> SolverOptions:
         """The options of a plain run: with the robust kernel (with the gate, the robust stage's)."""
         return SolverOptions(error=self.error_function, algorithm=self.solver, max_iterations=self.max_iterations,
-                             epsilon=self.epsilon, robust_kernel=self.robust_kernel,
+                             epsilon=self.epsilon_rule, robust_kernel=self.robust_kernel,
                              robust_delta=self.robust_delta or None)
 
     def gate_options(self) -> GateOptions:

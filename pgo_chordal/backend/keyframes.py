@@ -145,6 +145,15 @@ class KeyframeGraph:
             self._seal(self.pending.pop(0))
         return len(self.sealed) - sealed_before
 
+    def seal_pending(self) -> int:
+        """The end of the input: the newest sample becomes a keyframe and every pending one is sealed now, not
+        ``seal_delay_s`` later (the odometry that would seal them is not coming). Keyframes sealed."""
+        if self.latest is None:
+            return 0
+        before = len(self.sealed)
+        self._end_segment()
+        return len(self.sealed) - before
+
     def _end_segment(self) -> None:
         """Before a new segment: the last sample of this one becomes a keyframe, and every pending one is sealed."""
         last = self.pending[-1] if self.pending else self.sealed[-1]

@@ -224,6 +224,14 @@ class PoseGraphBackend:
                 return replace(outcome, notices=tuple(notices))
             return self._place(stamp_i, stamp_j, R, t, cov, arrival)
 
+    def complete_input(self) -> tuple[int, list[Outcome]]:
+        """The end of the input (the node's ``~/optimize``, a replay's last step): the pending keyframes sealed
+        and the newest odometry sample made one (:meth:`KeyframeGraph.seal_pending`), then every held loop
+        closure placed (:meth:`flush_held_loop_closures`). ``(keyframes sealed, the held closures' outcomes)``."""
+        with self._lock:
+            sealed = self._keyframes.seal_pending()
+        return sealed, self.flush_held_loop_closures()
+
     def flush_held_loop_closures(self) -> list[Outcome]:
         """Place every held loop closure now, against the odometry there is (e.g. at the end of the input: a
         stamp up to ``stamp_tolerance_s`` after the newest odometry takes its last sample, later ones are

@@ -65,6 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--datasets-dir", help="directory of the real g2o benchmarks (default $PGO_DATASETS)")
     parser.add_argument("--scheduler", help="Dask scheduler address tcp://HOST:PORT (default: local process pool)")
     parser.add_argument("--workers", type=int, help="local pool size (default 2; 0 = in this process)")
+    parser.add_argument("--relative-epsilon", type=float, metavar="FACTOR",
+                        help="the chordal runs (all blocks but Fig. 4) use the relative floor with this factor "
+                             "instead of the paper's epsilon (default: the paper's)")
     parser.add_argument("--quick", action="store_true", help="a small grid on tiny generated graphs (minutes)")
     parser.add_argument("--plan-only", action="store_true", help="print the number of runs and exit")
     parser.add_argument("--report-only", action="store_true",
@@ -99,6 +102,8 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
         changes["variants"] = None if parts is None else (parts[0], parts[1], int(parts[2]))
     if args.workers is not None:
         changes["workers"] = args.workers
+    if args.relative_epsilon is not None:
+        changes["relative_epsilon"] = args.relative_epsilon
     for noise in changes.get("noises", ()):
         if noise not in TABLE_I:
             raise PgoError(f"unknown noise {noise!r}; Table I has {', '.join(sorted(TABLE_I))}")
@@ -114,6 +119,7 @@ def command_line(config: ExperimentConfig, args: argparse.Namespace) -> str:
              "--fig4", config.fig4[0] if config.fig4 else "none",
              "--variants", ":".join(map(str, config.variants)) if config.variants else "none",
              "--out", args.out]
+    words += ["--relative-epsilon", f"{config.relative_epsilon:g}"] if config.relative_epsilon is not None else []
     words += ["--report-dir", args.report_dir] if args.report_dir else []
     words += ["--scheduler", args.scheduler] if args.scheduler else ["--workers", str(config.workers)]
     words += ["--quick"] if args.quick else []
@@ -137,7 +143,8 @@ def run(args: argparse.Namespace) -> int:
     notes = {"runs": summary.runs, "planned_runs_missing": summary.missing, "iterations": summary.iterations,
              "compute_seconds": round(summary.compute_seconds, 1), "wall_seconds_this_invocation": round(wall, 1),
              "blocks": summary.per_block, "scheduler": args.scheduler or f"local pool, {config.workers} workers",
-             "config": {k: v for k, v in vars(config).items()}}
+             # relative_epsilon only when set: the summaries of the paper's runs stay what they were
+             "config": {k: v for k, v in vars(config).items() if not (k == "relative_epsilon" and v is None)}}
     report = write_report(result_blocks(blocks, results), results, args.report_dir or args.out, command, notes)
     print(f"# report: {args.report_dir or args.out} ({', '.join(report['figures'].values())}); "
           f"{summary.runs} runs, {summary.iterations} iterations, {summary.compute_seconds:.0f} s of compute, "

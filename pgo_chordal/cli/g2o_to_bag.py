@@ -16,7 +16,12 @@ The bag is what a front-end would have published for the graph (topics and frame
   covariance moved to the new frame, ``C_ji = Ad(Z_ij) C_ij Ad(Z_ij)^T`` (right
   perturbations, to first order). It is logged ``--loop-delay`` after ``t_j`` so that a
   player ordering by time delivers the odometry of ``t_j`` first;
-* ``--ground-truth GT.g2o`` (the same vertex ids) adds ``/ground_truth`` in ``world``.
+* ``--ground-truth GT.g2o`` (the same vertex ids) adds ``/ground_truth`` in ``world``;
+* an MCAP metadata record ``pgo_chordal.node_parameters`` (:data:`NODE_PARAMETERS_RECORD`) holds the
+  node parameters under which the node solves the file's problem: the message covariances are the
+  edges' information (``odometry_covariance_source: message``) and every vertex is a keyframe
+  (``keyframe_interval_s`` half the vertex period, the distance and angle thresholds off).
+  ``pgo-chordal replay`` passes them to the node (a ``-p`` of its own wins).
 
 The vertex estimates of ``IN.g2o`` other than the first are not used: the bag's odometry
 *is* the odometry chain of the edges.
@@ -45,6 +50,24 @@ from pgo_chordal.sim.simulator import (
     STANDARD_FROM_ROTATION_VECTOR,
     cumulative_odom_covariance,
 )
+
+NODE_PARAMETERS_RECORD = "pgo_chordal.node_parameters"
+"""Name of the MCAP metadata record with the node parameters a bag is meant to be replayed with."""
+
+
+def node_parameters(rate_hz: float) -> dict[str, str]:
+    """The node parameters under which the node's graph is the file's (module docstring): the message
+    covariances as they are (no floor, no ceiling but a far one), every vertex a keyframe."""
+    return {"odometry_covariance_source": "message", "keyframe_interval_s": repr(0.5 / rate_hz),
+            "keyframe_distance_m": "0.0", "keyframe_angle_rad": "0.0",
+            "odometry_message_floor_sigma_translation_m": repr(FLOOR_SIGMA),
+            "odometry_message_floor_sigma_rotation_rad": repr(FLOOR_SIGMA),
+            "odometry_bridge_sigma_translation_m": "1000000.0", "odometry_bridge_sigma_rotation_rad": "1000000.0"}
+
+
+FLOOR_SIGMA = 1e-9
+"""The message covariances' floor in a g2o bag, and the first vertex's covariance (``FLOOR_SIGMA^2 I``): an
+all-zero covariance means "unknown" in ROS, which the node replaces by its configured model."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -115,7 +138,7 @@ def g2o_to_bag(graph: PoseGraph, output: str | Path, *, rate_hz: float = 10.0, g
     pose_R[0], pose_t[0] = graph.rotations[order[0]], graph.translations[order[0]]
     for k in range(1, n):  # a cumulative product, sequential by nature; one message per vertex follows anyway
         pose_R[k], pose_t[k] = se3.compose(pose_R[k - 1], pose_t[k - 1], ZR[chain[k - 1]], Zt[chain[k - 1]])
-    pose_cov = cumulative_odom_covariance(pose_R[:-1], edge_cov[chain])
+    pose_cov = cumulative_odom_covariance(pose_R[:-1], edge_cov[chain]) + FLOOR_SIGMA**2 * np.eye(6)
 
     rank = np.empty_like(order)
     rank[order] = np.arange(n)
@@ -139,6 +162,7 @@ def g2o_to_bag(graph: PoseGraph, output: str | Path, *, rate_hz: float = 10.0, g
         gt_R, gt_t = ground_truth.rotations[gt_index], ground_truth.translations[gt_index]
 
     with BagWriter(output) as bag:
+        bag.add_metadata(NODE_PARAMETERS_RECORD, node_parameters(rate_hz))
         bag.register_topic(ODOM_TOPIC, "nav_msgs/msg/Odometry")
         bag.register_topic(LOOP_CLOSURE_TOPIC, "geometry_msgs/msg/PoseWithCovarianceStamped")
         if gt_R is not None:

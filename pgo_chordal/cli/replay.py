@@ -37,8 +37,11 @@ What it does, in order:
    arrived during a run are optimised by the node itself (coalesced into its next run);
    only when some are still pending -- ``loop_closures_per_optimization > 1`` leaves a
    remainder below the threshold -- the replayer calls ``~/optimize`` once, so the final
-   estimate always includes every accepted loop closure. Keyframes sealed after the last
-   run are carried over by odometry (zero residual), so they need no run;
+   estimate always includes every accepted loop closure;
+   then, the bag being the end of the input, it calls ``~/optimize`` once more: the keyframes
+   still pending (``seal_delay_s``) are sealed, the newest odometry sample becomes one, the
+   held loop closures are placed, and the graph is optimised (every vertex of a
+   ``g2o-to-bag`` bag is a keyframe);
 6. calls ``~/save_graph`` with ``--save-graph DIR`` (the node's ``output_directory``);
 7. stops the node with SIGINT, reads the JSON summary it writes on shutdown, computes the
    ATE against ``/ground_truth`` and prints a table (or one JSON object with ``--json``): with
@@ -133,6 +136,8 @@ class BagContents:
     gt_stamps_ns: np.ndarray | None = field(default=None, repr=False)
     gt_R: np.ndarray | None = field(default=None, repr=False)
     gt_t: np.ndarray | None = field(default=None, repr=False)
+    node_parameters: dict[str, str] = field(default_factory=dict)
+    """What the bag asks the node to run with (its ``pgo_chordal.node_parameters`` record: ``g2o-to-bag``'s)."""
 
     @property
     def has_ground_truth(self) -> bool:
@@ -156,8 +161,9 @@ def load_bag(path, odom_topic: str = "/odom", loop_closure_topic: str = "/loop_c
     :class:`ReplayError` naming the file, the topic and the type found; a loop-closure or
     ground-truth topic of another type is skipped with a warning.
     """
-    from msg_adapters.bag import deserialize, inspect_bag, read_bag
+    from msg_adapters.bag import bag_metadata, deserialize, inspect_bag, read_bag
     from msg_adapters.stamps import stamp_to_ns
+    from pgo_chordal.cli.g2o_to_bag import NODE_PARAMETERS_RECORD
 
     expected = {odom_topic: ODOMETRY_TYPE, loop_closure_topic: LOOP_CLOSURE_TYPE, ground_truth_topic: ODOMETRY_TYPE}
     inspection = inspect_bag(path, expected)
@@ -186,6 +192,7 @@ def load_bag(path, odom_topic: str = "/odom", loop_closure_topic: str = "/loop_c
             messages.append(message)
     messages.sort(key=lambda m: m.stamp_ns)
     contents = BagContents(messages, {t: topics[t] for t in played})
+    contents.node_parameters = bag_metadata(path).get(NODE_PARAMETERS_RECORD, {})
     if gt:
         gt.sort(key=lambda row: row[0])
         rows = np.array([row[1:] for row in gt], dtype=float)
@@ -735,6 +742,11 @@ def replay(args: argparse.Namespace) -> dict:
             overrides["resume_from"] = str(Path(args.resume_from).resolve())
             messages = messages_after_checkpoint(messages, read_checkpoint(args.resume_from)[1], args.odom_topic,
                                                  args.loop_closure_topic)
+        if bag.node_parameters:
+            print(f"[replay] {args.bag} asks for node parameters "
+                  + ", ".join(f"{k}:={v}" for k, v in bag.node_parameters.items()) + " (a -p of yours wins)",
+                  file=sys.stderr, flush=True)
+            overrides.update(bag.node_parameters)
         overrides.update(_parse_overrides(args.param))
         remaps = {"odom": args.odom_topic, "loop_closure": args.loop_closure_topic}
         node_log = open(args.node_log, "w") if args.node_log else None  # closed in the finally below
@@ -756,6 +768,12 @@ def replay(args: argparse.Namespace) -> dict:
             else:  # the node may be working through a backlog, and may have lost some (its *_lost counters)
                 taken, lost = client.wait_accounted(node, QUIET_S, args.timeout)
             play_seconds = time.monotonic() - play_start
+            client.wait_idle(node, args.timeout, expected=taken)
+            # the end of the bag is the end of the input: the keyframes still pending (seal_delay_s) and the held
+            # loop closures join the graph, which is optimised once more
+            response = client.optimize(args.timeout)
+            if not response.success:
+                _warn(f"the final ~/optimize: {response.message}")
             client.wait_idle(node, args.timeout, expected=taken)
             saved = None
             if args.save_graph:

@@ -19,7 +19,17 @@ used by the g2o_chordal_plugin's ``_remapInformationMatrix``):
   inverted: with ``Sigma_bar = U S U^T`` (SVD), every singular value below
   ``epsilon`` gets ``epsilon`` added (``S_hat``; "below" up to rounding: one equal to
   ``epsilon`` to within ``1e-10`` of the largest is kept, as exact arithmetic would) and
-  ``Omega_bar = (U S_hat U^T)^-1 = U S_hat^-1 U^T``.
+  ``Omega_bar = (U S_hat U^T)^-1 = U S_hat^-1 U^T``. ``epsilon`` is either the paper's
+  absolute value (a float, in the covariance's units) or :class:`RelativeEpsilon` (the
+  default of the solver and the node): per edge, ``factor`` times the smallest singular value
+  of the six measured directions. In the canonical frame the 12-D covariance splits into two
+  6x6 blocks by parity: the odd one holds the translation and the rotation's first-order
+  (skew) part, the measured directions; the even one the rotation matrix's symmetric part,
+  second order in the rotation, the rank deficiency. The floor then never touches the measured
+  directions and gives the six others ``1/factor`` times the information of the weakest
+  measured one, whatever the units, the noise scale or the anisotropy (docs/design.md §3.2).
+  (:func:`condition_covariance`, on a covariance with no known split, takes the sixth largest
+  of the 12 values as the weakest measured one.)
 * 12-D -> 6-D (the inverse projection): the 12-D Gaussian ``N(flatten(Z),
   Omega_bar^-1)`` is sampled the same way (``n = 12``), each point is mapped back in
   the measurement's frame, ``t2v_quat(Z^-1 unflatten(y))`` with ``unflatten``
@@ -43,6 +53,7 @@ same to rounding).
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -51,7 +62,11 @@ from pgo_chordal.core.errors import PgoError
 
 __all__ = [
     "DEFAULT_EPSILON",
+    "Epsilon",
+    "PLUGIN_EPSILON",
+    "RelativeEpsilon",
     "FLOOR_RELATIVE_TOLERANCE",
+    "RANK_TOLERANCE",
     "UNSCENTED_ALPHA",
     "UNSCENTED_BETA",
     "canonical_information_12d",
@@ -69,11 +84,33 @@ __all__ = [
 
 UNSCENTED_ALPHA = 1e-3
 UNSCENTED_BETA = 2.0
-DEFAULT_EPSILON = 0.1
-"""The reference implementation's default; the paper uses 1e-6 for strongly anisotropic noise."""
+PLUGIN_EPSILON = 0.1
+"""The reference implementation's absolute default; the paper uses 1e-6 for strongly anisotropic noise."""
+
+
+@dataclass(frozen=True)
+class RelativeEpsilon:
+    """The floor relative to each edge's own 12-D covariance: ``factor`` times the smallest singular value of
+    its measured directions (module docstring). ``0 < factor <= 1``."""
+
+    factor: float
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.factor <= 1.0):
+            raise PgoError(f"the relative epsilon must be in (0, 1], got {self.factor!r}")
+
+
+Epsilon = float | RelativeEpsilon
+"""An absolute epsilon (the paper's, > 0) or a :class:`RelativeEpsilon`."""
+
+DEFAULT_EPSILON = RelativeEpsilon(1.0)
+"""The solver's, the CLI's and the node's default (docs/optima.md, "Epsilon": the sweep it is chosen from)."""
 
 
 FLOOR_RELATIVE_TOLERANCE = 1e-10
+RANK_TOLERANCE = 1e-12
+"""A measured singular value below this times the largest of its covariance is a lost direction (the relative
+floor does not scale with it)."""
 
 
 def unscented_weights(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -216,7 +253,7 @@ def covariance_12d(ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray) -
     return _unscented_map(_symmetric_inverse(information_6d), to_12d)
 
 
-def condition_covariance(covariance: np.ndarray, epsilon: float) -> tuple[np.ndarray, np.ndarray]:
+def condition_covariance(covariance: np.ndarray, epsilon: Epsilon) -> tuple[np.ndarray, np.ndarray]:
     """``(U, S_hat)`` of ``covariance = U S U^T`` with ``epsilon`` added to every singular value below it.
 
     ``U (M,D,D)``, ``S_hat (M,D)`` (descending order of the original singular values).
@@ -233,13 +270,30 @@ def condition_covariance(covariance: np.ndarray, epsilon: float) -> tuple[np.nda
     return U, _floor_singular_values(s, epsilon)
 
 
-def _check_epsilon(epsilon: float) -> None:
+def _check_epsilon(epsilon: Epsilon) -> None:
+    if isinstance(epsilon, RelativeEpsilon):
+        return
     if not epsilon > 0.0:
         raise PgoError(f"epsilon must be > 0, got {epsilon!r}")
 
 
-def _floor_singular_values(s: np.ndarray, epsilon: float) -> np.ndarray:
-    """``s + epsilon`` where ``s`` is below ``epsilon`` by more than rounding, else ``s``; ``s (M, D)``."""
+def _floor_singular_values(s: np.ndarray, epsilon: Epsilon, measured: np.ndarray | None = None) -> np.ndarray:
+    """``s + epsilon`` where ``s`` is below ``epsilon`` by more than rounding, else ``s``; ``s (M, D)``.
+
+    A :class:`RelativeEpsilon` is resolved per row: ``factor`` times the smallest of ``measured (M, k)``, the
+    singular values of the measured directions, or without it the row's sixth largest value."""
+    if isinstance(epsilon, RelativeEpsilon):
+        if measured is None:
+            weakest = -np.partition(-s, 5, axis=-1)[..., 5:6]
+        else:
+            # a measured direction can vanish: a rotation sigma near a half-turn puts the unscented points past
+            # the quaternion ball (v2t_quat's |q_v| > 1: no rotation), where the odd block loses its rotation
+            # part. Those zeros are left out; the floor scales with what is left
+            kept = measured > RANK_TOLERANCE * s.max(axis=-1, keepdims=True)
+            weakest = np.where(kept, measured, np.inf).min(axis=-1, keepdims=True)
+            weakest = np.where(np.isfinite(weakest), weakest, -np.partition(-s, 5, axis=-1)[..., 5:6])
+        # an all-zero covariance row cannot be scaled against: 0 would leave infinite information
+        epsilon = epsilon.factor * np.where(weakest > 0, weakest, np.finfo(float).tiny)
     # a value equal to epsilon in exact arithmetic (sphere2500's translation variance is exactly the default
     # epsilon) would otherwise be floored or not at the whim of the last bit. The tolerance is at most half
     # of epsilon: a covariance 1e10 times larger than epsilon (a loop closure with variance 1e4 at the
@@ -263,7 +317,7 @@ def _threaded_eigh(stack: np.ndarray, min_chunk: int = 512) -> tuple[np.ndarray,
 
 
 def project_information_12d(
-    ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray, epsilon: float = DEFAULT_EPSILON
+    ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray, epsilon: Epsilon = DEFAULT_EPSILON
 ) -> np.ndarray:
     """Chordal information ``Omega_bar = (U S_hat U^T)^-1`` ``(M,12,12)`` of standard ``(M,6,6)`` ones.
 
@@ -277,7 +331,7 @@ def project_information_12d(
     return rotate_blocks(canonical_information_12d(distinct, epsilon)[index], ZR)
 
 
-def distinct_informations(ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray, epsilon: float):
+def distinct_informations(ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray, epsilon: Epsilon):
     """``(ZR, distinct (U,6,6), index (M,))`` of a checked batch, ``information_6d == distinct[index]``.
 
     The projection's input checks and its one-decomposition-per-distinct-information split, shared by
@@ -289,13 +343,15 @@ def distinct_informations(ZR: np.ndarray, Zt: np.ndarray, information_6d: np.nda
     return ZR, distinct.reshape(-1, 6, 6), index
 
 
-def canonical_information_12d(information_6d: np.ndarray, epsilon: float) -> np.ndarray:
+def canonical_information_12d(information_6d: np.ndarray, epsilon: Epsilon) -> np.ndarray:
     """``Omega_bar(I)`` ``(U,12,12)`` of ``(U,6,6)`` standard informations: the chordal information of a
     measurement ``Z = I`` (numpy; :func:`pgo_chordal.core.accel.project_information` computes the same per edge)."""
     blocks = _canonical_covariance_blocks(information_6d)
     eigenvalues, U = _threaded_eigh(blocks.reshape(-1, 6, 6))
     s = np.abs(eigenvalues).reshape(-1, 12)  # the 12 singular values of each covariance
-    s_hat = _floor_singular_values(s, epsilon).reshape(-1, 2, 1, 6)
+    # the first block (odd parity: translation and the rotation's first-order, skew part) holds the six
+    # measured directions, the second (the rotation's symmetric, second-order part) the rank deficiency
+    s_hat = _floor_singular_values(s, epsilon, measured=s[:, :6]).reshape(-1, 2, 1, 6)
     U = U.reshape(-1, 2, 6, 6)
     omega_blocks = (U / s_hat) @ np.swapaxes(U, -1, -2)
     omega_parity = np.zeros((len(information_6d), 12, 12))

@@ -10,11 +10,17 @@ Conventions:
   increments on the left (``X <- ev2t(dx) X``); ``chordal-then-standard``: the chordal
   run (stopped at a relative chi2 change of ``chordal_phase_tolerance``, or as soon as the
   step's quadratic model predicted the new chi2 to within that tolerance), then up to
-  ``finish_iterations`` standard iterations from its result.
+  ``finish_iterations`` standard iterations from its result. It is the default
+  (:class:`SolverOptions`), with the chordal initialisation before it in ``pgo-chordal optimize``.
+* ``epsilon``: the floor of the 12-D information projection, relative to each edge's own
+  covariance by default (:class:`~pgo_chordal.core.information.RelativeEpsilon`), or the
+  paper's absolute value.
+* ``damped_fallback`` (off by default): Gauss-Newton takes one step that raises the cost; a
+  second in a row is dropped and the iteration redone as a Levenberg-Marquardt one.
 * Every iteration records the **standard chi2** (for chordal runs: the paper's
   "chordal reprojected chi2") besides the optimised error's own chi2.
-* A step that produces non-finite numbers, or a system matrix that is not positive
-  definite, ends the run with status ``fatal``; the result then holds the last
+* A step that produces non-finite numbers (without the damped fallback), or a system matrix
+  that is not positive definite, ends the run with status ``fatal``; the result then holds the last
   finite estimate. Nothing numerical raises.
 
 Memory: the first :class:`Optimizer` asks glibc (``mallopt``) to keep freed blocks
@@ -33,14 +39,14 @@ import ctypes.util
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
 from pgo_chordal.core import accel, chordal_error, standard_error
 from pgo_chordal.core.errors import PgoError, SolverError
 from pgo_chordal.core.graph import PoseGraph
-from pgo_chordal.core.information import DEFAULT_EPSILON
+from pgo_chordal.core.information import DEFAULT_EPSILON, Epsilon, RelativeEpsilon
 from pgo_chordal.core.linear_solver import NotPositiveDefiniteError, make_solver
 from pgo_chordal.core.normal_equations import NormalEquationsPattern
 from pgo_chordal.core.robust import RobustProblem
@@ -88,14 +94,23 @@ def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 256 
 class SolverOptions:
     """Options of one optimisation run."""
 
-    error: str = "chordal"
+    # the defaults are the pipeline that reaches the standard optimum (docs/optima.md): chordal Gauss-Newton into
+    # its basin, then standard iterations until converged; the paper's single-error runs set error=
+    error: str = "chordal-then-standard"
     algorithm: str = "gn"
     max_iterations: int = 30
-    epsilon: float = DEFAULT_EPSILON
+    epsilon: Epsilon = DEFAULT_EPSILON
     relative_chi2_tolerance: float = 1e-9
     step_tolerance: float = 1e-9
     linear_solver: str = "auto"
-    finish_iterations: int = 5
+    finish_iterations: int = 30
+    # off by default: from the chordal initialisation no GN step of the pipeline ever raised the cost twice
+    # in a row on the public datasets, and from far starts the damped runs ended no better than plain GN
+    # (docs/optima.md, "Damped fallback")
+    damped_fallback: bool = False
+    """A Gauss-Newton step that raises the optimised chi2 right after another one did (or is not finite) is
+    dropped and its iteration redone as a Levenberg-Marquardt one (the next tries GN again); off, every GN step
+    is taken, as g2o's GN does."""
     g2o_compatible: bool = False
     """The standard error's increment exactly as g2o's: ``|dq| > 1`` gives no rotation, not a half-turn
     (:func:`pgo_chordal.core.se3.v2t_quat`)."""
@@ -120,8 +135,8 @@ class SolverOptions:
             raise SolverError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
         if self.max_iterations < 0 or self.finish_iterations < 0:
             raise SolverError("iteration counts must be >= 0")
-        if not (self.epsilon > 0 and np.isfinite(self.epsilon)):
-            raise SolverError(f"epsilon must be a positive finite number, got {self.epsilon!r}")
+        if not isinstance(self.epsilon, RelativeEpsilon) and not (self.epsilon > 0 and np.isfinite(self.epsilon)):
+            raise SolverError(f"epsilon must be a RelativeEpsilon or a positive finite number, got {self.epsilon!r}")
         validate_robust_options(self.robust_kernel, self.robust_delta, self.robust_edges)
 
 
@@ -156,6 +171,8 @@ class OptimizationResult:
     suspect_edges: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64), repr=False)
     """A fatal run's edges whose own terms are not finite where it failed (information, residual or chi2):
     what the caller can disable to run again. Empty when no single edge is to blame."""
+    damped_iterations: list[int] = field(default_factory=list)
+    """The Gauss-Newton iterations redone as LM ones (``SolverOptions.damped_fallback``)."""
 
     @property
     def num_iterations(self) -> int:
@@ -185,6 +202,7 @@ class OptimizationResult:
             "seconds_per_iteration": self.seconds_per_iteration,
             "per_iteration": [asdict(it) for it in self.iterations],
             "suspect_edges": [int(k) for k in self.suspect_edges],
+            "damped_iterations": list(self.damped_iterations),
         }
 
 
@@ -362,9 +380,10 @@ class Optimizer:
         return options
 
     # ----------------------------------------------------------------- caches
-    def information_12d(self, graph: PoseGraph, epsilon: float | None = None) -> np.ndarray:
+    def information_12d(self, graph: PoseGraph, epsilon: Epsilon | None = None) -> np.ndarray:
         """The projected 12x12 information of every edge (cached per graph and ``epsilon``)."""
-        epsilon = self._options.epsilon if epsilon is None else float(epsilon)
+        epsilon = self._options.epsilon if epsilon is None else epsilon
+        epsilon = epsilon if isinstance(epsilon, RelativeEpsilon) else float(epsilon)
         key = (id(graph), epsilon)
         if key != self._info12_key:
             self._info12_key, self._info12 = key, np.zeros((0, 12, 12))
@@ -432,6 +451,7 @@ class Optimizer:
             second = self._run(opts, "standard", graph, first.rotations, first.translations,
                                opts.finish_iterations, callback, offset=first.num_iterations)
             second.iterations = first.iterations + second.iterations
+            second.damped_iterations = first.damped_iterations + second.damped_iterations
             second.initial_chi2, second.initial_error_chi2 = first.initial_chi2, first.initial_error_chi2
             second.error = opts.error
             return second
@@ -472,7 +492,9 @@ class Optimizer:
             return result
         lm_lambda = None
         lm_nu = 2.0
+        raised_last = False  # the previous Gauss-Newton step raised the cost
         for iteration in range(max_iterations):
+            algorithm = opts.algorithm  # a GN iteration may be redone as an LM one (damped_fallback)
             t0 = time.perf_counter()
             with np.errstate(all="ignore"):
                 H_values, gradient = problem.linear_system_at(state, pattern)
@@ -482,7 +504,7 @@ class Optimizer:
                 return self._fatal(result, f"iteration {offset + iteration}: non-finite linear system"
                                    + _named(result.suspect_edges))
             factorize_s = solve_s = 0.0
-            if opts.algorithm == "gn":
+            if algorithm == "gn":
                 try:
                     ta = time.perf_counter()
                     linear_solver.factorize(H_values)
@@ -497,8 +519,19 @@ class Optimizer:
                     new_state = problem.evaluate(*problem.retract(R, t, pattern.expand_step(dx)))
                     new_error_chi2 = new_state.error_chi2
                 if not (np.all(np.isfinite(dx)) and np.isfinite(new_error_chi2)):
-                    return self._fatal(result, f"iteration {offset + iteration}: non-finite step")
-            else:
+                    if not opts.damped_fallback:
+                        return self._fatal(result, f"iteration {offset + iteration}: non-finite step")
+                    new_error_chi2 = np.inf
+                raised = new_error_chi2 > error_chi2
+                if opts.damped_fallback and raised and (raised_last or not np.isfinite(new_error_chi2)):
+                    # non-monotone Gauss-Newton: one step that raises the cost is taken (a first step from a far
+                    # start or the first standard one after the chordal phase overshoots and GN recovers at once:
+                    # sphere2500, parking-garage; damping it costs tens of LM iterations), a second in a row is
+                    # dropped and the iteration redone as an LM one, whose step lowers the cost
+                    algorithm = "lm"
+                    result.damped_iterations.append(offset + iteration)
+                raised_last = raised and algorithm == "gn"
+            if algorithm == "lm":
                 if lm_lambda is None:
                     lm_lambda = opts.lm_initial_lambda_factor * float(np.max(H_values[pattern.diagonal_positions]))
                 accepted = False
@@ -593,5 +626,5 @@ def optimize(graph: PoseGraph, options: SolverOptions | None = None, **kwargs) -
     """One-shot :class:`Optimizer` run; keyword arguments override ``options`` fields."""
     opts = options or SolverOptions()
     if kwargs:
-        opts = SolverOptions(**{**asdict(opts), **kwargs})
+        opts = replace(opts, **kwargs)
     return Optimizer(opts).optimize(graph)

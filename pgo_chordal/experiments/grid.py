@@ -56,6 +56,7 @@ class ExperimentConfig:
     relative_tolerance: float = 1e-6
     initialisations: tuple[str, ...] = ("odometry", "spanning-tree", "chordal")
     errors: tuple[str, ...] = ("chordal", "standard")
+    relative_epsilon: float | None = None  # set: the chordal runs of every block but Fig. 4 use the relative floor
     fig2: tuple[str, str] | None = ("s-man", "3A")
     fig4: tuple[str, tuple[str, ...], tuple[float, ...]] | None = ("sph-b", ("3A", "3B"), FIG4_EPSILONS)
     variants: tuple[str, str, int] | None = ("s-man", "3B", 3)  # dataset, noise, trials
@@ -98,7 +99,9 @@ def _protocol(config: ExperimentConfig, dataset: str, noise: str, realisations: 
     for realisation in realisations:
         for init in ("ground-truth", *config.initialisations):
             for error in errors:
-                yield replace(base, realisation=realisation, init=init, error=error)
+                # the standard runs do not project information: they stay the same runs (and cache entries)
+                relative = config.relative_epsilon if error != "standard" else None
+                yield replace(base, realisation=realisation, init=init, error=error, relative_epsilon=relative)
 
 
 def plan(config: ExperimentConfig) -> dict[str, list[RunSpec]]:

@@ -39,6 +39,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from pgo_chordal.core.errors import PgoError
+from pgo_chordal.core.information import Epsilon, RelativeEpsilon
 from pgo_chordal.core.initialization import (
     chordal_initialization,
     odometry_initialization,
@@ -96,6 +97,7 @@ class RunSpec:
     algorithm: str = "gn"
     epsilon: float | None = None  # None: paper_epsilon(noise)
     relative_tolerance: float = 1e-6
+    relative_epsilon: float | None = None  # set: the relative floor with this factor instead of any epsilon
 
     def validate(self) -> None:
         if self.dataset not in datasets.DATASETS:
@@ -110,8 +112,16 @@ class RunSpec:
             raise PgoError("iterations must be >= 0")
 
     @property
-    def effective_epsilon(self) -> float:
+    def effective_epsilon(self) -> Epsilon:
+        if self.relative_epsilon is not None:
+            return RelativeEpsilon(self.relative_epsilon)
         return paper_epsilon(self.noise) if self.epsilon is None else float(self.epsilon)
+
+    @property
+    def epsilon_json(self) -> float | dict:
+        """:attr:`effective_epsilon` as JSON: the float, or ``{"relative": factor}``."""
+        e = self.effective_epsilon
+        return {"relative": e.factor} if isinstance(e, RelativeEpsilon) else e
 
     @property
     def seed(self) -> int:
@@ -120,7 +130,10 @@ class RunSpec:
     @property
     def key(self) -> str:
         """Stable hash of the spec, the dataset's parameters, the seed and :data:`RESULTS_VERSION`."""
-        payload = {"spec": asdict(self), "epsilon": self.effective_epsilon, "seed": self.seed,
+        spec = asdict(self)
+        if spec["relative_epsilon"] is None:  # the keys of the runs before the field existed stay theirs
+            del spec["relative_epsilon"]
+        payload = {"spec": spec, "epsilon": self.epsilon_json, "seed": self.seed,
                    "dataset": datasets.dataset_fingerprint(self.dataset), "version": RESULTS_VERSION}
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -187,7 +200,7 @@ def execute_run(spec: RunSpec, context: RunContext | None = None) -> dict:
         "key": spec.key,
         "spec": asdict(spec),
         "seed": spec.seed,
-        "epsilon": spec.effective_epsilon,
+        "epsilon": spec.epsilon_json,
         "num_vertices": gt.num_vertices,
         "num_edges": gt.num_edges,
         "status": result.status,

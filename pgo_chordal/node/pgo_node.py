@@ -380,6 +380,13 @@ class _Worker:
         return self._out.graph(snapshot)
 
     def _work_once(self, waiters: list[_Request]) -> None:
+        if waiters:  # ~/optimize: the graph of everything taken, pending keyframes and held closures included
+            sealed, outcomes = self._backend.complete_input()
+            for outcome in outcomes:
+                if not outcome.accepted:
+                    self._node.get_logger().warning(f"held loop closure rejected at ~/optimize: {outcome.detail}")
+            if sealed:
+                self._node.get_logger().info(f"~/optimize: {sealed} pending keyframe(s) sealed")
         run = self._backend.optimize_pending(force=bool(waiters))  # None: nothing was due
         if run is None:
             for waiter in waiters:

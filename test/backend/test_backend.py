@@ -1044,7 +1044,9 @@ def test_save_tum_and_g2o_round_trip(tmp_path):
     dict(odometry_sigma_translation_m=(0.1, 0.0, 0.1)),
     dict(loop_closures_per_optimization=0),
     dict(error_function="huber"),
-    dict(epsilon=0.0),
+    dict(epsilon=-1.0),
+    dict(relative_epsilon=0.0),
+    dict(relative_epsilon=1.5),
     dict(loop_closure_match_window_s=0.01),  # below the tolerance
     dict(odometry_history_max_samples=100),  # below the insertion window's 2000
 ])

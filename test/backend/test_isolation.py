@@ -91,18 +91,26 @@ def test_a_fatal_run_naming_no_edge_is_retried_without_the_new_loop_closures(mon
 @pytest.mark.parametrize("variance", [1e-30, 1e30])
 def test_loop_closures_with_extreme_covariances_are_taken_and_handled(variance):
     """Every third closure claims the variance ``variance`` on every axis. 1e-30: far too confident; those the
-    map cannot satisfy that exactly are rejected by the gate (inconsistent), nothing goes fatal. 1e30: no
-    information, harmless. Measured: ATE 0.0708 m / 0.0702 m against 0.0675 m for the clean run."""
+    map cannot satisfy that exactly are rejected by the gate (inconsistent), nothing goes fatal: the map is as
+    good as the clean run's. 1e30: no information, so the map is the one without those closures (with the
+    paper's absolute epsilon their rank-deficient directions got an information of 1/epsilon whatever the
+    variance, a strong rotation constraint from a closure that claims to know nothing)."""
     run = drive(NAME)
     lcs = loop_closures(run)
-    for k in range(0, len(lcs), 3):
+    claimed = set(range(0, len(lcs), 3))
+    for k in claimed:
         lcs[k] = LoopClosure(lcs[k].stamp_i_ns, lcs[k].stamp_j_ns, lcs[k].R, lcs[k].t, np.eye(6) * variance)
     backend = feed(arrivals(run, odometry(run), lcs))
     stats = backend.statistics()
     assert stats["optimizations_fatal"] == 0 and stats["edges_isolated"] == 0
     assert stats["loop_closures_accepted"] + stats["loop_closures_rejected_by_reason"].get("inconsistent", 0) \
         == len(lcs)
-    assert backend_ate(run, backend) <= 1.10 * clean_ate()
+    if variance < 1:
+        reference = clean_ate()
+    else:
+        kept = [lc for k, lc in enumerate(loop_closures(run)) if k not in claimed]
+        reference = backend_ate(run, feed(arrivals(run, odometry(run), kept)))
+    assert backend_ate(run, backend) <= 1.10 * reference
 
 
 @pytest.mark.parametrize("variance", [1e-30, 1e30])

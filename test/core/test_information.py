@@ -280,3 +280,65 @@ def test_sphere2500_projects_fast_and_positive_definite():
     elapsed = time.perf_counter() - start
     assert elapsed < 1.0, f"projecting 4949 edges took {elapsed:.3f} s"
     assert np.all(np.linalg.eigvalsh(omega_12d) > 0)
+
+
+# ---------------------------------------------------------------- the relative epsilon (the default)
+@pytest.mark.parametrize("factor", [0.2, 1e-3])
+def test_the_relative_floor_is_scale_free(factor, rng):
+    """Information c * Omega projects to c * Omega_bar for any scale c: units and noise level do not move the
+    chordal optimum (an absolute epsilon does: it floors measured directions of a small covariance)."""
+    ZR, Zt = random_measurements(rng, 8)
+    A = rng.normal(size=(8, 6, 6))
+    # correlated, sigmas of ~1e-5 (m, rad) and below: where the map to 12-D is linear for the unscented points
+    # (its curvature is a relative 6 sigma^2) and the second-order block, ~sigma^4, is far below the floor: the
+    # rule is scale-free up to those second-order terms
+    omega_6d = 1e10 * np.linalg.inv(A @ np.swapaxes(A, 1, 2) / 6 + np.eye(6))  # sigmas ~1e-5
+    epsilon = information.RelativeEpsilon(factor)
+    base = information.project_information_12d(ZR, Zt, omega_6d, epsilon)
+    for scale in (1e2, 1e4, 1e8):
+        np.testing.assert_allclose(information.project_information_12d(ZR, Zt, scale * omega_6d, epsilon),
+                                   scale * base, rtol=1e-4, atol=1e-4 * scale * np.abs(base).max())
+    absolute = information.project_information_12d(ZR, Zt, omega_6d, 1e-6)
+    assert not np.allclose(information.project_information_12d(ZR, Zt, 1e4 * omega_6d, 1e-6), 1e4 * absolute,
+                           rtol=1e-1)
+
+
+@pytest.mark.parametrize("factor", [0.2, 1e-3])
+def test_the_relative_floor_is_the_absolute_one_at_factor_times_the_weakest_measured_value(factor, rng):
+    """Per edge, the relative floor equals the paper's absolute one with epsilon = factor times the smallest
+    singular value of the odd-parity block (the measured directions), and that block is never floored."""
+    A = rng.normal(size=(5, 6, 6)) * np.logspace(-4, -1.5, 6)[None, :, None]  # anisotropic, sigmas < 0.1
+    omega_6d = np.linalg.inv(A @ np.swapaxes(A, 1, 2) + 1e-12 * np.eye(6))
+    ZR, Zt = random_measurements(rng, 5)
+    relative = information.project_information_12d(ZR, Zt, omega_6d, information.RelativeEpsilon(factor))
+    for k in range(5):
+        blocks = information._canonical_covariance_blocks(omega_6d[k:k + 1])
+        measured = np.abs(np.linalg.eigvalsh(blocks[0, 0]))
+        second_order = np.abs(np.linalg.eigvalsh(blocks[0, 1]))
+        epsilon = factor * measured.min()
+        assert epsilon < measured.min()  # nothing measured is floored
+        absolute = information.project_information_12d(ZR[k:k + 1], Zt[k:k + 1], omega_6d[k:k + 1], epsilon)
+        np.testing.assert_allclose(relative[k:k + 1], absolute, rtol=1e-6, atol=1e-12 * np.abs(absolute).max())
+        assert second_order.max() < measured.max()  # the even block is the small, second-order one
+
+
+@pytest.mark.parametrize("variances", EXTREME_VARIANCES, ids=lambda v: "-".join(f"{x:.0e}" for x in v))
+def test_information_of_any_scale_projects_finite_under_the_relative_floor(variances, rng):
+    from pgo_chordal.core import accel
+
+    ZR, Zt = random_measurements(rng, 4)
+    omega_6d = stacked(np.diag(1.0 / variances), 4)
+    epsilon = information.DEFAULT_EPSILON
+    numpy_path = information.project_information_12d(ZR, Zt, omega_6d, epsilon)
+    compiled = accel.project_information_12d(ZR, Zt, omega_6d, epsilon)
+    for omega_12d in (numpy_path, compiled):
+        assert np.all(np.isfinite(omega_12d))
+        eigenvalues = np.linalg.eigvalsh(omega_12d)
+        assert np.all(eigenvalues >= -1e-12 * eigenvalues.max(axis=-1, keepdims=True))
+    np.testing.assert_allclose(compiled, numpy_path, rtol=1e-7, atol=1e-9 * np.abs(numpy_path).max())
+
+
+def test_a_relative_epsilon_is_a_fraction():
+    for bad in (0.0, -0.1, 1.5, float("nan")):
+        with pytest.raises(PgoError):
+            information.RelativeEpsilon(bad)

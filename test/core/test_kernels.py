@@ -343,3 +343,17 @@ def test_wrong_shapes_and_indices_raise_instead_of_reading_past_the_arrays(rng):
         edges, blocks = np.zeros(3, dtype=np.int64), np.zeros((3, 6, 6))
         kernels.assemble_blocks(edges, edges, edges, edges, np.zeros((1, 6)), np.zeros((1, 6)), blocks, blocks,
                                 blocks[:2], np.zeros((3, 6)), np.zeros((3, 6)), np.ones(5), np.zeros(36), np.zeros(6))
+
+
+@pytest.mark.parametrize("factor", [0.2, 1e-3])
+@pytest.mark.parametrize("shared", [False, True], ids=["per-edge", "per-distinct"])
+def test_project_information_is_the_numpy_projection_under_the_relative_floor(rng, factor, shared):
+    from pgo_chordal.core.information import RelativeEpsilon
+
+    A = rng.normal(size=(30, 6, 6)) * rng.uniform(0.01, 0.5, size=(30, 1, 1))
+    distinct = np.linalg.inv(A @ np.swapaxes(A, 1, 2) / 6 + 1e-4 * np.eye(6))
+    index = rng.integers(0, 30, size=200) if shared else rng.permutation(30)
+    R = se3.exp_so3(rng.normal(size=(index.size, 3)))
+    got = kernels.project_information(distinct, index, R, RelativeEpsilon(factor))
+    expected = kernels.project_information(distinct, index, R, RelativeEpsilon(factor), use_compiled=False)
+    assert relative_max(got, expected) < 1e-9

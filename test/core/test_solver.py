@@ -314,7 +314,7 @@ def test_cli_json_summary(tmp_path):
 
 
 def test_cli_table(tmp_path):
-    proc = run_cli("optimize", str(dataset_path("tinyGrid3D")), "--init", "chordal", "--iterations", "5")
+    proc = run_cli("optimize", str(dataset_path("tinyGrid3D")), "--error", "chordal", "--iterations", "5")
     assert proc.returncode == 0, proc.stderr
     rows = [line for line in proc.stdout.splitlines() if not line.startswith("#") and line.strip()]
     assert rows[0].split()[:2] == ["iteration", "chi2"]

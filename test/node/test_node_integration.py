@@ -225,7 +225,7 @@ def test_replay_fast_reaches_the_offline_optimum_of_the_saved_graph(ros_env, tmp
     the ``final_chi2`` of ``pgo-chordal optimize`` run on the g2o file the node saved
     (``--save-graph``), started from a fresh odometry initialisation (so it does not just
     read back the node's estimate), with the node's settings: chordal error, Gauss-Newton,
-    epsilon 1e-6. Both minimise the same chordal cost on the same graph: the node
+    the default (relative) epsilon, the same in both. Both minimise the same chordal cost on the same graph: the node
     incrementally, warm-started at every loop closure; ``optimize`` in one batch.
     """
     out = tmp_path / "saved"
@@ -250,7 +250,7 @@ def test_replay_fast_reaches_the_offline_optimum_of_the_saved_graph(ros_env, tmp
     assert topics["/odom"] == 5497 and topics["/loop_closure"] == 45 and topics["/tf"] >= 1
     assert topics["/pgo_chordal/optimization"] == result["optimizations"]
     offline = subprocess.run([sys.executable, "-m", "pgo_chordal.cli", "optimize", str(out / "graph.g2o"),
-                              "--init", "odometry", "--error", "chordal", "--solver", "gn", "--epsilon", "1e-6",
+                              "--init", "odometry", "--error", "chordal", "--solver", "gn",
                               "--iterations", "100", "--json"],
                              env={**ros_env, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=300)
     assert offline.returncode == 0, offline.stderr
@@ -483,3 +483,33 @@ def test_the_startup_line_says_when_the_kernels_are_the_numpy_fallback(ros_env, 
     finally:
         node.stop()
     assert "per-edge kernels: numpy fallback, several times slower" in text
+
+
+# ============================================================== a g2o file through the node
+def test_a_g2o_file_played_through_the_node_ends_at_optimize_s_chi2_with_every_vertex(ros_env, tmp_path):
+    """``g2o-to-bag parking-garage.g2o`` then ``replay``: the bag carries the node parameters under which the
+    node's problem is the file's (its information in the message covariances, every vertex a keyframe), so
+    the node ends where ``pgo-chordal optimize`` ends on the file with the same settings (chordal GN, the
+    default epsilon), to 1e-6 relative, with all 1661 vertices."""
+    from conftest import dataset_path
+
+    env = {**ros_env, "PYTHONPATH": str(REPO)}
+    source = dataset_path("parking-garage")
+    bag = tmp_path / "garage.mcap"
+    made = subprocess.run([sys.executable, "-m", "pgo_chordal.cli", "g2o-to-bag", str(source), str(bag)], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert made.returncode == 0, made.stderr
+    done = subprocess.run([sys.executable, "-m", "pgo_chordal.cli", "replay", str(bag), "--fast", "--json",
+                           "--node-log", str(tmp_path / "node.log")], env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout)
+    assert "asks for node parameters" in done.stderr
+    assert result["keyframes"] == read_g2o(source).num_vertices == 1661
+    assert result["loop_closures_accepted"] == result["loop_closures_received"] == 6275 - 1660
+    offline = subprocess.run([sys.executable, "-m", "pgo_chordal.cli", "optimize", str(source), "--error", "chordal",
+                              "--iterations", "100", "--json"], env=env, capture_output=True, text=True, timeout=300)
+    assert offline.returncode == 0, offline.stderr
+    reference = json.loads(offline.stdout)
+    assert reference["status"] == "converged"
+    assert result["final_chi2"] == pytest.approx(reference["final_chi2"], rel=1e-6)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from pgo_chordal.backend import NODE_EPSILON, BackendConfig
+from pgo_chordal.backend import BackendConfig
 from pgo_chordal.backend.bookkeeping import (
     CheckpointSchedule,
     LatencyTracker,
@@ -26,7 +26,8 @@ from pgo_chordal.backend.odometry_history import interpolate_pose
 from pgo_chordal.cli.replay import DOMAIN_RANGE, ros_environment, trajectory_at
 from pgo_chordal.core import se3
 from pgo_chordal.core.errors import PgoError, Reason
-from pgo_chordal.core.information import DEFAULT_EPSILON
+from pgo_chordal.core.information import DEFAULT_EPSILON, RelativeEpsilon
+from pgo_chordal.core.solver import SolverOptions
 from pgo_chordal.node.params import PARAMETERS, NodeSettings, parameter_table, settings_from_values
 
 REPO = Path(__file__).resolve().parents[2]
@@ -90,15 +91,17 @@ def test_the_node_defaults_are_the_config_defaults_defined_once():
     assert settings_from_values({}) == NodeSettings()
     assert settings_from_values({}).backend == BackendConfig()
     assert BackendConfig().keyframe_distance_m == 0.3  # the node's tuned value, which stays its behaviour
-    # the node's epsilon is its own (backend.config says why), the library's stays 0.1
-    assert BackendConfig().epsilon == NODE_EPSILON == 1e-6 and DEFAULT_EPSILON == 0.1
+    # one epsilon rule for the node, the library and pgo-chordal optimize: the relative floor
+    assert BackendConfig().epsilon_rule == DEFAULT_EPSILON == SolverOptions().epsilon
+    assert isinstance(DEFAULT_EPSILON, RelativeEpsilon)
+    assert settings_from_values({"epsilon": 1e-6}).backend.solver_options().epsilon == 1e-6  # the paper's
     assert BackendConfig().solver_options().robust_delta is None  # robust_delta 0: the kernel's default
 
 
 @pytest.mark.parametrize("bad", [{"log_backend": "files"}, {"solver": "newton"}, {"no_such_parameter": 1},
                                  {"keyframe_distance_m": -1.0}, {"qos_depth": 1000}, {"diagnostics_period_s": 0.0},
-                                 {"odometry_sigma_rotation_rad": [0.1, 0.1]}, {"epsilon": 0.0},
-                                 {"epsilon": "abc"}, {"odometry_sigma_translation_m": 0.1}])
+                                 {"odometry_sigma_rotation_rad": [0.1, 0.1]}, {"epsilon": -1.0},
+                                 {"relative_epsilon": 0.0}, {"epsilon": "abc"}, {"odometry_sigma_translation_m": 0.1}])
 def test_invalid_settings_are_refused(bad):
     with pytest.raises(PgoError):
         settings_from_values(bad)

@@ -385,7 +385,7 @@ def rotate_information(omega0: np.ndarray, index: np.ndarray, R: np.ndarray, use
     return out
 
 
-def project_information(distinct: np.ndarray, index: np.ndarray, R: np.ndarray, epsilon: float,
+def project_information(distinct: np.ndarray, index: np.ndarray, R: np.ndarray, epsilon,
                         use_compiled: bool = True) -> np.ndarray:
     """``K_k Omega_bar(I; distinct[index_k]) K_k^T`` ``(M,12,12)``: the 12x12 information of every edge.
 
@@ -406,7 +406,9 @@ def project_information(distinct: np.ndarray, index: np.ndarray, R: np.ndarray, 
         n = 6
         lam = info.UNSCENTED_ALPHA**2 * n
         _, w_c = info.unscented_weights(n)
-        constants = (float(epsilon), info.FLOOR_RELATIVE_TOLERANCE, n + lam, float(w_c[0]), float(w_c[1]))
+        # the C code's encoding: a negative epsilon is a relative one's factor
+        floor = -epsilon.factor if isinstance(epsilon, info.RelativeEpsilon) else float(epsilon)
+        constants = (floor, info.FLOOR_RELATIVE_TOLERANCE, n + lam, float(w_c[0]), float(w_c[1]))
         out = np.empty((m, 12, 12))
         if 2 * distinct.shape[0] > m:
             per_edge = np.ascontiguousarray(distinct[index])
@@ -507,7 +509,7 @@ def standard_normal_blocks(tA: np.ndarray, RE: np.ndarray, q: np.ndarray, ZR: np
     return tuple(out)
 
 
-def project_information_12d(ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray, epsilon: float) -> np.ndarray:
+def project_information_12d(ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray, epsilon) -> np.ndarray:
     """:func:`pgo_chordal.core.information.project_information_12d`, compiled when it is built."""
     from pgo_chordal.core.information import distinct_informations
 

@@ -10,6 +10,7 @@
  * to call from several threads on disjoint outputs.
  */
 #include <Python.h>
+#include <float.h>
 #include <math.h>
 #include <stdint.h>
 
@@ -397,6 +398,9 @@ static const double PARITY_COEF_B[12] = {0, 0, 0, -SQRT_HALF, -SQRT_HALF, -SQRT_
  * the floor of _floor_singular_values on the 12 singular values of both blocks, the inverse of each block and
  * the change back from the parity basis (information.project_information_12d). scale = n + lambda, wc0 / wc1
  * the covariance weights of the centre / other sigma points. 0 if a covariance is not positive definite. */
+/* information.RANK_TOLERANCE (the kernel tests compare this path with numpy's) */
+#define RANK_TOLERANCE 1e-12
+
 static int canonical_information_one(const double *information, double epsilon, double tolerance, double scale,
                                      double wc0, double wc1, double *omega0)
 {
@@ -443,15 +447,38 @@ static int canonical_information_one(const double *information, double epsilon, 
             block[0][r][c] = block[0][c][r] = 2.0 * wc1 * so;
             block[1][r][c] = block[1][c][r] = 2.0 * wc1 * se + wc0 * mean_even[r] * mean_even[c];
         }
-    double s[2][6], V[2][6][6], largest = epsilon;
+    double s[2][6], V[2][6][6];
     for (int b = 0; b < 2; ++b) {
         jacobi6(block[b], s[b], V[b]);
-        for (int k = 0; k < 6; ++k) {
+        for (int k = 0; k < 6; ++k)
             s[b][k] = fabs(s[b][k]);
+    }
+    if (epsilon < 0.0) {  /* a relative epsilon's factor: times the weakest measured value (information.py,
+                             _floor_singular_values): the odd block's smallest above rank_tolerance * the largest */
+        double top = 0.0, weakest = INFINITY, sorted[12];
+        for (int k = 0; k < 12; ++k)
+            top = fmax(top, s[k / 6][k % 6]);
+        for (int k = 0; k < 6; ++k)
+            if (s[0][k] > RANK_TOLERANCE * top)
+                weakest = fmin(weakest, s[0][k]);
+        if (!isfinite(weakest)) {  /* none kept: the sixth largest of the 12 */
+            for (int k = 0; k < 12; ++k)
+                sorted[k] = s[k / 6][k % 6];
+            for (int a = 0; a < 6; ++a)
+                for (int k = a + 1; k < 12; ++k)
+                    if (sorted[k] > sorted[a]) {
+                        const double swap = sorted[a];
+                        sorted[a] = sorted[k], sorted[k] = swap;
+                    }
+            weakest = sorted[5];
+        }
+        epsilon = -epsilon * (weakest > 0.0 ? weakest : DBL_MIN);
+    }
+    double largest = epsilon;
+    for (int b = 0; b < 2; ++b)
+        for (int k = 0; k < 6; ++k)
             if (s[b][k] > largest)
                 largest = s[b][k];
-        }
-    }
     /* the tolerance is at most half of epsilon (information.py, _floor_singular_values) */
     const double threshold = epsilon - fmin(tolerance * largest, 0.5 * epsilon);
     double parity[12][12] = {{0.0}};
