@@ -19,5 +19,6 @@ TTS_RUNS = (  # (solver, initial estimate)
     ("gtsam-gn", "file"),
     ("gtsam-lm", "file"),
     ("gtsam-lm", "chordal"),
+    ("gtsam-lm", "InitializePose3"),  # what GTSAM users run: its own chordal initialisation, then LM
 )
 GAUGE_PRIOR_SIGMA = 1e-6

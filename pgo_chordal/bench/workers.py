@@ -213,8 +213,17 @@ def _worker_gtsam(spec: dict) -> dict:
 
     algorithm = spec["solver"].rsplit("-", 1)[1]
     graph = read_g2o(spec["path"])
-    R0, t0, init_seconds = _initial_estimate(graph, spec.get("init", "file"))
-    factors, values = gtsam_problem(graph, R0, t0)
+    if spec.get("init") == "InitializePose3":  # GTSAM's own chordal initialisation, timed as its part
+        factors, values = gtsam_problem(graph, graph.rotations, graph.translations)
+        import gtsam
+
+        a = time.perf_counter()
+        values = gtsam.InitializePose3.initialize(factors)
+        init_seconds = time.perf_counter() - a
+        R0, t0 = gtsam_poses(values, graph.num_vertices)
+    else:
+        R0, t0, init_seconds = _initial_estimate(graph, spec.get("init", "file"))
+        factors, values = gtsam_problem(graph, R0, t0)
     rss_before = _rss_mib()
     result = {"rss_before_mib": rss_before}
     if spec.get("check_poses"):

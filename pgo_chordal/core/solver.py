@@ -35,7 +35,6 @@ Stopping: ``max_iterations``, relative change of the optimised chi2 below
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import sys
 import time
 from collections.abc import Callable
@@ -82,7 +81,9 @@ def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 256 
         _ALLOCATOR_TUNED = False
         if sys.platform.startswith("linux"):
             try:
-                libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+                # glibc by its soname: ctypes.util.find_library runs ldconfig in a subprocess, which can fail
+                # (seen on a loaded machine: the node died at start in its output parsing)
+                libc = ctypes.CDLL("libc.so.6")
                 _ALLOCATOR_TUNED = bool(libc.mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold))
                                         and libc.mallopt(_M_TRIM_THRESHOLD, int(trim_threshold)))
             except (OSError, AttributeError):

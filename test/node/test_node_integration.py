@@ -144,9 +144,11 @@ def test_node_exits_cleanly_and_took_every_message(sample_run):
 
 
 def test_published_path_halves_the_odometry_error(sample_run):
-    path = sample_run["paths"][-1]
-    keyframes = counts(sample_run["diagnostics"], "keyframes")
+    path = sample_run["paths"][-1]  # after ~/optimize, which sealed the keyframes still pending at the end
+    keyframes = counts(sample_run["after_services"], "keyframes")
     assert len(path.poses) == keyframes == sample_run["summary"]["keyframes"] > 1000
+    # seal_delay_s (1 s) of 20 Hz odometry at 0.3 m a keyframe: a few were pending when the input ended
+    assert 0 < keyframes - counts(sample_run["diagnostics"], "keyframes") <= 5
     assert path.header.frame_id == "map" and all(p.header.frame_id == "map" for p in path.poses)
     stamps, R, t = path_arrays(path)
     assert np.all(np.diff(stamps) > 0)
