@@ -949,16 +949,20 @@ def main(args: list[str] | None = None) -> int:
     Exit status 0; 2 with one line ``pgo_node: invalid parameter NAME: reason`` (or ``pgo_node: cannot start:
     ...``) when it cannot start. A callback that raises is logged (rate-limited) and the executor goes on.
     """
-    node = _start(args)
-    if isinstance(node, int):
-        return node
-    keep_freed_memory()  # a long-lived process re-optimising the same sizes: keep the freed blocks
+    # the handlers first: a SIGINT while the node starts (it logs "listening on" from its constructor) must
+    # end it cleanly, not as a KeyboardInterrupt wherever the start happens to be
+    stop = threading.Event()
 
     def request_shutdown(signum, frame) -> None:
-        node.shutdown_requested.set()
+        stop.set()
 
     signal.signal(signal.SIGINT, request_shutdown)
     signal.signal(signal.SIGTERM, request_shutdown)
+    node = _start(args)
+    if isinstance(node, int):
+        return node
+    node.shutdown_requested = stop
+    keep_freed_memory()  # a long-lived process re-optimising the same sizes: keep the freed blocks
     parent = os.environ.get(PARENT_PID_VARIABLE, "")
     executor = SingleThreadedExecutor()
     executor.add_node(node)

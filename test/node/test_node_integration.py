@@ -495,7 +495,10 @@ def test_a_g2o_file_played_through_the_node_ends_at_optimize_s_chi2_with_every_v
     default epsilon), to 1e-6 relative, with all 1661 vertices."""
     from conftest import dataset_path
 
-    env = {**ros_env, "PYTHONPATH": str(REPO)}
+    # a domain of its own: the module's live node (also named pgo_chordal) is still running on DOMAIN_ID, and a
+    # replay talking to two nodes of one name paces itself by the wrong one's counters
+    domain = str(100 + (os.getpid() + 25) % 100)
+    env = {**ros_env, "ROS_DOMAIN_ID": domain, "PYTHONPATH": str(REPO)}
     source = dataset_path("parking-garage")
     bag = tmp_path / "garage.mcap"
     made = subprocess.run([sys.executable, "-m", "pgo_chordal.cli", "g2o-to-bag", str(source), str(bag)], env=env,
