@@ -6,7 +6,7 @@ its 50), metres and tens of degrees off with a normal covariance. Both are fed m
 message (read and converted by ``msg_adapters``) to :class:`PoseGraphBackend` with the node's
 defaults, optimising whenever a run is due, as the node does. Truth: the bags' /ground_truth.
 
-Measured (node defaults: chordal GN, DCS + gate, epsilon 1e-6): ATE 0.200 m clean, 0.200 m
+Measured (node defaults: chordal GN, DCS + gate, the relative epsilon): ATE 0.200 m clean, 0.200 m
 with the wrong closures (exactly the 5 rejected), 4.8 m with robust_kernel "none" and no gate.
 """
 
