@@ -21,6 +21,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from doc_tables import replace_between  # noqa: E402
+
 from pgo_chordal.core.graph import PoseGraph  # noqa: E402
 from pgo_chordal.core.information import DEFAULT_EPSILON, RelativeEpsilon  # noqa: E402
 from pgo_chordal.core.initialization import chordal_initialization  # noqa: E402
@@ -113,9 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     if args.markdown:
-        text = args.markdown.read_text()
-        begin, end = text.index(MARKER_BEGIN) + len(MARKER_BEGIN), text.index(MARKER_END)
-        args.markdown.write_text(text[:begin] + "\n\n" + table + "\n" + text[end:])
+        replace_between(args.markdown, MARKER_BEGIN, MARKER_END, table)
     return 0
 
 

@@ -32,6 +32,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from doc_tables import replace_between  # noqa: E402
+
 from msg_adapters.bag import BagWriter  # noqa: E402
 from msg_adapters.loop_closure import loop_closure_message  # noqa: E402
 from msg_adapters.odometry import odometry_message  # noqa: E402
@@ -355,9 +357,7 @@ def main(argv: list[str] | None = None) -> int:
     table = markdown(rows)
     print(table)
     if args.markdown:
-        text = args.markdown.read_text()
-        begin, end = text.index(MARKER_BEGIN) + len(MARKER_BEGIN), text.index(MARKER_END)
-        args.markdown.write_text(text[:begin] + "\n\n" + table + "\n" + text[end:])
+        replace_between(args.markdown, MARKER_BEGIN, MARKER_END, table)
     return 0
 
 
