@@ -16,7 +16,10 @@ after the other, so peak memory is the child's own ``ru_maxrss`` and nothing is 
   ``chordal-then-standard`` starts from the chordal initialisation, whose time is reported
   separately and included in its figure; GTSAM LM is also run from that same estimate, computed
   and timed the same way in its own worker, so both figures include it. The ratio "after the
-  initialisation" leaves it out of both.
+  initialisation" leaves it out of both. Before the timed run every worker runs the same spec once,
+  untimed, on a 4-pose loop (:func:`pgo_chordal.bench.workers._warm_up`), so no figure holds a
+  library's one-time start-up in the process (MKL loading its CPU-specific kernels on the first
+  PARDISO call, about 10 ms; GTSAM's first ``InitializePose3``).
 
 GTSAM's factor graph is built from our :class:`PoseGraph`: ``BetweenFactorPose3`` with the
 6x6 information re-ordered from g2o's ``(t, q_v)`` to GTSAM's tangent ``(omega, rho)`` with

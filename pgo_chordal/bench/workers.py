@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import resource
 import statistics
+import tempfile
 import time
 
 import numpy as np
@@ -23,6 +24,14 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
 
+# a square driven once round, its loop closed, the estimate off by a tenth: the warm-up's graph
+_INFORMATION = "1 0 0 0 0 0 1 0 0 0 0 1 0 0 0 1 0 0 1 0 1"
+WARM_UP_G2O = "".join(
+    [f"VERTEX_SE3:QUAT {k} {x} {y} 0 0 0 0 1\n" for k, (x, y) in enumerate([(0, 0), (1.1, 0), (1, 0.9), (0.1, 1)])]
+    + [f"EDGE_SE3:QUAT {i} {(i + 1) % 4} 1 0 0 0 0 0.7071067811865476 0.7071067811865476 {_INFORMATION}\n"
+       for i in range(4)])
+
+
 def run_worker(spec: dict) -> dict:
     from pgo_chordal.core.solver import keep_freed_memory
 
@@ -30,9 +39,25 @@ def run_worker(spec: dict) -> dict:
     solver = spec["solver"]
     library = solver.split("-")[0]
     runner = {"ours": _worker_ours, "g2o": _worker_g2o, "gtsam": _worker_gtsam}[library]
+    if spec["mode"] == "tts":
+        _warm_up(runner, spec)
     result = runner(spec)
     result["peak_rss_mib"] = _peak_rss_mib()
     return result
+
+
+def _warm_up(runner, spec: dict) -> None:
+    """Run ``spec`` once on a 4-pose loop, untimed: no time-to-solution holds a library's one-time start-up.
+
+    The first call into a library pays for what a process does once (MKL loads its CPU-specific kernels on
+    the first PARDISO call, about 10 ms; GTSAM's first InitializePose3 is a few ms slower than the next),
+    a cost of the process, like the import, not of the problem; every solver's worker does the same.
+    """
+    with tempfile.TemporaryDirectory() as directory:
+        path = os.path.join(directory, "warm-up.g2o")
+        with open(path, "w") as f:
+            f.write(WARM_UP_G2O)
+        runner({**spec, "path": path, "iterations": 2})
 
 
 def _initial_estimate(graph, init: str):

@@ -177,42 +177,59 @@ def odometry_initialization(graph: PoseGraph) -> tuple[np.ndarray, np.ndarray]:
 _I3 = np.eye(3)
 
 
-def _block_dofs(vertices: np.ndarray) -> np.ndarray:
-    """Rows of the 3-per-vertex unknowns of ``vertices`` in a ``(3N, .)`` system."""
-    return (3 * vertices[:, None] + np.arange(3)).ravel()
+class _BlockLaplacianSystem:
+    """The free-vertex part of a symmetric ``3N x 3N`` system summed from per-edge 3x3 blocks.
 
-
-def _block_laplacian(n: int, ei: np.ndarray, ej: np.ndarray, block_ii: np.ndarray,
-                     block_jj: np.ndarray, block_ij: np.ndarray) -> sp.csc_matrix:
-    """Symmetric ``(3n, 3n)`` matrix summing per-edge 3x3 blocks (``H_ji = H_ij^T``)."""
-    a = np.concatenate([ei, ej, ei, ej])
-    b = np.concatenate([ei, ej, ej, ei])
-    values = np.concatenate([block_ii, block_jj, block_ij, np.swapaxes(block_ij, -1, -2)])
-    rows = np.broadcast_to(3 * a[:, None, None] + np.arange(3)[None, :, None], values.shape)
-    cols = np.broadcast_to(3 * b[:, None, None] + np.arange(3)[None, None, :], values.shape)
-    return sp.coo_matrix((values.ravel(), (rows.ravel(), cols.ravel())),
-                         shape=(3 * n, 3 * n)).tocsc()
-
-
-def _solve_with_known(H: sp.csc_matrix, rhs: np.ndarray, unknown: np.ndarray, known: np.ndarray,
-                      known_values: np.ndarray, what: str) -> np.ndarray:
-    """Solve the SPD system ``H x = rhs`` for the blocks of ``unknown``, the blocks of ``known`` held.
-
-    ``rhs`` and ``known_values`` have one column per right-hand side. Returns the unknown blocks'
-    values, shape ``(3 * unknown.size, columns)``. Uses the package's sparse Cholesky
-    (:mod:`pgo_chordal.core.linear_solver`, CHOLMOD when available).
+    Both stages of the chordal initialisation solve a system of this shape on the same graph (an edge
+    ``i -> j`` adds ``A`` to ``H_ii``, ``B`` to ``H_jj``, ``C`` to ``H_ij`` and ``C^T`` to ``H_ji``), so the
+    lower-triangular CSC pattern, the scatter of the edges' blocks onto its values and the sparse Cholesky's
+    analysis are made once for both; each stage only sums its values and factorises. The vertices that are
+    not free are held at given values: their blocks move to the right-hand side.
     """
-    free, held = _block_dofs(unknown), _block_dofs(known)
-    reduced_rhs = rhs[free] - H[free][:, held] @ known_values
-    lower = sp.tril(H[free][:, free]).tocsc()
-    lower.sort_indices()
-    solver = make_solver("auto", lower.shape[0], lower.indices, lower.indptr)
-    try:
-        solver.factorize(lower.data)
-    except NotPositiveDefiniteError as exc:
-        raise GraphError(f"chordal initialisation: the {what} system is singular "
-                         f"(edges without information?): {exc}") from None
-    return np.stack([solver.solve(column) for column in reduced_rhs.T], axis=1)
+
+    def __init__(self, num_vertices: int, edge_i: np.ndarray, edge_j: np.ndarray, free: np.ndarray) -> None:
+        index = np.full(num_vertices, -1, dtype=np.int64)
+        index[free] = np.arange(free.size)
+        self.dim = 3 * free.size
+        self._free = free
+        self._a, self._b = index[edge_i], index[edge_j]
+        self._a_held = (self._a < 0) & (self._b >= 0)  # edges from a held vertex into a free one
+        self._b_held = (self._b < 0) & (self._a >= 0)
+        self._edge_i, self._edge_j = edge_i, edge_j
+        # scalar (row, col) of every entry of the four blocks of every edge: (4, M, 3, 3), in the order
+        # A = (a, a), B = (b, b), C = (a, b), C^T = (b, a)
+        row_block = np.stack([self._a, self._b, self._a, self._b])
+        col_block = np.stack([self._a, self._b, self._b, self._a])
+        rows = 3 * row_block[:, :, None, None] + np.arange(3)[:, None]
+        cols = 3 * col_block[:, :, None, None] + np.arange(3)[None, :]
+        kept = (row_block >= 0)[:, :, None, None] & (col_block >= 0)[:, :, None, None] & (rows >= cols)
+        self._kept = kept.ravel()
+        keys = (cols * max(self.dim, 1) + rows).ravel()[self._kept]
+        unique_keys, self._target = np.unique(keys, return_inverse=True)
+        self.rows = unique_keys % max(self.dim, 1)
+        self.indptr = np.searchsorted(unique_keys // max(self.dim, 1), np.arange(self.dim + 1))
+        self._solver = make_solver("auto", self.dim, self.rows, self.indptr)
+
+    def solve(self, block_a: np.ndarray, block_b: np.ndarray, block_c: np.ndarray, rhs: np.ndarray,
+              held: np.ndarray, what: str) -> np.ndarray:
+        """Solve for the free vertices with the others at ``held`` (``(N, 3, k)``); ``rhs`` is ``(N, 3, k)``.
+
+        Returns the free vertices' values, ``(F, 3, k)``.
+        """
+        blocks = np.stack([block_a, block_b, block_c, np.swapaxes(block_c, -1, -2)]).reshape(-1)
+        values = np.bincount(self._target, weights=blocks[self._kept], minlength=self.rows.size)
+        reduced = rhs[self._free].copy()
+        # a held vertex's block times its value moves to the right-hand side of the free one it joins
+        np.add.at(reduced, self._b[self._a_held],
+                  -np.swapaxes(block_c[self._a_held], -1, -2) @ held[self._edge_i[self._a_held]])
+        np.add.at(reduced, self._a[self._b_held], -block_c[self._b_held] @ held[self._edge_j[self._b_held]])
+        try:
+            self._solver.factorize(values)
+        except NotPositiveDefiniteError as exc:
+            raise GraphError(f"chordal initialisation: the {what} system is singular "
+                             f"(edges without information?): {exc}") from None
+        solution = self._solver.solve_columns(reduced.reshape(self.dim, -1))
+        return solution.reshape(-1, 3, rhs.shape[-1])
 
 
 def _vertices_joined_to_gauge(graph: PoseGraph, gauge: np.ndarray) -> np.ndarray:
@@ -267,24 +284,22 @@ def chordal_initialization(graph: PoseGraph) -> tuple[np.ndarray, np.ndarray]:
     ei, ej = graph.edge_i, graph.edge_j
     ZR, Zt, information = graph.measurement_rotations, graph.measurement_translations, graph.information
 
+    system = _BlockLaplacianSystem(n, ei, ej, free)
+
     # Stage 1: cost sum_e w ||Y_j - Z^T Y_i||^2 -> H_ii = H_jj = w I, H_ij = -w Z.
     w = chordal_rotation_weights(information)[:, None, None]
     weighted_identity = w * _I3
-    H_rot = _block_laplacian(n, ei, ej, weighted_identity, weighted_identity, -w * ZR)
-    Y_known = np.swapaxes(R[gauge], -1, -2).reshape(-1, 3)
-    Y_free = _solve_with_known(H_rot, np.zeros((3 * n, 3)), free, gauge, Y_known, "rotation")
-    R[free] = se3.project_to_so3(np.swapaxes(Y_free.reshape(-1, 3, 3), -1, -2))
+    Y = np.swapaxes(R, -1, -2)
+    Y_free = system.solve(weighted_identity, weighted_identity, -w * ZR, np.zeros((n, 3, 3)), Y, "rotation")
+    R[free] = se3.project_to_so3(np.swapaxes(Y_free, -1, -2))
 
     # Stage 2: cost sum_e r^T W r, r = t_j - t_i - d, d = R_i Z_t, W = R_i Omega_tt R_i^T.
     Ri = R[ei]
     d = np.einsum("mab,mb->ma", Ri, Zt)
     W = Ri @ information[:, :3, :3] @ np.swapaxes(Ri, -1, -2)
-    H_trans = _block_laplacian(n, ei, ej, W, W, -W)
     Wd = np.einsum("mab,mb->ma", W, d)
     rhs = np.zeros((n, 3))
     np.add.at(rhs, ei, -Wd)
     np.add.at(rhs, ej, Wd)
-    t_free = _solve_with_known(H_trans, rhs.reshape(-1, 1), free, gauge, t[gauge].reshape(-1, 1),
-                               "translation")
-    t[free] = t_free.reshape(-1, 3)
+    t[free] = system.solve(W, W, -W, rhs[:, :, None], t[:, :, None], "translation")[:, :, 0]
     return R, t

@@ -122,6 +122,10 @@ class SparseSPDSolver:
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
+    def solve_columns(self, rhs: np.ndarray) -> np.ndarray:
+        """Solve for every column of the ``(n, k)`` ``rhs`` with the current factor."""
+        return np.stack([self.solve(column) for column in np.asarray(rhs, dtype=float).T], axis=1)
+
     def factor_nonzeros(self) -> int | None:
         """Non-zeros of the Cholesky factor ``L`` after a factorisation (None: not known)."""
         return None
@@ -268,14 +272,14 @@ class PardisoSolver(SparseSPDSolver):
         self._analysed = False
         self._factorized = False
 
-    def _call(self, phase: int, values: np.ndarray, rhs: np.ndarray, out: np.ndarray) -> int:
+    def _call(self, phase: int, values: np.ndarray, rhs: np.ndarray, out: np.ndarray, columns: int = 1) -> int:
         error = ctypes.c_int32(0)
         self._pardiso(self._pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)),
                       ctypes.byref(ctypes.c_int32(1)), ctypes.byref(ctypes.c_int32(1)),
                       ctypes.byref(ctypes.c_int32(self._MTYPE_SPD)), ctypes.byref(ctypes.c_int32(phase)),
                       ctypes.byref(ctypes.c_int32(self.n)), values.ctypes.data_as(_DOUBLE_P),
                       self._ia.ctypes.data_as(_INT32_P), self._ja.ctypes.data_as(_INT32_P),
-                      self._perm.ctypes.data_as(_INT32_P), ctypes.byref(ctypes.c_int32(1)),
+                      self._perm.ctypes.data_as(_INT32_P), ctypes.byref(ctypes.c_int32(columns)),
                       self._iparm.ctypes.data_as(_INT32_P), ctypes.byref(ctypes.c_int32(0)),
                       rhs.ctypes.data_as(_DOUBLE_P), out.ctypes.data_as(_DOUBLE_P), ctypes.byref(error))
         return int(error.value)
@@ -305,6 +309,17 @@ class PardisoSolver(SparseSPDSolver):
         b = np.array(rhs, dtype=float)
         x = np.empty_like(b)
         code = self._call(33, self._values, b, x)
+        if code != 0:
+            raise ArithmeticError(f"PARDISO solve failed: {_PARDISO_ERRORS.get(code, code)}")
+        return x
+
+    def solve_columns(self, rhs: np.ndarray) -> np.ndarray:
+        # one call for all columns: PARDISO reads them column-major
+        if not self._factorized:
+            raise RuntimeError("solve() before a successful factorize()")
+        b = np.array(rhs, dtype=float, order="F")
+        x = np.empty_like(b, order="F")
+        code = self._call(33, self._values, b, x, columns=b.shape[1])
         if code != 0:
             raise ArithmeticError(f"PARDISO solve failed: {_PARDISO_ERRORS.get(code, code)}")
         return x

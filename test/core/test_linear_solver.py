@@ -74,6 +74,16 @@ def test_solves_match_dense_solve_across_refactorisations(backend, rng):
         np.testing.assert_allclose(solver.solve(rhs), np.linalg.solve(full, rhs), rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_solve_columns_matches_dense_solve_of_every_column(backend, rng):
+    n, rows, indptr, mask = random_spd_pattern(rng)
+    solver = make_solver(backend, n, rows, indptr)
+    full = spd_values(rng, n, mask)
+    rhs = rng.normal(size=(n, 3))
+    solver.factorize(csc_lower_values(full, rows, indptr))
+    np.testing.assert_allclose(solver.solve_columns(rhs), np.linalg.solve(full, rhs), rtol=1e-10, atol=1e-12)
+
+
 @pytest.mark.parametrize("ordering", ["minimum-degree", "metis", "metis-blocks"])
 def test_pardiso_solves_with_either_ordering(ordering, rng):
     """The ordering chosen by size ("auto": METIS from METIS_FROM_UNKNOWNS up) changes the work, not the answer."""
