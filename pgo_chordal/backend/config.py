@@ -17,6 +17,7 @@ import numpy as np
 from pgo_chordal.backend.parameters import check_fields, invalid, setting
 from pgo_chordal.core.consistency import DEFAULT_MAX_RATIO, DEFAULT_QUANTILE, GateOptions
 from pgo_chordal.core.errors import PgoError, SolverError
+from pgo_chordal.core.incremental import LocalOptions
 from pgo_chordal.core.information import DEFAULT_EPSILON, Epsilon, RelativeEpsilon
 from pgo_chordal.core.robust import KERNELS
 from pgo_chordal.core.solver import ALGORITHMS, ERRORS, SolverOptions
@@ -152,6 +153,14 @@ class BackendConfig:
     relative_epsilon: float = setting(
         DEFAULT_EPSILON.factor, "The relative floor's factor (used while epsilon is 0); the library's and "
         "pgo-chordal optimize's default too.", group=_SOLVER, above=0, maximum=1)
+    incremental: bool = setting(
+        True, "Optimise after a loop closure only where the optimum moved (pgo_chordal.core.incremental: the region "
+        "around the new edges, grown until the rest holds no more than incremental_tolerance of chi2 a vertex); "
+        "false: the whole graph every run. ~/optimize is always a whole-graph run.", group=_SOLVER)
+    incremental_tolerance: float = setting(
+        LocalOptions.relative_tolerance, "A vertex next to the optimised region joins it while moving it "
+        "alone would lower the chi2 by more than this times the whole graph's chi2.", group=_SOLVER, above=0,
+        maximum=1)
 
     # -- wrong loop closures (pgo_chordal.core.robust, pgo_chordal.core.consistency; §5.6)
     robust_kernel: str = setting(
@@ -187,6 +196,9 @@ class BackendConfig:
         return SolverOptions(error=self.error_function, algorithm=self.solver, max_iterations=self.max_iterations,
                              epsilon=self.epsilon_rule, robust_kernel=self.robust_kernel,
                              robust_delta=self.robust_delta or None)
+
+    def local_options(self) -> LocalOptions:
+        return LocalOptions(relative_tolerance=self.incremental_tolerance)
 
     def gate_options(self) -> GateOptions:
         return GateOptions(robust_kernel=self.robust_kernel, robust_delta=self.robust_delta or None,

@@ -30,6 +30,7 @@ from pgo_chordal.backend.keyframes import KeyframeGraph
 from pgo_chordal.core.consistency import GateResult, optimize_with_gate
 from pgo_chordal.core.errors import PgoError, Reason
 from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, PoseGraph
+from pgo_chordal.core.incremental import IncrementalOptimizer
 from pgo_chordal.core.solver import STATUS_FATAL, OptimizationResult, Optimizer
 
 __all__ = ["Jobs", "OptimizationJob"]
@@ -84,7 +85,12 @@ class Jobs:
         self.config = config
         self._counts = counts  # the back-end's event counters (statistics), shared
         self._loop_rejected = loop_closures_rejected
-        self._optimizer = Optimizer(config.solver_options())
+        self._optimizer = (IncrementalOptimizer(config.solver_options(), config.local_options()) if config.incremental
+                           else Optimizer(config.solver_options()))
+        # the mirror when a run was last applied: what changed since seeds the next incremental run
+        self._applied_vertices = 0
+        self._applied_edges = 0
+        self._applied_weights = np.zeros(0)
         self._solver_graph = PoseGraph()  # the optimiser's mirror: touched only while no job runs
         self._synced_weights_version = -1  # live graph's edge_weights_version last copied to the mirror
         self.edges_gated = 0  # edges [0, edges_gated) were offered to the consistency gate (or predate it)
@@ -136,11 +142,26 @@ class Jobs:
                 job.released = bridge_plan.release
                 job.rotations, job.translations = bridge_plan.rotations, bridge_plan.translations
                 self._solver_graph.set_edge_weight(job.released, 0.0)
+        if isinstance(self._optimizer, IncrementalOptimizer):
+            # a forced run (~/optimize, the end of the input) or the first after a restore: the whole graph
+            # (also when released bridges moved whole segments of the warm start)
+            whole = force or self._applied_vertices == 0 or job.released.size > 0
+            self._optimizer.changed(None if whole else self._seeds())
         self.loop_closures_pending = 0
         self._arrivals = []
         self.requested = False
         self.running = job
         return job
+
+    def _seeds(self) -> np.ndarray:
+        """The mirror's vertices whose edges changed since the last applied run: new keyframes, the endpoints of new
+        edges and of edges whose weight differs (the gate's, bridges', isolation's)."""
+        mirror = self._solver_graph
+        old = self._applied_edges
+        reweighted = np.flatnonzero(mirror.edge_weights[:old] != self._applied_weights[:old])
+        edges = np.concatenate([np.arange(old, mirror.num_edges), reweighted])
+        return np.concatenate([np.arange(self._applied_vertices, mirror.num_vertices),
+                               mirror.edge_i[edges], mirror.edge_j[edges]])
 
     def _sync_solver_graph(self, live: PoseGraph) -> None:
         """Append to the solver's graph what the live graph gained since the last run."""
@@ -245,6 +266,7 @@ class Jobs:
         isolated = job.isolated if usable else np.zeros(0, dtype=np.int64)
         if usable:
             keyframes.apply_estimate(result.rotations, result.translations)
+            self._applied_vertices, self._applied_edges = n, job.num_edges
             self._counts["optimizations"] += 1
             self._isolate(isolated, keyframes.graph)
             if job.released.size:
@@ -252,6 +274,7 @@ class Jobs:
                 self._synced_weights_version = keyframes.graph.edge_weights_version  # the mirror has them
                 self._counts["bridges_released"] += int(job.released.size)
             rejected = self._apply_gate(job, keyframes.graph)
+            self._applied_weights = keyframes.graph.edge_weights[:job.num_edges].copy()
         else:
             self._counts["optimizations_fatal"] += 1
             rejected = np.zeros(0, dtype=np.int64)
@@ -266,10 +289,19 @@ class Jobs:
             "loop_closures_rejected": int(rejected.size), "rejected_edges": rejected.tolist(),
             "edges_isolated": isolated.tolist(), "isolation": job.isolation,
             "bridges_released": job.released.tolist() if usable else [],
+            **self._local_record(),
             "wall_time": time.time(),
         }
         self.history.append(record)
         return record
+
+    def _local_record(self) -> dict:
+        """What the run optimised: the whole graph, or a region of it (incremental)."""
+        if not isinstance(self._optimizer, IncrementalOptimizer):
+            return {"local": False, "active_vertices": None}
+        last = self._optimizer.last
+        return {"local": not last.full, "active_vertices": None if last.full else last.active_vertices,
+                "local_rounds": last.rounds, "whole_because": last.why if last.full else ""}
 
     def _isolate(self, edges: np.ndarray, graph: PoseGraph) -> None:
         """After a usable retry: disable the edges it ran without (live graph) and count them; a loop closure among

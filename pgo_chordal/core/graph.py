@@ -79,13 +79,13 @@ class PoseGraph:
     @classmethod
     def from_arrays(cls, ids, rotations, translations, fixed, edge_from_ids, edge_to_ids,
                     measurement_rotations, measurement_translations, information,
-                    kinds=None) -> PoseGraph:
+                    kinds=None, weights=None) -> PoseGraph:
         """Build a whole graph at once from arrays (no per-vertex / per-edge Python work).
 
         ``ids (N,)``, ``rotations (N,3,3)``, ``translations (N,3)``, ``fixed (N,)``;
         edges refer to vertices by *id* (``edge_from_ids``, ``edge_to_ids`` of shape ``(M,)``),
         ``measurement_rotations (M,3,3)``, ``measurement_translations (M,3)``,
-        ``information (M,6,6)``, ``kinds (M,)`` (default :data:`EDGE_KIND_OTHER`).
+        ``information (M,6,6)``, ``kinds (M,)`` (default :data:`EDGE_KIND_OTHER`), ``weights (M,)`` (default 1).
         Vertex and edge order is the order of the arrays. The result is the graph that the
         same sequence of :meth:`add_vertex` / :meth:`add_edge` calls would produce, and the
         same :class:`GraphError` conditions are checked (duplicate ids, unknown ids, self loops).
@@ -136,7 +136,9 @@ class PoseGraph:
         g._R, g._t, g._fixed = R, t, fixed_arr
         g._ei, g._ej = ei.astype(np.int64), ej.astype(np.int64)
         g._ZR, g._Zt, g._info, g._kind = ZR, Zt, info, kind
-        g._weight = np.ones(m)
+        g._weight = np.ones(m) if weights is None else np.array(weights, dtype=float).reshape(m)
+        if not np.all(np.isfinite(g._weight) & (g._weight >= 0.0)):
+            raise GraphError("from_arrays: edge weights must be finite numbers >= 0")
         g.topology_version = n + m  # what n add_vertex + m add_edge calls would give
         return g
 

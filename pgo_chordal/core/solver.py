@@ -368,6 +368,7 @@ class Optimizer:
         self._linear_solver = None
         self._info12_key = None
         self._info12 = np.zeros((0, 12, 12))
+        self._given_info12: np.ndarray | None = None
 
     @property
     def options(self) -> SolverOptions:
@@ -429,17 +430,63 @@ class Optimizer:
         with np.errstate(all="ignore"):
             return problem.irls_weights(problem.evaluate(R, t))
 
+    def chi2(self, graph: PoseGraph, rotations: np.ndarray, translations: np.ndarray, *,
+             options: SolverOptions | None = None, information_12d: np.ndarray | None = None) -> tuple[float, float]:
+        """``(standard chi2, optimised error's chi2)`` at an estimate, as a run reports them (weights, kernel)."""
+        problem = self._problem(graph, self._resolved(options), information_12d)
+        with np.errstate(all="ignore"):
+            state = problem.evaluate(np.asarray(rotations, dtype=float), np.asarray(translations, dtype=float))
+            return float(problem.state_standard_chi2(state)), float(state.error_chi2)
+
+    def _problem(self, graph: PoseGraph, opts: SolverOptions, information_12d: np.ndarray | None):
+        """The robust-wrapped problem of the error a run ends with (``chordal-then-standard``: the standard one)."""
+        error = "standard" if opts.error == "chordal-then-standard" else opts.error
+        if error == "chordal":
+            information = (information_12d if information_12d is not None
+                           else self.information_12d(graph, opts.epsilon))
+        else:
+            information = graph.information
+        return robust_problem(_Problem(error, graph, information, opts.g2o_compatible), graph, opts.robust_kernel,
+                              opts.robust_delta, opts.robust_edges)
+
+    def vertex_decrements(self, graph: PoseGraph, rotations: np.ndarray, translations: np.ndarray, *,
+                          options: SolverOptions | None = None,
+                          information_12d: np.ndarray | None = None) -> np.ndarray:
+        """``(N,)`` for each vertex not held: how much the optimised chi2 would drop if it alone moved.
+
+        The Gauss-Newton decrement of the vertex's own block with the others held, ``g_v^T D_v^-1 g_v``, where
+        ``D_v`` is the diagonal of its 6x6 block of ``H`` (Jacobi: no factorisation); 0 for held vertices. It is
+        zero at a stationary point, and a chi2 (dimensionless): :mod:`pgo_chordal.core.incremental` compares it
+        with an absolute tolerance to decide where the estimate is not yet at the optimum.
+        """
+        problem = self._problem(graph, self._resolved(options), information_12d)
+        pattern = NormalEquationsPattern(graph.num_vertices, graph.edge_i, graph.edge_j, graph.gauge_indices())
+        decrement = np.zeros(graph.num_vertices)
+        if pattern.dim == 0:
+            return decrement
+        R, t = np.asarray(rotations, dtype=float), np.asarray(translations, dtype=float)
+        with np.errstate(all="ignore"):
+            H_values, gradient = problem.linear_system_at(problem.evaluate(R, t), pattern)
+            diagonal = H_values[pattern.diagonal_positions]
+            per_dof = np.where(diagonal > 0, gradient ** 2 / np.where(diagonal > 0, diagonal, 1.0), np.inf)
+        decrement[pattern.free_vertices] = per_dof.reshape(-1, 6).sum(axis=1)
+        return decrement
+
     # ------------------------------------------------------------------- runs
     def optimize(self, graph: PoseGraph, rotations: np.ndarray | None = None,
                  translations: np.ndarray | None = None,
                  callback: Callable[[IterationRecord], None] | None = None, *,
-                 options: SolverOptions | None = None) -> OptimizationResult:
+                 options: SolverOptions | None = None,
+                 information_12d: np.ndarray | None = None) -> OptimizationResult:
         """Optimise from the graph's poses (or the given ones) with ``options`` (default: :attr:`options`).
 
         The graph is not modified, nor is the optimizer's own options: one optimizer (and its caches) serves
-        runs with different options, as the consistency gate's stages do.
+        runs with different options, as the consistency gate's stages do. ``information_12d``: the graph's
+        projected information under the options' epsilon when the caller has it (a sub-graph's rows of its
+        graph's, :mod:`pgo_chordal.core.incremental`), instead of projecting (and caching) it here.
         """
         opts = self._resolved(options)
+        self._given_info12 = information_12d
         R = np.array(graph.rotations if rotations is None else rotations, dtype=float)
         t = np.array(graph.translations if translations is None else translations, dtype=float)
         if opts.error == "chordal-then-standard":
@@ -471,8 +518,11 @@ class Optimizer:
         try:
             if self.error_module is not None:
                 information = self.error_module.information(graph, opts.epsilon)
+            elif error == "chordal":
+                information = (self._given_info12 if self._given_info12 is not None
+                               else self.information_12d(graph, opts.epsilon))
             else:
-                information = self.information_12d(graph, opts.epsilon) if error == "chordal" else graph.information
+                information = graph.information
         except (np.linalg.LinAlgError, PgoError) as exc:
             # a non-finite or degenerate edge cannot be projected: a numerical failure like any other
             result.suspect_edges = suspect_edges(graph.information)
