@@ -119,6 +119,13 @@ pgo_chordal:
     epsilon: 0.0
     # The relative floor's factor (while epsilon is 0); the library's and pgo-chordal optimize's default too.
     relative_epsilon: 1.0
+    # Optimise after a loop closure only the region its new edges moved (docs/design.md §5.11): grown while a
+    # vertex next to it would lower the chi2 by more than incremental_tolerance x chi2; false: the whole graph.
+    # ~/optimize (and the end of a replay) is always a whole-graph run.
+    incremental: true
+    # A vertex next to the optimised region joins it while moving it alone would lower the chi2 by more than
+    # this times the whole graph's chi2.
+    incremental_tolerance: 1.0e-07
 
     # --- wrong loop closures ----------------------------------------------------------------
     # Robust kernel on the loop closures: dcs (dynamic covariance scaling) | huber | cauchy | none.

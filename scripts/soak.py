@@ -119,7 +119,9 @@ class NodeMonitor:
             record = {"wall_s": now, "sequence": int(values.get("sequence", -1)),
                       "seconds": float(values.get("seconds", "nan")), "keyframes": int(values.get("keyframes", 0)),
                       "edges": int(values.get("edges", 0)), "iterations": int(values.get("iterations", 0)),
-                      "status": values.get("status", ""), "latency_ms": latencies}
+                      "status": values.get("status", ""), "latency_ms": latencies,
+                      "final_chi2": float(values.get("final_chi2", "nan")), "local": values.get("local", ""),
+                      "active_vertices": values.get("active_vertices", "")}
             with self._lock:
                 self.optimizations.append(record)
 

@@ -154,9 +154,9 @@ class BackendConfig:
         DEFAULT_EPSILON.factor, "The relative floor's factor (used while epsilon is 0); the library's and "
         "pgo-chordal optimize's default too.", group=_SOLVER, above=0, maximum=1)
     incremental: bool = setting(
-        True, "Optimise after a loop closure only where the optimum moved (pgo_chordal.core.incremental: the region "
-        "around the new edges, grown until the rest holds no more than incremental_tolerance of chi2 a vertex); "
-        "false: the whole graph every run. ~/optimize is always a whole-graph run.", group=_SOLVER)
+        True, "Optimise after a loop closure only the region its edges moved (pgo_chordal.core.incremental: around "
+        "the new edges, grown while a vertex next to it holds back more than incremental_tolerance x chi2); false: "
+        "the whole graph every run. ~/optimize is always a whole-graph run.", group=_SOLVER)
     incremental_tolerance: float = setting(
         LocalOptions.relative_tolerance, "A vertex next to the optimised region joins it while moving it "
         "alone would lower the chi2 by more than this times the whole graph's chi2.", group=_SOLVER, above=0,

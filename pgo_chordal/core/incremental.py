@@ -1,34 +1,34 @@
 """Incremental optimisation: after a change to a graph at its optimum, solve only where the optimum moved.
 
 A loop closure (or a few new keyframes) changes the optimum of a large pose graph mostly near the
-vertices it touches: the rest of the map is held by many earlier measurements and moves by less
-than the noise. :class:`IncrementalOptimizer` finds that region and optimises it alone, the rest
-held, instead of the whole graph:
+vertices it touches: the rest of the map is held by many earlier measurements. :class:`IncrementalOptimizer`
+optimises a region around the change, the rest held, instead of the whole graph:
 
-1. **Active set.** The *seeds* (the vertices whose edges changed since the estimate was at the
-   optimum: new keyframes, endpoints of new edges and of edges whose weight changed) and the vertices
-   within :attr:`LocalOptions.hops` edges of them.
-2. **Local solve.** The sub-graph of every edge touching the active set, with the vertices it reaches
-   outside the set (the *boundary*) held, optimised to convergence with the same error, options and
-   projected information (rows of the whole graph's, so nothing is projected twice).
+1. **Region.** The *seeds* (the vertices whose edges changed since the estimate was at the optimum: new
+   keyframes, endpoints of new edges and of edges whose weight changed) and the vertices within ``r`` edges
+   of them; ``r`` is half the previous run's reach (consecutive loop closures revisit alike places), at
+   least :attr:`LocalOptions.hops`.
+2. **Local solve.** The sub-graph of every edge touching the region, the vertices it reaches outside the
+   region (the *boundary*) held, optimised to convergence with the same error, options and projected
+   information (rows of the whole graph's, so nothing is projected twice).
 3. **Boundary test.** The Gauss-Newton decrement of each boundary vertex over *all* its edges
-   (:meth:`~pgo_chordal.core.solver.Optimizer.vertex_decrements`: the chi2 it would still give up if
-   it moved alone). Vertices above :attr:`LocalOptions.relative_decrement_tolerance` times the
-   whole graph's chi2 join the active set with their neighbours (within ``hops * 2^(round-1)``
-   edges), and 2-3 repeat; none above: done.
+   (:meth:`~pgo_chordal.core.solver.Optimizer.vertex_decrements`: the chi2 it would give up moving alone).
+   Vertices above :attr:`LocalOptions.relative_tolerance` times the whole graph's chi2 join the region with
+   their neighbours as far again as the region reached, and 2-3 repeat; none above: done. Boundary vertices
+   left above :attr:`LocalOptions.carry_fraction` of the tolerance seed the next run.
 
-The fixed point is the whole graph's: inside the set the gradient is zero (converged solve), on the
-boundary each vertex's decrement is below the tolerance, and beyond it nothing changed since the
-estimate was at the optimum. The region and so the cost depend on what the change moved, not on the
-graph's size (an Ω(M) pass remains: masks over the edges and the whole graph's chi2, a few ms at
-50 000 keyframes). When the set grows over :attr:`LocalOptions.full_fraction` of the vertices, or
-after :attr:`LocalOptions.max_rounds` rounds, or when a local solve fails, the whole graph is
-optimised as :class:`~pgo_chordal.core.solver.Optimizer` does.
+Only the region's vertices move, and every edge touching them is in its sub-graph, so the whole graph's
+chi2 after the run is the one before plus the sub-graph's change. The work is the region's (plus a few
+O(edges) array passes: masks, the adjacency, the whole graph's chi2 at the start), not the graph's. A region
+over :attr:`LocalOptions.full_fraction` of the vertices, :attr:`LocalOptions.max_rounds` rounds, or a
+failed local solve make it a whole-graph run, as :class:`~pgo_chordal.core.solver.Optimizer` does.
 
-This is the primal counterpart of iSAM2's fluid relinearisation (Kaess et al. 2012: re-eliminate only
-the cliques whose variables moved more than a threshold): the test is on the cost's gradient where
-the solve stopped, not on the step, and each local solve is a fresh sparse Cholesky of the active
-set (no Bayes tree is kept). docs/design.md §5.7 gives the measurements.
+The single-vertex decrement underestimates what moving a long stretch together would give (the stiff
+low-frequency modes of a chain), so the estimate after a local run is near the batch optimum, not at it
+(docs/design.md §5.11 gives the figures); a whole-graph run returns it there. This is the primal
+counterpart of iSAM2's fluid relinearisation (Kaess et al. 2012: re-eliminate only the cliques whose
+variables moved more than a threshold), with a fresh sparse Cholesky of the region each round instead of
+a Bayes tree.
 """
 
 from __future__ import annotations
@@ -178,6 +178,7 @@ class IncrementalOptimizer:
         tolerance = self.local.relative_tolerance * start[1]
         iterations, backend, status, message = [], "", STATUS_CONVERGED, ""
         carried = np.zeros(0, dtype=np.int64)
+        change = [0.0, 0.0]  # of the whole graph's standard and optimised chi2
         while True:
             if run.rounds >= self.local.max_rounds:
                 return self._whole(graph, R, t, callback, opts, f"{self.local.max_rounds} rounds", run)
@@ -193,6 +194,10 @@ class IncrementalOptimizer:
                 return self._whole(graph, R, t, callback, opts, f"local solve failed: {result.message}", run)
             backend, status, message = result.backend, result.status, result.message
             iterations += result.iterations
+            # only the region's vertices moved, and every edge touching them is in the sub-graph: the whole graph's
+            # chi2 changed by as much as the sub-graph's
+            change[0] += result.final_chi2 - result.initial_chi2
+            change[1] += result.final_error_chi2 - result.initial_error_chi2
             moved = sub.vertices[sub.free]
             R[moved], t[moved] = result.rotations[sub.free], result.translations[sub.free]
             run.rounds += 1
@@ -215,9 +220,9 @@ class IncrementalOptimizer:
             run.history.append((run.active_vertices, run.active_edges, result.num_iterations, int(above.size)))
             if above.size == 0:
                 break
-            # the region grows from where the boundary still pulls, twice as far each round: a change that moves a
+            # the region grows from where the boundary still pulls, as far again as it reached: a change that moves a
             # long stretch of the map is reached in a logarithmic number of rounds
-            step = self.local.hops << (run.rounds - 1)
+            step = radius  # the reach doubles
             grown = np.zeros(n, dtype=bool)
             grown[above] = True
             active |= grow(links, grown, step)
@@ -225,7 +230,7 @@ class IncrementalOptimizer:
         self.last = run
         self._carried = carried
         self._radius = radius
-        final = self.whole.chi2(graph, R, t, options=opts, information_12d=info12)
+        final = (start[0] + change[0], start[1] + change[1])
         return OptimizationResult(
             status=status, message=f"local ({run.rounds} rounds, {run.active_vertices} of {n} vertices): {message}",
             error=opts.error, algorithm=opts.algorithm, backend=backend,

@@ -368,6 +368,7 @@ class Optimizer:
         self._linear_solver = None
         self._info12_key = None
         self._info12 = np.zeros((0, 12, 12))
+        self._info12_done = 0  # rows of _info12 projected (its capacity may be larger)
         self._given_info12: np.ndarray | None = None
 
     @property
@@ -388,13 +389,20 @@ class Optimizer:
         epsilon = epsilon if isinstance(epsilon, RelativeEpsilon) else float(epsilon)
         key = (id(graph), epsilon)
         if key != self._info12_key:
-            self._info12_key, self._info12 = key, np.zeros((0, 12, 12))
-        done, m = self._info12.shape[0], graph.num_edges
+            self._info12_key, self._info12, self._info12_done = key, np.zeros((0, 12, 12)), 0
+        done, m = self._info12_done, graph.num_edges
         if done < m:
             new = accel.project_information_12d(graph.measurement_rotations[done:],
                                                 graph.measurement_translations[done:], graph.information[done:],
                                                 epsilon=epsilon)
-            self._info12 = np.concatenate([self._info12, new]) if done else new
+            if m > self._info12.shape[0]:
+                # a growing graph (the back-end's) adds a few edges a run: capacity doubles, so a run copies
+                # nothing in the common case instead of the whole array (23 MB at 20 000 edges)
+                grown = np.empty((max(m, 2 * self._info12.shape[0]), 12, 12))
+                grown[:done] = self._info12[:done]
+                self._info12 = grown
+            self._info12[done:m] = new
+            self._info12_done = m
         return self._info12[:m]
 
     def _pattern_for(self, graph: PoseGraph, linear_solver: str) -> tuple[NormalEquationsPattern, object]:

@@ -1,0 +1,142 @@
+"""pgo_chordal.core.incremental: the optimisation of the region a change moved.
+
+By property: the region's growth is a breadth-first search limited in depth (against scipy's shortest
+paths); the boundary test's decrement is the one-coordinate Newton decrement of the cost (against finite
+differences of the chi2 along the solver's own retraction) and vanishes at the optimum; a run without seeds
+is the whole graph's; a drive of loop closures optimised incrementally stays at the batch optimum of every
+graph along it, while most runs solve a part of the graph.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+import numpy as np
+import pytest
+from scipy.sparse.csgraph import shortest_path
+
+from pgo_chordal.core import chordal_error
+from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, PoseGraph
+from pgo_chordal.core.incremental import IncrementalOptimizer, adjacency, grow
+from pgo_chordal.core.solver import Optimizer, SolverOptions
+
+OPTIONS = SolverOptions(error="chordal", max_iterations=30, relative_chi2_tolerance=1e-12)
+
+
+@cache
+def drive_graph() -> PoseGraph:
+    """A simulated garage drive three times round (keyframes 3 m apart), as the back-end's graph: odometry, closures."""
+    from dataclasses import replace
+
+    from pgo_chordal.sim.simulator import SimConfig, simulate_graph
+
+    base = SimConfig()
+    return simulate_graph(replace(base, route=tuple(base.route) * 3, keyframe_spacing=3.0), seed=3).graph
+
+
+def test_grow_reaches_exactly_the_vertices_within_hops(rng):
+    n = 60
+    edge_i = rng.integers(0, n, 90)
+    edge_j = (edge_i + rng.integers(1, n, 90)) % n
+    links = adjacency(n, edge_i, edge_j)
+    distance = shortest_path(links, unweighted=True, directed=False)
+    for hops in (0, 1, 2, 5):
+        seeds = np.zeros(n, dtype=bool)
+        seeds[rng.choice(n, 3, replace=False)] = True
+        expected = distance[seeds].min(axis=0) <= hops
+        np.testing.assert_array_equal(grow(links, seeds, hops), expected)
+
+
+def test_vertex_decrements_vanish_at_the_optimum_and_are_the_newton_decrement_of_each_coordinate():
+    graph = drive_graph()
+    optimizer = Optimizer(OPTIONS)
+    optimum = optimizer.optimize(graph)
+    R, t = optimum.rotations, optimum.translations
+    at_optimum = optimizer.vertex_decrements(graph, R, t)
+    assert np.all(at_optimum >= 0) and at_optimum.max() < 1e-9 * optimum.final_error_chi2
+    v = 40
+    dx = np.zeros((graph.num_vertices, 6))
+    dx[v] = [0.02, -0.01, 0.01, 0.05, 0.03, -0.04]
+    R1, t1 = chordal_error.retract(R, t, dx)
+    decrement = optimizer.vertex_decrements(graph, R1, t1)
+    assert np.count_nonzero(decrement > 1e-6 * decrement[v]) <= 1 + 2 * np.count_nonzero(
+        (graph.edge_i == v) | (graph.edge_j == v))  # the vertex and its neighbours only
+    # along each of the vertex's six coordinates of the retraction, the cost's Newton decrement d1^2 / (2 d2)
+    h = 1e-5
+    expected = 0.0
+    for k in range(6):
+        def chi2_along(s, k=k):
+            step = np.zeros((graph.num_vertices, 6))
+            step[v, k] = s
+            return optimizer.chi2(graph, *chordal_error.retract(R1, t1, step))[1]
+        f0, fp, fm = chi2_along(0.0), chi2_along(h), chi2_along(-h)
+        d1, d2 = (fp - fm) / (2 * h), (fp - 2 * f0 + fm) / h ** 2
+        expected += d1 ** 2 / (2 * d2)
+    # Gauss-Newton's H leaves out the residuals' curvature: equal to a few per cent near the optimum
+    assert decrement[v] == pytest.approx(expected, rel=0.05)
+
+
+def test_without_seeds_a_run_is_the_whole_graphs():
+    graph = drive_graph()
+    incremental = IncrementalOptimizer(OPTIONS)
+    incremental.changed(None)
+    result = incremental.optimize(graph)
+    whole = Optimizer(OPTIONS).optimize(graph)
+    assert incremental.last.full and result.final_chi2 == whole.final_chi2
+    np.testing.assert_array_equal(result.translations, whole.translations)
+
+
+def replay_incrementally(graph: PoseGraph, incremental: IncrementalOptimizer):
+    """Grow ``graph`` vertex by vertex (odometry-composed start), optimising at every loop closure as the back-end
+    does; yields each run's result, the graph it optimised and what the optimizer did."""
+    from pgo_chordal.core import se3
+
+    hi = np.maximum(graph.edge_i, graph.edge_j)
+    order = np.argsort(hi, kind="stable")
+    growing = PoseGraph()
+    position, applied_vertices, applied_edges = 0, 0, 0
+    for k in range(graph.num_vertices):
+        if k == 0:
+            growing.add_vertex(0, graph.rotations[0], graph.translations[0])
+        else:
+            e = np.flatnonzero((graph.edge_i == k - 1) & (graph.edge_j == k))[0]
+            Rk, tk = se3.compose(growing.rotations[k - 1:k], growing.translations[k - 1:k],
+                                 graph.measurement_rotations[e:e + 1], graph.measurement_translations[e:e + 1])
+            growing.add_vertex(k, Rk[0], tk[0])
+        closes = False
+        while position < order.size and hi[order[position]] == k:
+            e = order[position]
+            position += 1
+            growing.add_edge(int(graph.edge_i[e]), int(graph.edge_j[e]), graph.measurement_rotations[e],
+                             graph.measurement_translations[e], graph.information[e], kind=int(graph.edge_kinds[e]))
+            closes |= graph.edge_kinds[e] == EDGE_KIND_LOOP_CLOSURE
+        if not closes:
+            continue
+        incremental.changed(np.concatenate([np.arange(applied_vertices, growing.num_vertices),
+                                            growing.edge_i[applied_edges:], growing.edge_j[applied_edges:]]))
+        result = incremental.optimize(growing)
+        growing.set_poses(result.rotations, result.translations)
+        applied_vertices, applied_edges = growing.num_vertices, growing.num_edges
+        yield result, growing, incremental.last
+
+
+def test_loop_closures_optimised_incrementally_stay_near_the_batch_optimum_solving_a_part_of_the_graph():
+    graph = drive_graph()
+    incremental = IncrementalOptimizer(OPTIONS)
+    batch = Optimizer(OPTIONS)
+    gaps, solved, sizes = [], [], []
+    for result, grown, last in replay_incrementally(graph, incremental):
+        assert result.status == "converged", result.message
+        solved.append(grown.num_vertices if last.full else last.active_vertices)
+        sizes.append(grown.num_vertices)
+        optimum = batch.optimize(grown, result.rotations, result.translations)
+        assert result.final_error_chi2 == pytest.approx(batch.chi2(grown, result.rotations, result.translations)[1],
+                                                        rel=1e-9)  # the chi2 it reports is the whole graph's
+        gaps.append(result.final_error_chi2 / optimum.final_error_chi2 - 1.0)
+    gaps = np.array(gaps)
+    print(f"{gaps.size} runs, largest gap {gaps.max():.2e}, vertices solved / graph sizes "
+          f"{sum(solved) / sum(sizes):.2f}")
+    assert gaps.size >= 100
+    # measured: largest gap 1.1e-4 (relative_tolerance 1e-7), 0.73 of the vertices whole-graph runs would solve
+    assert np.all(gaps > -1e-9) and gaps.max() < 1e-3
+    assert sum(solved) < 0.85 * sum(sizes)
