@@ -2,7 +2,10 @@
 
 Per dataset and condition, the median iteration (chordal GN from the chordal initialisation, 3 runs of
 10 iterations, the first run's first iteration left out) of: one thread; two threads (with ``KMP_BLOCKTIME``
-at MKL's default and at 0). Each in a fresh process; the load is a Python busy loop started half a second
+at MKL's default and at 0); the default, threads chosen by the load at each PARDISO analysis
+(:mod:`pgo_chordal.core.threads`, at most two); and GTSAM's Gauss-Newton (``iterate()``, median of 10, from
+the file's estimate, as ``pgo-chordal bench`` times it). The fixed settings run with
+``PGO_ADAPTIVE_THREADS=0``. Each in a fresh process; the load is a Python busy loop started half a second
 before. docs/performance.md, "Threads on a shared CPU", tables the outcome.
 
     python scripts/thread_policy.py [--datasets DIR] [NAME ...]
@@ -38,19 +41,29 @@ for _ in range(2):
 print(json.dumps(1e3 * float(np.median(seconds))))
 """
 
-SETTINGS = {  # label -> (threads, extra environment)
-    "1 thread": (1, {}),
-    "2 threads": (2, {}),
-    "2 threads, KMP_BLOCKTIME=0": (2, {"KMP_BLOCKTIME": "0"}),
+FIXED = {"PGO_ADAPTIVE_THREADS": "0"}
+SETTINGS = {  # label -> (threads, extra environment); threads 0: GTSAM
+    "1 thread": (1, FIXED),
+    "2 threads": (2, FIXED),
+    "2 threads, KMP_BLOCKTIME=0": (2, {**FIXED, "KMP_BLOCKTIME": "0"}),
+    "by the load (default)": (2, {}),
+    "GTSAM GN": (0, {}),
 }
+GTSAM_RUN = """
+import json, statistics, sys
+from pgo_chordal.bench.workers import run_worker
+r = run_worker({"solver": "gtsam-gn", "path": sys.argv[1], "mode": "periter", "repeats": 1, "iterations": 10})
+print(json.dumps(1e3 * statistics.median(r["repeats"][0])))
+"""
 
 
 def iteration_ms(path: Path, threads: int, extra: dict, load: bool) -> float:
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load else None
     try:
         time.sleep(0.5 if load else 0.0)
-        env = {k: v for k, v in os.environ.items() if k != "KMP_BLOCKTIME"}
-        done = subprocess.run([sys.executable, "-c", ONE_RUN, str(path), str(threads)], env={**env, **extra},
+        env = {k: v for k, v in os.environ.items() if k not in ("KMP_BLOCKTIME", "PGO_ADAPTIVE_THREADS")}
+        script, args = (GTSAM_RUN, [str(path)]) if threads == 0 else (ONE_RUN, [str(path), str(threads)])
+        done = subprocess.run([sys.executable, "-c", script, *args], env={**env, **extra},
                               capture_output=True, text=True, cwd=REPO, check=True)
         return json.loads(done.stdout.strip().splitlines()[-1])
     finally:

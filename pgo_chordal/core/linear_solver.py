@@ -40,6 +40,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from pgo_chordal.core import threads
+
 __all__ = ["NotPositiveDefiniteError", "PardisoSolver", "SparseSPDSolver", "available_backends",
            "block_nested_dissection", "make_solver", "set_mkl_threads"]
 
@@ -91,13 +93,27 @@ def pardiso_runtime() -> ctypes.CDLL | None:
     return _PARDISO_RUNTIME
 
 
+_THREAD_CAP: int | None = None  # set_mkl_threads' value: the most threads a PARDISO handle is given
+
+
 def set_mkl_threads(threads: int) -> bool:
-    """Threads MKL (PARDISO) may use in this process, like ``MKL_NUM_THREADS``; False without MKL."""
+    """Threads MKL (PARDISO) may use in this process, like ``MKL_NUM_THREADS``; False without MKL. Also the cap
+    of the threads each new PARDISO analysis chooses by the load (:mod:`pgo_chordal.core.threads`)."""
+    global _THREAD_CAP
     library = mkl_runtime()
     if library is None:
         return False
+    _THREAD_CAP = int(threads)
     library.MKL_Set_Num_Threads(ctypes.c_int(int(threads)))
+    library.MKL_Set_Num_Threads_Local(ctypes.c_int(0))  # this thread: the process's setting again
     return True
+
+
+def _thread_cap() -> int | None:
+    if _THREAD_CAP is not None:
+        return _THREAD_CAP
+    value = os.environ.get("MKL_NUM_THREADS", "")
+    return int(value) if value.isdigit() and int(value) > 0 else None
 
 
 def available_backends() -> list[str]:
@@ -250,6 +266,8 @@ class PardisoSolver(SparseSPDSolver):
             raise ImportError("backend 'pardiso' needs Intel MKL (pip install mkl)")
         self._pardiso = library.pardiso
         self._pardiso.restype = None
+        self._set_local = library.MKL_Set_Num_Threads_Local
+        self._set_local.restype = ctypes.c_int
         global _PARDISO_RUNTIME
         _PARDISO_RUNTIME = library
         self._ia = np.ascontiguousarray(self.indptr, dtype=np.int32)
@@ -271,6 +289,16 @@ class PardisoSolver(SparseSPDSolver):
         self._perm = np.zeros(1, dtype=np.int32)
         self._analysed = False
         self._factorized = False
+        self._threads: int | None = None  # MKL threads of this handle's phases (None: MKL's setting as it is)
+
+    def _use_threads(self) -> None:
+        if self._threads is not None:
+            self._set_local(ctypes.c_int(self._threads))
+
+    @property
+    def threads(self) -> int | None:
+        """The MKL threads this handle's phases run on (chosen by the load at its analysis; None: not chosen)."""
+        return self._threads
 
     def _call(self, phase: int, values: np.ndarray, rhs: np.ndarray, out: np.ndarray, columns: int = 1) -> int:
         error = ctypes.c_int32(0)
@@ -294,10 +322,15 @@ class PardisoSolver(SparseSPDSolver):
                 # its fill keeps the analysis busy for minutes)
                 self._perm = block_nested_dissection(self.n, self.rows, self.indptr).astype(np.int32)
                 self._iparm[4] = 1
+            # the threads by the load now (core.threads), kept for every phase of this handle: the other handles of
+            # the process and its other threads keep theirs (MKL's thread-local setting)
+            self._threads = threads.threads_now(_thread_cap())
+            self._use_threads()
             code = self._call(11, self._values, self._dummy, self._dummy)
             if code != 0:
                 raise ArithmeticError(f"PARDISO analysis failed: {_PARDISO_ERRORS.get(code, code)}")
             self._analysed = True
+        self._use_threads()
         code = self._call(22, self._values, self._dummy, self._dummy)
         if code != 0:
             raise NotPositiveDefiniteError(f"PARDISO: {_PARDISO_ERRORS.get(code, f'error {code}')}")
@@ -308,6 +341,7 @@ class PardisoSolver(SparseSPDSolver):
             raise RuntimeError("solve() before a successful factorize()")
         b = np.array(rhs, dtype=float)
         x = np.empty_like(b)
+        self._use_threads()
         code = self._call(33, self._values, b, x)
         if code != 0:
             raise ArithmeticError(f"PARDISO solve failed: {_PARDISO_ERRORS.get(code, code)}")
@@ -319,6 +353,7 @@ class PardisoSolver(SparseSPDSolver):
             raise RuntimeError("solve() before a successful factorize()")
         b = np.array(rhs, dtype=float, order="F")
         x = np.empty_like(b, order="F")
+        self._use_threads()
         code = self._call(33, self._values, b, x, columns=b.shape[1])
         if code != 0:
             raise ArithmeticError(f"PARDISO solve failed: {_PARDISO_ERRORS.get(code, code)}")
