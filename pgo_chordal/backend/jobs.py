@@ -298,7 +298,7 @@ class Jobs:
     def _local_record(self) -> dict:
         """What the run optimised: the whole graph, or a region of it (incremental)."""
         if not isinstance(self._optimizer, IncrementalOptimizer):
-            return {"local": False, "active_vertices": None}
+            return {"local": False, "active_vertices": None, "local_rounds": 0, "whole_because": "incremental is off"}
         last = self._optimizer.last
         return {"local": not last.full, "active_vertices": None if last.full else last.active_vertices,
                 "local_rounds": last.rounds, "whole_because": last.why if last.full else ""}

@@ -73,7 +73,7 @@ def adjacency(num_vertices: int, edge_i: np.ndarray, edge_j: np.ndarray) -> sp.c
 def grow(graph_adjacency: sp.csr_matrix, mask: np.ndarray, hops: int) -> np.ndarray:
     """``mask`` (``(N,)`` bool) and every vertex within ``hops`` edges of it.
 
-    A breadth-first search limited to ``hops``: its work is the region it reaches, not the graph.
+    A breadth-first search limited to ``hops``: it visits the region it reaches, not the graph.
     """
     sources = np.flatnonzero(mask)
     if hops <= 0 or sources.size == 0:
