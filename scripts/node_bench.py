@@ -22,7 +22,8 @@ gives the 20 000-keyframe bag):
    error, then scored with the standard chi2).
 
 Printed and written (``DIR/node_bench.json``): per keyframe-count bin, the node's latency p50 / p95 / max and
-iSAM2's update p50 / p95 and estimate p50, and the chi2 of each against the batch optimum.
+iSAM2's update p50 / p95 and estimate p50, the chi2 of each against the batch optimum, and the node's memory
+(its RSS sampled during the replay, fitted as ``a + b * keyframes``).
 """
 
 from __future__ import annotations
@@ -178,6 +179,8 @@ def run_one(bag: Path, out: Path, load: bool, params: list[str]) -> dict:
                  "isam2_final": standard_chi2(graph, isam["rotations"], isam["translations"])},
         "isam2_keyframe_update_ms_median": 1e3 * isam["keyframe_update_s_median"],
         "replay_wall_s": replay["wall_seconds"],
+        # the node's RSS against its keyframes while messages were coming (soak.fit_rss: RSS = a + b * keyframes)
+        "rss_fit": soak.fit_rss(replay["samples"], 500, replay["replay"]["messages_published"]),
     }
 
 
