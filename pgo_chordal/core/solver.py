@@ -369,7 +369,6 @@ class Optimizer:
         self._info12_key = None
         self._info12 = np.zeros((0, 12, 12))
         self._info12_done = 0  # rows of _info12 projected (its capacity may be larger)
-        self._given_info12: np.ndarray | None = None
 
     @property
     def options(self) -> SolverOptions:
@@ -427,11 +426,7 @@ class Optimizer:
         opts = self._resolved(options)
         if self.error_module is not None:
             raise SolverError("robust_weights is not available with an error_module")
-        error = "standard" if opts.error == "chordal-then-standard" else opts.error
-        information = self.information_12d(graph, opts.epsilon) if error == "chordal" else graph.information
-        problem = robust_problem(_Problem(error, graph, information, opts.g2o_compatible), graph, opts.robust_kernel,
-                                 opts.robust_delta,
-                                 opts.robust_edges)
+        problem = self._problem(graph, opts, None)
         if not isinstance(problem, RobustProblem) or problem.kernel == "none":
             return np.ones(graph.num_edges)
         R, t = np.asarray(rotations, dtype=float), np.asarray(translations, dtype=float)
@@ -465,7 +460,7 @@ class Optimizer:
         The Gauss-Newton decrement of the vertex's own block with the others held, ``g_v^T D_v^-1 g_v``, where
         ``D_v`` is the diagonal of its 6x6 block of ``H`` (Jacobi: no factorisation); 0 for held vertices. It is
         zero at a stationary point, and a chi2 (dimensionless): :mod:`pgo_chordal.core.incremental` compares it
-        with an absolute tolerance to decide where the estimate is not yet at the optimum.
+        with a fraction of the whole graph's chi2 to decide where the estimate is not yet at the optimum.
         """
         problem = self._problem(graph, self._resolved(options), information_12d)
         pattern = NormalEquationsPattern(graph.num_vertices, graph.edge_i, graph.edge_j, graph.gauge_indices())
@@ -494,13 +489,13 @@ class Optimizer:
         graph's, :mod:`pgo_chordal.core.incremental`), instead of projecting (and caching) it here.
         """
         opts = self._resolved(options)
-        self._given_info12 = information_12d
         R = np.array(graph.rotations if rotations is None else rotations, dtype=float)
         t = np.array(graph.translations if translations is None else translations, dtype=float)
         if opts.error == "chordal-then-standard":
             phase_tolerance = max(opts.chordal_phase_tolerance, opts.relative_chi2_tolerance)
             first = self._run(opts, "chordal", graph, R, t, opts.max_iterations, callback,
-                              relative_tolerance=phase_tolerance, model_tolerance=phase_tolerance)
+                              relative_tolerance=phase_tolerance, model_tolerance=phase_tolerance,
+                              information_12d=information_12d)
             if first.status == STATUS_FATAL:
                 first.error = opts.error
                 return first
@@ -511,11 +506,11 @@ class Optimizer:
             second.initial_chi2, second.initial_error_chi2 = first.initial_chi2, first.initial_error_chi2
             second.error = opts.error
             return second
-        return self._run(opts, opts.error, graph, R, t, opts.max_iterations, callback)
+        return self._run(opts, opts.error, graph, R, t, opts.max_iterations, callback, information_12d=information_12d)
 
     def _run(self, opts: SolverOptions, error: str, graph: PoseGraph, R: np.ndarray, t: np.ndarray,
              max_iterations: int, callback, offset: int = 0, relative_tolerance: float | None = None,
-             model_tolerance: float | None = None) -> OptimizationResult:
+             model_tolerance: float | None = None, information_12d: np.ndarray | None = None) -> OptimizationResult:
         if relative_tolerance is None:
             relative_tolerance = opts.relative_chi2_tolerance
         pattern, linear_solver = self._pattern_for(graph, opts.linear_solver)
@@ -527,7 +522,7 @@ class Optimizer:
             if self.error_module is not None:
                 information = self.error_module.information(graph, opts.epsilon)
             elif error == "chordal":
-                information = (self._given_info12 if self._given_info12 is not None
+                information = (information_12d if information_12d is not None
                                else self.information_12d(graph, opts.epsilon))
             else:
                 information = graph.information
