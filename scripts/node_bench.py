@@ -126,14 +126,16 @@ def node_latencies(optimizations: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     return np.array(keyframes, dtype=float), np.array(latency, dtype=float)
 
 
-def batch_optimum(graph, params: dict) -> float:
+def batch_optimum(graph) -> float:
+    """The standard chi2 at the optimum of the node's error (its defaults, no kernel) from the graph's estimate."""
+    from dataclasses import replace
+
     from pgo_chordal.backend.config import BackendConfig
     from pgo_chordal.core.metrics import standard_chi2
     from pgo_chordal.core.solver import Optimizer
 
-    options = BackendConfig().solver_options()
-    options = type(options)(**{**options.__dict__, "max_iterations": 100, "relative_chi2_tolerance": 1e-12,
-                               "robust_kernel": "none"})
+    options = replace(BackendConfig().solver_options(), max_iterations=100, relative_chi2_tolerance=1e-12,
+                      robust_kernel="none")
     result = Optimizer(options).optimize(graph)
     return standard_chi2(graph, result.rotations, result.translations)
 
@@ -161,7 +163,7 @@ def run_one(bag: Path, out: Path, load: bool, params: list[str]) -> dict:
     estimate_ms = 1e3 * np.array([c["estimate_s"] for c in isam["closures"]])
     edges = bins_of(np.concatenate([keyframes, isam_k]))
     records = [r for r in replay["optimizations"] if r["latency_ms"]]
-    best = batch_optimum(graph, {})
+    best = batch_optimum(graph)
     return {
         "bag": str(bag), "load": load, "params": params, "keyframes": graph.num_vertices,
         "loop_closures_node": int(latency.size), "loop_closures_isam2": int(isam_k.size),

@@ -33,7 +33,7 @@ a Bayes tree.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -87,7 +87,6 @@ def grow(graph_adjacency: sp.csr_matrix, mask: np.ndarray, hops: int) -> np.ndar
 class _SubGraph:
     graph: PoseGraph
     vertices: np.ndarray  # the whole graph's index of each sub-graph vertex
-    edges: np.ndarray  # the whole graph's index of each sub-graph edge
     free: np.ndarray  # (sub-graph vertices,) bool: in the active set (not held)
 
 
@@ -105,7 +104,7 @@ def _sub_graph(graph: PoseGraph, R: np.ndarray, t: np.ndarray, free: np.ndarray,
         np.arange(vertices.size), R[vertices], t[vertices], ~is_free, local[ei], local[ej],
         graph.measurement_rotations[edges], graph.measurement_translations[edges], graph.information[edges],
         kinds=graph.edge_kinds[edges], weights=graph.edge_weights[edges])
-    return _SubGraph(sub, vertices, edges, is_free)
+    return _SubGraph(sub, vertices, is_free)
 
 
 @dataclass
@@ -117,10 +116,6 @@ class LocalRun:
     why: str = ""
     rounds: int = 0
     active_vertices: int = 0
-    active_edges: int = 0
-    boundary_max_decrement: float = 0.0
-    history: list = field(default_factory=list)
-    """Per round: (active vertices, sub-graph edges, iterations, boundary vertices above the tolerance)."""
 
 
 class IncrementalOptimizer:
@@ -201,14 +196,13 @@ class IncrementalOptimizer:
             moved = sub.vertices[sub.free]
             R[moved], t[moved] = result.rotations[sub.free], result.translations[sub.free]
             run.rounds += 1
-            run.active_vertices, run.active_edges = int(np.count_nonzero(active)), int(edges.size)
+            run.active_vertices = int(np.count_nonzero(active))
             # the boundary, over all its edges: how much chi2 each vertex of it still holds back
             boundary = np.zeros(n, dtype=bool)
             boundary[sub.vertices[~sub.free]] = True
             boundary &= ~held
             check_edges = np.flatnonzero(boundary[ei] | boundary[ej])
             if check_edges.size == 0:
-                run.history.append((run.active_vertices, run.active_edges, result.num_iterations, 0))
                 break
             check = _sub_graph(graph, R, t, boundary, held, check_edges)
             decrement = self.whole.vertex_decrements(
@@ -216,8 +210,6 @@ class IncrementalOptimizer:
                 information_12d=None if info12 is None else info12[check_edges])
             above = check.vertices[check.free & (decrement > tolerance)]
             carried = check.vertices[check.free & (decrement > self.local.carry_fraction * tolerance)]
-            run.boundary_max_decrement = float(decrement.max(initial=0.0))
-            run.history.append((run.active_vertices, run.active_edges, result.num_iterations, int(above.size)))
             if above.size == 0:
                 break
             # the region grows from where the boundary still pulls, as far again as it reached: a change that moves a
@@ -239,6 +231,5 @@ class IncrementalOptimizer:
 
     def _whole(self, graph, R, t, callback, opts, why: str, run: LocalRun | None = None) -> OptimizationResult:
         self._carried = np.zeros(0, dtype=np.int64)
-        self.last = LocalRun(full=True, why=why, rounds=0 if run is None else run.rounds,
-                             history=[] if run is None else run.history)
+        self.last = LocalRun(full=True, why=why, rounds=0 if run is None else run.rounds)
         return self.whole.optimize(graph, R, t, callback, options=opts)

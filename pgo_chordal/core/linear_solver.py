@@ -337,15 +337,7 @@ class PardisoSolver(SparseSPDSolver):
         self._factorized = True
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
-        if not self._factorized:
-            raise RuntimeError("solve() before a successful factorize()")
-        b = np.array(rhs, dtype=float)
-        x = np.empty_like(b)
-        self._use_threads()
-        code = self._call(33, self._values, b, x)
-        if code != 0:
-            raise ArithmeticError(f"PARDISO solve failed: {_PARDISO_ERRORS.get(code, code)}")
-        return x
+        return self.solve_columns(np.asarray(rhs, dtype=float)[:, None])[:, 0]
 
     def solve_columns(self, rhs: np.ndarray) -> np.ndarray:
         # one call for all columns: PARDISO reads them column-major
