@@ -21,13 +21,14 @@ quaternions come from the same :func:`pgo_chordal.core.se3.rotmat_to_quat`.
 from __future__ import annotations
 
 import struct
+import threading
 
 import numpy as np
 
 from msg_adapters.stamps import NS_PER_S
 from pgo_chordal.core import se3
 
-__all__ = ["CDR_LE_HEADER", "path_cdr"]
+__all__ = ["CDR_LE_HEADER", "QuaternionCache", "path_cdr"]
 
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
 _POSE_BYTES = 7 * 8
@@ -54,8 +55,37 @@ def _write_poses(block: np.ndarray, frame: bytes, pose_offset: int, sec, nanosec
     block[:, pose_offset:pose_offset + _POSE_BYTES] = values.astype("<f8").view(np.uint8).reshape(-1, _POSE_BYTES)
 
 
-def path_cdr(stamps_ns, rotations, translations, frame_id: str, header_stamp_ns: int | None = None) -> bytes:
-    """CDR bytes of the ``nav_msgs/Path`` that ``outputs.path_message`` builds from the same arguments."""
+class QuaternionCache:
+    """:func:`~pgo_chordal.core.se3.rotmat_to_quat` of successive paths, computed only for the rotations that
+    differ from the previous path's: a loop closure moves a region of a long path, not all of it (at 50 000
+    poses the conversion is ~8 ms, the comparison ~1 ms)."""
+
+    def __init__(self) -> None:
+        self._rotations = np.zeros((0, 3, 3))
+        self._quaternions = np.zeros((0, 4))
+        self._lock = threading.Lock()  # the previous path's rotations and quaternions change together
+
+    def __call__(self, rotations) -> np.ndarray:
+        R = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
+        with self._lock:
+            return self._update(R)
+
+    def _update(self, R: np.ndarray) -> np.ndarray:
+        known = min(R.shape[0], self._rotations.shape[0])
+        changed = np.ones(R.shape[0], dtype=bool)
+        changed[:known] = np.any(R[:known] != self._rotations[:known], axis=(1, 2))
+        q = np.empty((R.shape[0], 4))
+        q[:known] = self._quaternions[:known]
+        redo = np.flatnonzero(changed)
+        q[redo] = se3.rotmat_to_quat(R[redo])
+        self._rotations, self._quaternions = R.copy(), q
+        return q
+
+
+def path_cdr(stamps_ns, rotations, translations, frame_id: str, header_stamp_ns: int | None = None,
+             quaternions: QuaternionCache | None = None) -> bytes:
+    """CDR bytes of the ``nav_msgs/Path`` that ``outputs.path_message`` builds from the same arguments;
+    ``quaternions``: a cache of the previous path's (the same bytes, less work)."""
     stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
     R = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
     t = np.asarray(translations, dtype=float).reshape(-1, 3)
@@ -80,7 +110,7 @@ def path_cdr(stamps_ns, rotations, translations, frame_id: str, header_stamp_ns:
     payload[count_at:first] = np.frombuffer(struct.pack("<I", n), dtype=np.uint8)
     if n:
         sec, nanosec = _sec_nanosec(stamps)
-        values = np.concatenate([t, se3.rotmat_to_quat(R)], axis=1)  # x y z qx qy qz qw
+        values = np.concatenate([t, (quaternions or se3.rotmat_to_quat)(R)], axis=1)  # x y z qx qy qz qw
         _write_poses(payload[first:first + first_size].reshape(1, first_size), frame, first_pose_offset,
                      sec[:1], nanosec[:1], values[:1])
         if n > 1:

@@ -99,6 +99,7 @@ class KeyframeGraph:
         self.sealed: list[_Keyframe] = []
         self.pending: list[_Keyframe] = []  # sorted by stamp, all later than the last sealed
         self._stamps: list[int] = []  # of the sealed keyframes, increasing
+        self._stamps_store = np.zeros(16, dtype=np.int64)  # the same as an array, grown by doubling
         self._odom_R_store = np.zeros((16, 3, 3))  # raw odometry poses of the sealed keyframes, grown by doubling
         self._odom_t_store = np.zeros((16, 3))
         self.odometry = OdometryHistory(config.odometry_history_max_samples,
@@ -109,7 +110,8 @@ class KeyframeGraph:
 
     @property
     def stamps(self) -> np.ndarray:
-        return np.asarray(self._stamps, dtype=np.int64)
+        """Stamps of the sealed keyframes (a view)."""
+        return self._stamps_store[: len(self._stamps)]
 
     @property
     def odom_R(self) -> np.ndarray:
@@ -196,6 +198,9 @@ class KeyframeGraph:
         keyframe.vertex_id = vertex_id
         self.sealed.append(keyframe)
         self._stamps.append(keyframe.stamp_ns)
+        if vertex_id == self._stamps_store.shape[0]:
+            self._stamps_store = np.concatenate([self._stamps_store, np.zeros_like(self._stamps_store)])
+        self._stamps_store[vertex_id] = keyframe.stamp_ns
         if vertex_id == self._odom_R_store.shape[0]:
             self._odom_R_store = np.concatenate([self._odom_R_store, np.zeros_like(self._odom_R_store)])
             self._odom_t_store = np.concatenate([self._odom_t_store, np.zeros_like(self._odom_t_store)])
@@ -451,6 +456,8 @@ class KeyframeGraph:
         self.sealed, self.pending = keyframes[:n], keyframes[n:]
         self._stamps = stamps[:n].tolist()
         capacity = max(16, 1 << max(n - 1, 0).bit_length())
+        self._stamps_store = np.zeros(capacity, dtype=np.int64)
+        self._stamps_store[:n] = stamps[:n]
         self._odom_R_store, self._odom_t_store = np.zeros((capacity, 3, 3)), np.zeros((capacity, 3))
         self._odom_R_store[:n], self._odom_t_store[:n] = odom_R[:n], odom_t[:n]
         prefix = "odometry_"

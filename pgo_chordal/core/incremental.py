@@ -33,13 +33,14 @@ a Bayes tree.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
 from pgo_chordal.core.graph import PoseGraph
+from pgo_chordal.core.robust import robust_edge_mask
 from pgo_chordal.core.solver import STATUS_CONVERGED, STATUS_FATAL, OptimizationResult, Optimizer, SolverOptions
 
 __all__ = ["IncrementalOptimizer", "LocalOptions", "adjacency", "grow"]
@@ -91,8 +92,9 @@ class _SubGraph:
 
 
 def _sub_graph(graph: PoseGraph, R: np.ndarray, t: np.ndarray, free: np.ndarray, held: np.ndarray,
-               edges: np.ndarray) -> _SubGraph:
-    """The sub-graph of ``edges``, their endpoints, ``free`` vertices not in ``held`` (``(N,)`` bools) unknown."""
+               edges: np.ndarray, weights: np.ndarray | None = None) -> _SubGraph:
+    """The sub-graph of ``edges``, their endpoints, ``free`` vertices not in ``held`` (``(N,)`` bools) unknown;
+    ``weights``: the edges' weights (default: the graph's)."""
     ei, ej = graph.edge_i[edges], graph.edge_j[edges]
     reached = np.zeros(graph.num_vertices, dtype=bool)
     reached[ei] = reached[ej] = True
@@ -103,8 +105,15 @@ def _sub_graph(graph: PoseGraph, R: np.ndarray, t: np.ndarray, free: np.ndarray,
     sub = PoseGraph.from_arrays(
         np.arange(vertices.size), R[vertices], t[vertices], ~is_free, local[ei], local[ej],
         graph.measurement_rotations[edges], graph.measurement_translations[edges], graph.information[edges],
-        kinds=graph.edge_kinds[edges], weights=graph.edge_weights[edges])
+        kinds=graph.edge_kinds[edges], weights=graph.edge_weights[edges] if weights is None else weights)
     return _SubGraph(sub, vertices, is_free)
+
+
+def _edge_graph(graph: PoseGraph, R: np.ndarray, t: np.ndarray, edges: np.ndarray,
+                weights: np.ndarray | None = None) -> PoseGraph:
+    """The sub-graph of ``edges`` at ``(R, t)``, to evaluate them (no vertex held)."""
+    every = np.ones(graph.num_vertices, dtype=bool)
+    return _sub_graph(graph, R, t, every, ~every, edges, weights).graph
 
 
 @dataclass
@@ -116,6 +125,28 @@ class LocalRun:
     why: str = ""
     rounds: int = 0
     active_vertices: int = 0
+
+
+@dataclass
+class _Chi2Memo:
+    """The whole graph's chi2 at the estimate a run returned, to start the next run from without a pass over every
+    edge."""
+
+    graph: PoseGraph  # held: an id could be reused by another graph
+    key: tuple  # the options the chi2 depends on
+    rotations: np.ndarray
+    translations: np.ndarray
+    weights: np.ndarray
+    chi2: tuple[float, float]  # (standard, optimised error's)
+    runs: int = 0  # since it was computed over every edge
+
+
+_EXACT_EVERY = 64
+"""Runs between two whole-graph chi2 passes: the memo's sum of differences does not drift."""
+
+
+def _chi2_key(opts: SolverOptions) -> tuple:
+    return (opts.error, opts.epsilon, opts.robust_kernel, opts.robust_delta, opts.robust_edges, opts.g2o_compatible)
 
 
 class IncrementalOptimizer:
@@ -132,6 +163,7 @@ class IncrementalOptimizer:
         self._seeds: np.ndarray | None = None
         self._carried = np.zeros(0, dtype=np.int64)  # the last local run's boundary vertices still pulling
         self._radius = 0  # how far (edges) the last local run reached from its seeds
+        self._memo: _Chi2Memo | None = None
         self.last = LocalRun()
 
     @property
@@ -143,7 +175,19 @@ class IncrementalOptimizer:
         self._seeds = None if seeds is None else np.unique(np.asarray(seeds, dtype=np.int64))
 
     def robust_weights(self, graph: PoseGraph, rotations, translations, *, options=None) -> np.ndarray:
-        return self.whole.robust_weights(graph, rotations, translations, options=options)
+        """The whole graph's IRLS weights, from the sub-graph of the kernel's edges only (a few percent of a
+        drive's: the loop closures), not a pass over every edge."""
+        opts = options or self.whole.options
+        robust = np.flatnonzero(robust_edge_mask(graph.edge_kinds, opts.robust_edges))
+        weights = np.ones(graph.num_edges)
+        if opts.robust_kernel == "none" or robust.size == 0:
+            return weights
+        sub = _edge_graph(graph, np.asarray(rotations, dtype=float), np.asarray(translations, dtype=float), robust)
+        info12 = (self.whole.information_12d(graph, opts.epsilon)[robust]
+                  if opts.error == "chordal" else None)
+        weights[robust] = Optimizer(opts).robust_weights(sub, sub.rotations, sub.translations, options=opts,
+                                                         information_12d=info12)
+        return weights
 
     def optimize(self, graph: PoseGraph, rotations: np.ndarray | None = None,
                  translations: np.ndarray | None = None, callback=None, *,
@@ -162,29 +206,42 @@ class IncrementalOptimizer:
         ei, ej = graph.edge_i, graph.edge_j
         held = np.zeros(n, dtype=bool)
         held[graph.gauge_indices()] = True
-        active = np.zeros(n, dtype=bool)
-        active[seeds] = True
+        seeded = np.zeros(n, dtype=bool)
+        seeded[seeds] = True
         links = adjacency(n, ei, ej)
-        # the last run's reach is the best guess of this one's: consecutive loop closures revisit alike places
+        # the last run's reach is the best guess of this one's (consecutive loop closures revisit alike places), but
+        # not one that makes this run the whole graph's: a short reach grows where it must
         radius = max(self.local.hops, self._radius // 2)
-        active = grow(links, active, radius)
+        active = grow(links, seeded, radius)
+        while radius > self.local.hops and np.count_nonzero(active) > self.local.full_fraction * n:
+            radius = max(self.local.hops, radius // 2)
+            active = grow(links, seeded, radius)
         run = LocalRun(full=False)
-        start = self.whole.chi2(graph, R, t, options=opts, information_12d=info12)
+        start = self._start_chi2(graph, R, t, opts, info12)
         tolerance = self.local.relative_tolerance * start[1]
+        probe = replace(opts, max_iterations=1)
         iterations, backend, status, message = [], "", STATUS_CONVERGED, ""
         carried = np.zeros(0, dtype=np.int64)
         change = [0.0, 0.0]  # of the whole graph's standard and optimised chi2
+        settled = False  # the region stopped growing: its sub-graph is optimised to convergence
         while True:
-            if run.rounds >= self.local.max_rounds:
-                return self._whole(graph, R, t, callback, opts, f"{self.local.max_rounds} rounds", run)
-            if np.count_nonzero(active) > self.local.full_fraction * n:
-                return self._whole(graph, R, t, callback, opts, f"region over {self.local.full_fraction:g} "
-                                   "of the vertices", run)
-            edges = np.flatnonzero(active[ei] | active[ej])
-            sub = _sub_graph(graph, R, t, active, held, edges)
-            # a fresh optimizer per sub-graph: its cache is keyed by the graph's id, which a new sub-graph may reuse
-            result = Optimizer(opts).optimize(sub.graph, callback=callback, options=opts,
-                                              information_12d=None if info12 is None else info12[edges])
+            if not settled:
+                if run.rounds >= self.local.max_rounds:
+                    return self._whole(graph, R, t, callback, opts, f"{self.local.max_rounds} rounds", run)
+                if np.count_nonzero(active) > self.local.full_fraction * n:
+                    return self._whole(graph, R, t, callback, opts, f"region over {self.local.full_fraction:g} "
+                                       "of the vertices", run)
+                edges = np.flatnonzero(active[ei] | active[ej])
+                sub = _sub_graph(graph, R, t, active, held, edges)
+                # a fresh optimizer per sub-graph: its cache is keyed by the graph's id, which a new sub-graph may
+                # reuse; the same one (and its factorisation's analysis) once the region has settled
+                optimizer = Optimizer(opts)
+                run.rounds += 1
+            # while the region grows, one Gauss-Newton step a round: where the boundary still pulls is known after
+            # the first step, and iterating a region to convergence only to grow it wastes the iterations
+            result = optimizer.optimize(sub.graph, R[sub.vertices], t[sub.vertices], callback,
+                                        options=opts if settled else probe,
+                                        information_12d=None if info12 is None else info12[edges])
             if result.status == STATUS_FATAL:
                 return self._whole(graph, R, t, callback, opts, f"local solve failed: {result.message}", run)
             backend, status, message = result.backend, result.status, result.message
@@ -195,23 +252,25 @@ class IncrementalOptimizer:
             change[1] += result.final_error_chi2 - result.initial_error_chi2
             moved = sub.vertices[sub.free]
             R[moved], t[moved] = result.rotations[sub.free], result.translations[sub.free]
-            run.rounds += 1
             run.active_vertices = int(np.count_nonzero(active))
             # the boundary, over all its edges: how much chi2 each vertex of it still holds back
             boundary = np.zeros(n, dtype=bool)
             boundary[sub.vertices[~sub.free]] = True
             boundary &= ~held
             check_edges = np.flatnonzero(boundary[ei] | boundary[ej])
-            if check_edges.size == 0:
-                break
-            check = _sub_graph(graph, R, t, boundary, held, check_edges)
-            decrement = self.whole.vertex_decrements(
-                check.graph, check.graph.rotations, check.graph.translations, options=opts,
-                information_12d=None if info12 is None else info12[check_edges])
-            above = check.vertices[check.free & (decrement > tolerance)]
-            carried = check.vertices[check.free & (decrement > self.local.carry_fraction * tolerance)]
+            above = carried = np.zeros(0, dtype=np.int64)
+            if check_edges.size:
+                check = _sub_graph(graph, R, t, boundary, held, check_edges)
+                decrement = self.whole.vertex_decrements(
+                    check.graph, check.graph.rotations, check.graph.translations, options=opts,
+                    information_12d=None if info12 is None else info12[check_edges])
+                above = check.vertices[check.free & (decrement > tolerance)]
+                carried = check.vertices[check.free & (decrement > self.local.carry_fraction * tolerance)]
             if above.size == 0:
-                break
+                if settled or status == STATUS_CONVERGED:
+                    break
+                settled = True
+                continue
             # the region grows from where the boundary still pulls, as far again as it reached: a change that moves a
             # long stretch of the map is reached in a logarithmic number of rounds
             step = radius  # the reach doubles
@@ -219,10 +278,12 @@ class IncrementalOptimizer:
             grown[above] = True
             active |= grow(links, grown, step)
             radius += step
+            settled = False
         self.last = run
         self._carried = carried
         self._radius = radius
         final = (start[0] + change[0], start[1] + change[1])
+        self._remember(graph, R, t, opts, final, self._memo.runs + 1)
         return OptimizationResult(
             status=status, message=f"local ({run.rounds} rounds, {run.active_vertices} of {n} vertices): {message}",
             error=opts.error, algorithm=opts.algorithm, backend=backend,
@@ -232,4 +293,45 @@ class IncrementalOptimizer:
     def _whole(self, graph, R, t, callback, opts, why: str, run: LocalRun | None = None) -> OptimizationResult:
         self._carried = np.zeros(0, dtype=np.int64)
         self.last = LocalRun(full=True, why=why, rounds=0 if run is None else run.rounds)
-        return self.whole.optimize(graph, R, t, callback, options=opts)
+        result = self.whole.optimize(graph, R, t, callback, options=opts)
+        self._memo = None
+        if result.status != STATUS_FATAL and np.isfinite(result.final_error_chi2):
+            self._remember(graph, result.rotations, result.translations, opts,
+                           (result.final_chi2, result.final_error_chi2), 0)
+        return result
+
+    def _remember(self, graph: PoseGraph, R: np.ndarray, t: np.ndarray, opts: SolverOptions,
+                  chi2: tuple[float, float], runs: int) -> None:
+        self._memo = _Chi2Memo(graph, _chi2_key(opts), R.copy(), t.copy(), graph.edge_weights.copy(), chi2, runs)
+
+    def _start_chi2(self, graph: PoseGraph, R: np.ndarray, t: np.ndarray, opts: SolverOptions,
+                    info12: np.ndarray | None) -> tuple[float, float]:
+        """The whole graph's ``(standard, optimised error's)`` chi2 at ``(R, t)``: the last run's, less what the
+        edges that changed since (new, re-weighted, or touching a vertex that moved) had then, plus what they have
+        now; over every edge when nothing is remembered for this graph and these options, or every
+        :data:`_EXACT_EVERY` runs. The graph only grows, and its edges' measurements never change."""
+        memo = self._memo
+        n, m = graph.num_vertices, graph.num_edges
+        if (memo is None or memo.graph is not graph or memo.key != _chi2_key(opts) or memo.runs >= _EXACT_EVERY
+                or memo.rotations.shape[0] > n or memo.weights.size > m):
+            self._memo = None
+            chi2 = self.whole.chi2(graph, R, t, options=opts, information_12d=info12)
+            self._remember(graph, R, t, opts, chi2, 0)
+            return chi2
+        n0, m0 = memo.rotations.shape[0], memo.weights.size
+        moved = np.zeros(n0, dtype=bool)
+        moved |= np.any(R[:n0] != memo.rotations, axis=(1, 2))
+        moved |= np.any(t[:n0] != memo.translations, axis=1)
+        old = np.flatnonzero(moved[graph.edge_i[:m0]] | moved[graph.edge_j[:m0]]
+                             | (graph.edge_weights[:m0] != memo.weights))
+        then = self._edges_chi2(graph, memo.rotations, memo.translations, old, opts, info12, memo.weights[old])
+        now = self._edges_chi2(graph, R, t, np.concatenate([old, np.arange(m0, m)]), opts, info12)
+        return memo.chi2[0] - then[0] + now[0], memo.chi2[1] - then[1] + now[1]
+
+    def _edges_chi2(self, graph: PoseGraph, R: np.ndarray, t: np.ndarray, edges: np.ndarray, opts: SolverOptions,
+                    info12: np.ndarray | None, weights: np.ndarray | None = None) -> tuple[float, float]:
+        if edges.size == 0:
+            return 0.0, 0.0
+        sub = _edge_graph(graph, R, t, edges, weights)
+        return Optimizer(opts).chi2(sub, sub.rotations, sub.translations, options=opts,
+                                    information_12d=None if info12 is None else info12[edges])

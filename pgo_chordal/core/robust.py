@@ -198,21 +198,32 @@ class RobustProblem:
                        else _with_information(base, base.information * weights[:, None, None]))
         self.information = self._plain.information
         self._mask = robust_edge_mask(graph.edge_kinds, edges)
+        # the kernel's edges (loop closures: a few percent of a drive's): s only there, the rest is the base's chi2
+        self._robust = np.flatnonzero(self._mask)
+        self._robust_information = self.information[self._robust]
         self._last: tuple[object, np.ndarray] | None = None
+
+    def _robust_chi2(self, state) -> np.ndarray:
+        return per_edge_chi2(state.e[self._robust], self._robust_information)
+
+    def _weights(self, s: np.ndarray) -> np.ndarray:
+        w = np.ones(self._mask.shape)
+        w[self._robust] = weight(self.kernel, s, self.delta)
+        return w
 
     def irls_weights(self, state) -> np.ndarray:
         """``(M,)`` IRLS weights ``rho'(s)`` at an evaluated state (1 on edges the kernel skips)."""
         if self._last is not None and self._last[0] is state:
             return self._last[1]
-        s = per_edge_chi2(state.e, self.information)
-        return np.where(self._mask, weight(self.kernel, s, self.delta), 1.0)
+        return self._weights(self._robust_chi2(state))
 
     def evaluate(self, R, t):
         state = self._plain.evaluate(R, t)
         if self.kernel != "none":
-            s = per_edge_chi2(state.e, self.information)
-            state.error_chi2 = _robust_sum(self.kernel, s, self.delta, self._mask)
-            self._last = (state, np.where(self._mask, weight(self.kernel, s, self.delta), 1.0))
+            s = self._robust_chi2(state)
+            # the base chi2 sums s over every edge: the kernel's edges trade s for rho(s)
+            state.error_chi2 = float(state.error_chi2 + np.sum(cost(self.kernel, s, self.delta) - s))
+            self._last = (state, self._weights(s))
         return state
 
     def linear_system_at(self, state, pattern):

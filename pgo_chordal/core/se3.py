@@ -99,6 +99,9 @@ def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
     return out
 
 
+_LARGEST_COMPONENT = np.array([3, 0, 1, 2])  # Shepperd's branch (w, x, y, z largest) -> its index in (x, y, z, w)
+
+
 def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     """Unit quaternions ``(x, y, z, w)`` with ``w >= 0`` of rotation matrices.
 
@@ -107,37 +110,23 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     """
     R = np.asarray(R, dtype=float)
     batch = R.shape[:-2]
-    m = R.reshape(-1, 3, 3)
-    trace = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = R.reshape(-1, 9).T
     # 4*w^2, 4*x^2, 4*y^2, 4*z^2 up to the common +1
-    diag = np.stack(
-        [trace, m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], m[:, 1, 1] - m[:, 0, 0] - m[:, 2, 2],
-         m[:, 2, 2] - m[:, 0, 0] - m[:, 1, 1]],
-        axis=1,
-    )
+    diag = np.stack([r00 + r11 + r22, r00 - r11 - r22, r11 - r00 - r22, r22 - r00 - r11], axis=1)
     branch = np.argmax(diag, axis=1)
-    q = np.empty((m.shape[0], 4))
-    s = np.sqrt(np.maximum(1.0 + diag[np.arange(m.shape[0]), branch], 1e-300)) * 2.0
-    b = branch == 0
-    q[b, 3] = 0.25 * s[b]
-    q[b, 0] = (m[b, 2, 1] - m[b, 1, 2]) / s[b]
-    q[b, 1] = (m[b, 0, 2] - m[b, 2, 0]) / s[b]
-    q[b, 2] = (m[b, 1, 0] - m[b, 0, 1]) / s[b]
-    b = branch == 1
-    q[b, 3] = (m[b, 2, 1] - m[b, 1, 2]) / s[b]
-    q[b, 0] = 0.25 * s[b]
-    q[b, 1] = (m[b, 0, 1] + m[b, 1, 0]) / s[b]
-    q[b, 2] = (m[b, 0, 2] + m[b, 2, 0]) / s[b]
-    b = branch == 2
-    q[b, 3] = (m[b, 0, 2] - m[b, 2, 0]) / s[b]
-    q[b, 0] = (m[b, 0, 1] + m[b, 1, 0]) / s[b]
-    q[b, 1] = 0.25 * s[b]
-    q[b, 2] = (m[b, 1, 2] + m[b, 2, 1]) / s[b]
-    b = branch == 3
-    q[b, 3] = (m[b, 1, 0] - m[b, 0, 1]) / s[b]
-    q[b, 0] = (m[b, 0, 2] + m[b, 2, 0]) / s[b]
-    q[b, 1] = (m[b, 1, 2] + m[b, 2, 1]) / s[b]
-    q[b, 2] = 0.25 * s[b]
+    rows = np.arange(diag.shape[0])
+    s = np.sqrt(np.maximum(1.0 + diag[rows, branch], 1e-300)) * 2.0
+    # (x, y, z, w) times s, one row of four a branch, each rotation's own branch picked (a masked assignment per
+    # branch and component was 3x slower at 50k rotations); the largest component itself is s / 4
+    a, b, c = r21 - r12, r02 - r20, r10 - r01
+    d, e, f = r01 + r10, r02 + r20, r12 + r21
+    numerators = np.empty((diag.shape[0], 4, 4))
+    numerators[:, 0, 0], numerators[:, 0, 1], numerators[:, 0, 2] = a, b, c
+    numerators[:, 1, 1], numerators[:, 1, 2], numerators[:, 1, 3] = d, e, a
+    numerators[:, 2, 0], numerators[:, 2, 2], numerators[:, 2, 3] = d, f, b
+    numerators[:, 3, 0], numerators[:, 3, 1], numerators[:, 3, 3] = e, f, c
+    q = numerators[rows, branch] / s[:, None]
+    q[rows, _LARGEST_COMPONENT[branch]] = 0.25 * s
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[q[:, 3] < 0] *= -1.0
     return q.reshape(batch + (4,))

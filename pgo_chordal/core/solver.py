@@ -415,7 +415,7 @@ class Optimizer:
         return self._pattern, self._linear_solver
 
     def robust_weights(self, graph: PoseGraph, rotations: np.ndarray, translations: np.ndarray, *,
-                       options: SolverOptions | None = None) -> np.ndarray:
+                       options: SolverOptions | None = None, information_12d: np.ndarray | None = None) -> np.ndarray:
         """``(M,)`` IRLS weights of the options' robust kernel at an estimate (1: edge not robustified).
 
         In the metric of the error a run ends with (``chordal-then-standard``: the standard
@@ -426,7 +426,7 @@ class Optimizer:
         opts = self._resolved(options)
         if self.error_module is not None:
             raise SolverError("robust_weights is not available with an error_module")
-        problem = self._problem(graph, opts, None)
+        problem = self._problem(graph, opts, information_12d)
         if not isinstance(problem, RobustProblem) or problem.kernel == "none":
             return np.ones(graph.num_edges)
         R, t = np.asarray(rotations, dtype=float), np.asarray(translations, dtype=float)

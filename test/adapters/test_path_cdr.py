@@ -11,7 +11,7 @@ from visualization_msgs.msg import MarkerArray
 
 from msg_adapters import outputs
 from msg_adapters.bag import canonical_cdr
-from msg_adapters.path_cdr import path_cdr
+from msg_adapters.path_cdr import QuaternionCache, path_cdr
 from pgo_chordal.core import se3
 from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, EDGE_KIND_OTHER
 
@@ -30,6 +30,22 @@ def test_bytes_equal_rclpy_serialisation_with_zero_padding(rng, frame_id, n):
     # rclpy leaves padding bytes uninitialised; rosbags re-encodes with zero padding, as we write it
     assert ours == canonical_cdr(reference, "nav_msgs/msg/Path")
     assert deserialize_message(ours, Path) == outputs.path_message(stamps, R, t, frame_id)
+
+
+def test_a_quaternion_cache_gives_the_same_bytes_along_a_growing_path_whose_poses_move(rng):
+    cache = QuaternionCache()
+    R, t = se3.exp_so3(rng.normal(size=(40, 3))), rng.normal(size=(40, 3))
+    for step in range(6):
+        n = 40 + 7 * step
+        if step:  # a region moves (as after a local run), new poses are appended, one shrink (a restore)
+            R = np.concatenate([R, se3.exp_so3(rng.normal(size=(n - R.shape[0], 3)))])
+            t = np.concatenate([t, rng.normal(size=(n - t.shape[0], 3))])
+            moved = rng.choice(n, size=5, replace=False)
+            R[moved] = se3.exp_so3(rng.normal(size=(5, 3)))
+        stamps = T0 + np.arange(n) * 10**8
+        assert path_cdr(stamps, R, t, "map", quaternions=cache) == path_cdr(stamps, R, t, "map")
+    assert path_cdr(stamps[:10], R[:10], t[:10], "map", quaternions=cache) == path_cdr(stamps[:10], R[:10], t[:10],
+                                                                                       "map")
 
 
 def test_header_stamp_override_and_default(rng):

@@ -140,3 +140,68 @@ def test_loop_closures_optimised_incrementally_stay_near_the_batch_optimum_solvi
     # measured: largest gap 1.1e-4 (relative_tolerance 1e-7), 0.73 of the vertices whole-graph runs would solve
     assert np.all(gaps > -1e-9) and gaps.max() < 1e-3
     assert sum(solved) < 0.85 * sum(sizes)
+
+
+def test_a_run_starts_from_the_whole_graphs_chi2_after_any_change_between_runs(rng):
+    """The chi2 a run starts from is remembered from the run before and updated where the graph changed; whatever
+    changed (vertices moved by someone else, an edge re-weighted, new keyframes and edges, other options), it is the
+    chi2 of every edge."""
+    from dataclasses import replace
+
+    from pgo_chordal.core import se3
+
+    graph = drive_graph().copy()
+    options = replace(OPTIONS, robust_kernel="dcs", robust_edges="loop_closures")
+    incremental = IncrementalOptimizer(options)
+    batch = Optimizer(options)
+    first = graph.num_vertices - 60
+    part = PoseGraph.from_arrays(np.arange(first), graph.rotations[:first], graph.translations[:first],
+                                 graph.fixed[:first], *_edges_within(graph, first))
+    incremental.changed(None)
+    part.set_poses(*_poses(incremental.optimize(part)))
+    closures = np.flatnonzero(part.edge_kinds == EDGE_KIND_LOOP_CLOSURE)
+    for step in range(4):
+        R, t = part.rotations.copy(), part.translations.copy()
+        moved = rng.choice(part.num_vertices, 3, replace=False)
+        R[moved], t[moved] = se3.compose(R[moved], t[moved], se3.exp_so3(rng.normal(scale=0.01, size=(3, 3))),
+                                         rng.normal(scale=0.05, size=(3, 3)))
+        part.set_edge_weight(closures[step], 0.5 * step)
+        if step == 2:  # new keyframes and an edge between old ones
+            k = part.num_vertices
+            part.add_vertex(k, R[-1], t[-1] + 1.0)
+            part.add_edge(k - 1, k, np.eye(3), np.array([1.0, 0.0, 0.0]), np.eye(6))
+            part.add_edge(3, k - 5, se3.exp_so3(rng.normal(size=3)), rng.normal(size=3), np.eye(6))
+            R, t = np.concatenate([R, part.rotations[k:]]), np.concatenate([t, part.translations[k:]])
+        run_options = options if step != 3 else replace(options, robust_kernel="none")
+        incremental.changed(moved)
+        result = incremental.optimize(part, R, t, options=run_options)
+        assert (result.initial_chi2, result.initial_error_chi2) == pytest.approx(
+            batch.chi2(part, R, t, options=run_options), rel=1e-11)
+        assert (result.final_chi2, result.final_error_chi2) == pytest.approx(
+            batch.chi2(part, result.rotations, result.translations, options=run_options), rel=1e-11)
+        part.set_poses(*_poses(result))
+
+
+def test_robust_weights_from_the_kernels_edges_are_the_whole_graphs(rng):
+    from dataclasses import replace
+
+    graph = drive_graph()
+    t = graph.translations.copy()
+    closures = np.flatnonzero(graph.edge_kinds == EDGE_KIND_LOOP_CLOSURE)
+    t[graph.edge_j[closures[::4]]] += rng.normal(scale=0.5, size=(closures[::4].size, 3))
+    for error in ("chordal", "standard", "chordal-then-standard"):
+        options = replace(OPTIONS, error=error, robust_kernel="dcs", robust_edges="loop_closures")
+        ours = IncrementalOptimizer(options).robust_weights(graph, graph.rotations, t)
+        whole = Optimizer(options).robust_weights(graph, graph.rotations, t)
+        assert np.count_nonzero(whole < 1.0) > 5
+        np.testing.assert_array_equal(ours, whole)
+
+
+def _poses(result):
+    return result.rotations, result.translations
+
+
+def _edges_within(graph: PoseGraph, n: int):
+    keep = (graph.edge_i < n) & (graph.edge_j < n)
+    return (graph.edge_i[keep], graph.edge_j[keep], graph.measurement_rotations[keep],
+            graph.measurement_translations[keep], graph.information[keep], graph.edge_kinds[keep])
