@@ -1,6 +1,7 @@
 """Loop-closure latency of the node at growing graph sizes, next to GTSAM iSAM2 on the same sequence.
 
-``python scripts/node_bench.py --repeats R [R ...] --out DIR [--load] [-p NAME:=VALUE ...] [--markdown FILE]``
+``python scripts/node_bench.py --repeats R [R ...] --out DIR [--load] [--rate X] [-p NAME:=VALUE ...]
+[--markdown FILE]``
 
 For each soak bag (:func:`soak.make_soak_bag`: the simulated garage route driven ``R`` times; ``--repeats 10``
 gives the 20 000-keyframe bag):
@@ -9,7 +10,9 @@ gives the 20 000-keyframe bag):
    ``pgo_node`` process, DDS on a private domain). ``--settle`` waits after each loop closure until the node is
    idle, so every closure arrives while no optimisation runs and its latency -- from the node taking the message
    to the corrected path published -- is the *service time* (what a closure costs, not how long it queued).
-   With ``--load`` a CPU-bound process (a Python busy loop) runs beside it for the whole replay.
+   With ``--load`` a CPU-bound process (a Python busy loop) runs beside it for the whole replay. With ``--rate X``
+   the bag plays at X times its recorded speed instead (``--rate 1``: real time, no settling), so a closure may
+   arrive while a run is going and its latency includes the wait.
 2. **iSAM2.** The node's own graph (``~/save_graph`` at the end) fed to ``gtsam.ISAM2`` (default parameters:
    relinearisation threshold 0.1, every 10th update) in the order the node built it: each keyframe with its
    odometry factor as one update, each loop closure as one update followed by ``calculateEstimate()``. The
@@ -140,16 +143,17 @@ def batch_optimum(graph) -> float:
     return standard_chi2(graph, result.rotations, result.translations)
 
 
-def run_one(bag: Path, out: Path, load: bool, params: list[str]) -> dict:
+def run_one(bag: Path, out: Path, load: bool, params: list[str], rate: float | None = None) -> dict:
     from pgo_chordal.core.metrics import standard_chi2
     from pgo_chordal.io.g2o import read_g2o
 
     out.mkdir(parents=True, exist_ok=True)
     graph_dir = out / "graph"
-    extra = ["--settle", "--save-graph", str(graph_dir), *[x for p in params for x in ("-p", p)]]
+    extra = [*(["--settle"] if rate is None else []), "--save-graph", str(graph_dir),
+             *[x for p in params for x in ("-p", p)]]
     hog = busy_process() if load else None
     try:
-        replay = soak.run_replay(bag, out, None, 1.0, extra, timeout_s=3600.0)
+        replay = soak.run_replay(bag, out, rate, 1.0, extra, timeout_s=3600.0 if rate is None else 36000.0)
         graph = read_g2o(graph_dir / "graph.g2o")
         print(f"# {bag.name}: node done ({graph.num_vertices} keyframes); iSAM2 ...", file=sys.stderr, flush=True)
         isam = isam2_sequence(graph)
@@ -165,12 +169,13 @@ def run_one(bag: Path, out: Path, load: bool, params: list[str]) -> dict:
     records = [r for r in replay["optimizations"] if r["latency_ms"]]
     best = batch_optimum(graph)
     return {
-        "bag": str(bag), "load": load, "params": params, "keyframes": graph.num_vertices,
+        "bag": str(bag), "load": load, "params": params, "rate": rate, "keyframes": graph.num_vertices,
         "loop_closures_node": int(latency.size), "loop_closures_isam2": int(isam_k.size),
         "no_drop": replay["replay"]["messages_published"] == replay["replay"]["odometry_received"]
         + replay["replay"]["loop_closures_received"],
         "bins": edges.tolist(),
         "node_latency_ms": per_bin(edges, keyframes, latency),
+        "node_latency_all_ms": per_bin(edges[[0, -1]], keyframes, latency)[0],
         "isam2_update_ms": per_bin(edges, isam_k, update_ms),
         "isam2_estimate_ms": per_bin(edges, isam_k, estimate_ms),
         "node_local_runs": sum(1 for r in replay["optimizations"] if r.get("local") == "True"),
@@ -201,6 +206,13 @@ def markdown(results: list[dict]) -> str:
                          f"{lo:.0f}–{hi:.0f} | {f(node[0])} / {f(node[1])} / {f(node[2])} | "
                          f"{f(upd[0])} / {f(upd[1])} | "
                          f"{f(est[0])} | {'—' if ratio is None else f'{ratio:.1f}x'} |")
+    lines += ["", "| bag | load | replay | loop closures | node latency over all closures p50 / p95 / max [ms] |",
+              "| --- | --- | --- | --- | --- |"]
+    for r in results:
+        every, rate = r["node_latency_all_ms"], r.get("rate")
+        replay = "fast, settled" if rate is None else f"rate {rate:g}"
+        lines.append(f"| {Path(r['bag']).stem} | {'1 busy process' if r['load'] else 'quiet'} | {replay} | "
+                     f"{r['loop_closures_node']} | {f(every[0])} / {f(every[1])} / {f(every[2])} |")
     lines += ["", "| bag | load | batch optimum chi2 | node after the last closure | node final | iSAM2 final |",
               "| --- | --- | --- | --- | --- | --- |"]
     for r in results:
@@ -220,6 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("/tmp/pgo_node_bench"))
     parser.add_argument("--bag", type=Path, action="append", default=[], help="use these bags instead")
     parser.add_argument("--load", choices=("quiet", "busy", "both"), default="both")
+    parser.add_argument("--rate", type=float, help="play at this speed (1: real time) instead of --fast --settle")
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE")
     parser.add_argument("--markdown", type=Path, help="also write the tables here")
     args = parser.parse_args(argv)
@@ -234,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     for bag in bags:
         for load in loads:
             print(f"# {bag.name}, {'one busy process' if load else 'quiet'} ...", file=sys.stderr, flush=True)
-            results.append(run_one(bag, args.out / f"{bag.stem}_{'busy' if load else 'quiet'}", load, args.param))
+            results.append(run_one(bag, args.out / f"{bag.stem}_{'busy' if load else 'quiet'}", load, args.param,
+                                   args.rate))
             (args.out / "node_bench.json").write_text(json.dumps(results, indent=1))
     table = markdown(results)
     print(table)

@@ -7,21 +7,26 @@ optimises a region around the change, the rest held, instead of the whole graph:
 1. **Region.** The *seeds* (the vertices whose edges changed since the estimate was at the optimum: new
    keyframes, endpoints of new edges and of edges whose weight changed) and the vertices within ``r`` edges
    of them; ``r`` is half the previous run's reach (consecutive loop closures revisit alike places), at
-   least :attr:`LocalOptions.hops`.
+   least :attr:`LocalOptions.hops`, halved while the region would be over :attr:`LocalOptions.full_fraction`
+   of the graph.
 2. **Local solve.** The sub-graph of every edge touching the region, the vertices it reaches outside the
-   region (the *boundary*) held, optimised to convergence with the same error, options and projected
-   information (rows of the whole graph's, so nothing is projected twice).
+   region (the *boundary*) held, with the same error, options and projected information (rows of the whole
+   graph's, so nothing is projected twice): one Gauss-Newton step while the region grows, to convergence
+   (on the same sub-graph, its factorisation's analysis kept) once it has stopped growing.
 3. **Boundary test.** The Gauss-Newton decrement of each boundary vertex over *all* its edges
    (:meth:`~pgo_chordal.core.solver.Optimizer.vertex_decrements`: the chi2 it would give up moving alone).
    Vertices above :attr:`LocalOptions.relative_tolerance` times the whole graph's chi2 join the region with
-   their neighbours as far again as the region reached, and 2-3 repeat; none above: done. Boundary vertices
-   left above :attr:`LocalOptions.carry_fraction` of the tolerance seed the next run.
+   their neighbours as far again as the region reached, and 2-3 repeat; none above after the converged
+   solve: done. Boundary vertices left above :attr:`LocalOptions.carry_fraction` of the tolerance seed the
+   next run.
 
 Only the region's vertices move, and every edge touching them is in its sub-graph, so the whole graph's
-chi2 after the run is the one before plus the sub-graph's change. The work is the region's (plus a few
-O(edges) array passes: masks, the adjacency, the whole graph's chi2 at the start), not the graph's. A region
-over :attr:`LocalOptions.full_fraction` of the vertices, :attr:`LocalOptions.max_rounds` rounds, or a
-failed local solve make it a whole-graph run, as :class:`~pgo_chordal.core.solver.Optimizer` does.
+chi2 after the run is the one before plus the sub-graph's change; the one before is the last run's, updated
+on the edges that changed since (:meth:`IncrementalOptimizer._start_chi2`). The work is the region's (plus
+a few O(edges) array passes: masks, the adjacency, the comparison with the last run's estimate), not the
+graph's. A region over :attr:`LocalOptions.full_fraction` of the vertices, :attr:`LocalOptions.max_rounds`
+rounds, or a failed local solve make it a whole-graph run, as
+:class:`~pgo_chordal.core.solver.Optimizer` does.
 
 The single-vertex decrement underestimates what moving a long stretch together would give (the stiff
 low-frequency modes of a chain), so the estimate after a local run is near the batch optimum, not at it
