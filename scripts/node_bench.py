@@ -19,10 +19,11 @@ gives the 20 000-keyframe bag):
    information is converted as ``pgo-chordal bench`` does (:func:`pgo_chordal.bench.workers.gtsam_information`);
    the gauge is a tight prior on the first keyframe. Its closure update and estimate times are measured in this
    process, with the same competing process when ``--load``.
-3. **Chi2.** The standard chi2 of: the node's last optimisation before the end of the bag (the path after the
-   last closure), the node's final graph (after the forced whole-graph ``~/optimize`` at the end of the replay),
-   iSAM2's last estimate, and the batch optimum (the saved graph optimised from its estimate with the node's
-   error, then scored with the standard chi2).
+3. **Chi2.** The standard chi2 of: the node's run at the last loop closure (the path it published), the
+   refinement run after it (``idle_refinement``: one whole-graph step once the node is idle), the node's final
+   graph (after the forced whole-graph ``~/optimize`` at the end of the replay), iSAM2's last estimate, and the
+   batch optimum (the saved graph optimised from its estimate with the node's error, then scored with the
+   standard chi2).
 
 Printed and written (``DIR/node_bench.json``): per keyframe-count bin, the node's latency p50 / p95 / max and
 iSAM2's update p50 / p95 and estimate p50, the chi2 of each against the batch optimum, and the node's memory
@@ -167,6 +168,8 @@ def run_one(bag: Path, out: Path, load: bool, params: list[str], rate: float | N
     estimate_ms = 1e3 * np.array([c["estimate_s"] for c in isam["closures"]])
     edges = bins_of(np.concatenate([keyframes, isam_k]))
     records = [r for r in replay["optimizations"] if r["latency_ms"]]
+    refined = [r for r in replay["optimizations"]
+               if records and r["sequence"] > records[-1]["sequence"] and r.get("refinement")]
     best = batch_optimum(graph)
     return {
         "bag": str(bag), "load": load, "params": params, "rate": rate, "keyframes": graph.num_vertices,
@@ -180,8 +183,10 @@ def run_one(bag: Path, out: Path, load: bool, params: list[str], rate: float | N
         "isam2_estimate_ms": per_bin(edges, isam_k, estimate_ms),
         "node_local_runs": sum(1 for r in replay["optimizations"] if r.get("local") == "True"),
         "node_runs": len(replay["optimizations"]),
+        "node_refinements": sum(1 for r in replay["optimizations"] if r.get("refinement")),
         "chi2": {"batch_optimum": best,
                  "node_after_last_closure": float(records[-1]["final_chi2"]) if records else None,
+                 "node_after_its_refinement": float(refined[0]["final_chi2"]) if refined else None,
                  "node_final": standard_chi2(graph, graph.rotations, graph.translations),
                  "isam2_final": standard_chi2(graph, isam["rotations"], isam["translations"])},
         "isam2_keyframe_update_ms_median": 1e3 * isam["keyframe_update_s_median"],
@@ -213,14 +218,15 @@ def markdown(results: list[dict]) -> str:
         replay = "fast, settled" if rate is None else f"rate {rate:g}"
         lines.append(f"| {Path(r['bag']).stem} | {'1 busy process' if r['load'] else 'quiet'} | {replay} | "
                      f"{r['loop_closures_node']} | {f(every[0])} / {f(every[1])} / {f(every[2])} |")
-    lines += ["", "| bag | load | batch optimum chi2 | node after the last closure | node final | iSAM2 final |",
-              "| --- | --- | --- | --- | --- | --- |"]
+    lines += ["", "| bag | load | batch optimum chi2 | node after the last closure | its refinement | node final | "
+              "iSAM2 final |", "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in results:
         c = r["chi2"]
-        rel = {k: ("—" if c[k] is None else f"{c[k]:.6f} ({100 * (c[k] / c['batch_optimum'] - 1):+.4f}%)")
-               for k in ("node_after_last_closure", "node_final", "isam2_final")}
+        rel = {k: ("—" if c.get(k) is None else f"{c[k]:.6f} ({100 * (c[k] / c['batch_optimum'] - 1):+.4f}%)")
+               for k in ("node_after_last_closure", "node_after_its_refinement", "node_final", "isam2_final")}
         lines.append(f"| {Path(r['bag']).stem} | {'1 busy process' if r['load'] else 'quiet'} | "
-                     f"{c['batch_optimum']:.6f} | {rel['node_after_last_closure']} | {rel['node_final']} | "
+                     f"{c['batch_optimum']:.6f} | {rel['node_after_last_closure']} | "
+                     f"{rel['node_after_its_refinement']} | {rel['node_final']} | "
                      f"{rel['isam2_final']} |")
     return "\n".join(lines)
 

@@ -121,7 +121,8 @@ class NodeMonitor:
                       "edges": int(values.get("edges", 0)), "iterations": int(values.get("iterations", 0)),
                       "status": values.get("status", ""), "latency_ms": latencies,
                       "final_chi2": float(values.get("final_chi2", "nan")), "local": values.get("local", ""),
-                      "active_vertices": values.get("active_vertices", "")}
+                      "active_vertices": values.get("active_vertices", ""),
+                      "refinement": values.get("refinement", "") == "True"}
             with self._lock:
                 self.optimizations.append(record)
 

@@ -208,7 +208,8 @@ class CheckpointSchedule:
 
 def record_text(record) -> str:
     """One line of an optimisation record (the log and the ``~/optimization`` message)."""
-    return (f"optimisation {record['sequence']}: {record['status']}, {record['iterations']} iterations, "
+    return (f"optimisation {record['sequence']}{' (refinement)' if record.get('refinement') else ''}: "
+            f"{record['status']}, {record['iterations']} iterations, "
             f"chi2 {record['initial_chi2']:.6g} -> {record['final_chi2']:.6g}, {1e3 * record['seconds']:.1f} ms, "
             f"{record['keyframes']} keyframes, {record['edges']} edges"
             + (f", {record['loop_closures_rejected']} of {record['loop_closures_gated']} new loop closures "

@@ -161,6 +161,10 @@ class BackendConfig:
         LocalOptions.relative_tolerance, "A vertex next to the optimised region joins it while moving it "
         "alone would lower the chi2 by more than this times the whole graph's chi2.", group=_SOLVER, above=0,
         maximum=1)
+    idle_refinement: bool = setting(
+        True, "After a local run, once nothing else is due, one whole-graph Gauss-Newton step (a refinement run): "
+        "local runs leave the estimate ~5e-4 of the chi2 above the batch optimum, a smooth deformation of the "
+        "whole map that one step removes. A loop closure arriving during it waits for it.", group=_SOLVER)
 
     # -- wrong loop closures (pgo_chordal.core.robust, pgo_chordal.core.consistency; §5.6)
     robust_kernel: str = setting(

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -76,6 +76,8 @@ class OptimizationJob:
     original: tuple | None = field(default=None, repr=False)
     """The warm start before the reconnected segments were moved (for a run again with the bridges)."""
     candidate_weights: np.ndarray | None = field(default=None, repr=False)
+    refinement: bool = False
+    """One whole-graph Gauss-Newton step after local runs, nothing new in it (``idle_refinement``)."""
 
 
 class Jobs:
@@ -100,6 +102,7 @@ class Jobs:
         self.requested = False  # a run is due without new loop closures (a resumed forced run)
         self.history: list[dict] = []
         self._arrivals: list = []
+        self._refinement_due = False  # the last applied run was local (idle_refinement)
 
     def loop_closure_accepted(self, arrival=None) -> None:
         self.loop_closures_pending += 1
@@ -112,9 +115,17 @@ class Jobs:
             return False
         return self.requested or self.loop_closures_pending >= self.config.loop_closures_per_optimization
 
+    def refinement_due(self, graph: PoseGraph) -> bool:
+        """True when a refinement run should start now: the last applied run was local, and nothing else is due
+        or running."""
+        return (self._refinement_due and self.config.idle_refinement and self.running is None
+                and graph.num_vertices >= 2 and not self.due(graph) and self.loop_closures_pending == 0)
+
     def start(self, graph: PoseGraph, force: bool = False, segment_of_vertex: np.ndarray | None = None,
-              num_segments: int = 1) -> OptimizationJob | None:
+              num_segments: int = 1, refinement: bool = False) -> OptimizationJob | None:
         """Snapshot for a run, or ``None`` when one is running or (unless ``force``) none is due.
+
+        ``refinement``: the refinement run if one is due (:meth:`refinement_due`), else ``None``.
 
         ``segment_of_vertex`` (``(N,)``, with ``num_segments`` odometry segments): the bridges the run's new loop
         closures reconnect are released for it and the reconnected segments' warm start moved onto them
@@ -122,7 +133,10 @@ class Jobs:
         """
         if self.running is not None or graph.num_vertices < 2:
             return None
-        if not (force or self.due(graph)):
+        if refinement:
+            if not self.refinement_due(graph):
+                return None
+        elif not (force or self.due(graph)):
             return None
         self._sync_solver_graph(graph)
         self.sequence += 1
@@ -135,7 +149,7 @@ class Jobs:
             num_vertices=graph.num_vertices, num_edges=graph.num_edges,
             loop_closures_coalesced=self.loop_closures_pending, arrivals=tuple(self._arrivals),
             gate_candidates=candidates, segment_of_vertex=segment_of_vertex, num_segments=num_segments,
-            original=(R, t), candidate_weights=graph.edge_weights[candidates].copy())
+            original=(R, t), candidate_weights=graph.edge_weights[candidates].copy(), refinement=refinement)
         if segment_of_vertex is not None and num_segments > 1:
             bridge_plan = bridges.plan(graph, segment_of_vertex, num_segments, new, R, t)
             if bridge_plan.release.size:
@@ -145,7 +159,7 @@ class Jobs:
         if isinstance(self._optimizer, IncrementalOptimizer):
             # a forced run (~/optimize, the end of the input) or the first after a restore: the whole graph
             # (also when released bridges moved whole segments of the warm start)
-            whole = force or self._applied_vertices == 0 or job.released.size > 0
+            whole = force or refinement or self._applied_vertices == 0 or job.released.size > 0
             self._optimizer.changed(None if whole else self._seeds())
         self.loop_closures_pending = 0
         self._arrivals = []
@@ -226,12 +240,14 @@ class Jobs:
 
     def _attempt(self, job: OptimizationJob) -> OptimizationResult:
         config = self.config
+        options = config.solver_options()
+        if job.refinement:
+            options = replace(options, max_iterations=1)
         try:
             if not config.consistency_gate:
-                return self._optimizer.optimize(job.graph, job.rotations, job.translations,
-                                                options=config.solver_options())
+                return self._optimizer.optimize(job.graph, job.rotations, job.translations, options=options)
             gated = optimize_with_gate(
-                job.graph, config.solver_options(), job.gate_candidates, optimizer=self._optimizer,
+                job.graph, options, job.gate_candidates, optimizer=self._optimizer,
                 rotations=job.rotations, translations=job.translations, gate_options=config.gate_options())
             job.gate = gated.gate
             return gated.result
@@ -267,7 +283,7 @@ class Jobs:
         if usable:
             keyframes.apply_estimate(result.rotations, result.translations)
             self._applied_vertices, self._applied_edges = n, job.num_edges
-            self._counts["optimizations"] += 1
+            self._counts["refinements" if job.refinement else "optimizations"] += 1
             self._isolate(isolated, keyframes.graph)
             if job.released.size:
                 keyframes.graph.set_edge_weight(job.released, 0.0)
@@ -275,6 +291,7 @@ class Jobs:
                 self._counts["bridges_released"] += int(job.released.size)
             rejected = self._apply_gate(job, keyframes.graph)
             self._applied_weights = keyframes.graph.edge_weights[:job.num_edges].copy()
+            self._refinement_due = bool(self._local_record()["local"])
         else:
             self._counts["optimizations_fatal"] += 1
             rejected = np.zeros(0, dtype=np.int64)
@@ -289,6 +306,7 @@ class Jobs:
             "loop_closures_rejected": int(rejected.size), "rejected_edges": rejected.tolist(),
             "edges_isolated": isolated.tolist(), "isolation": job.isolation,
             "bridges_released": job.released.tolist() if usable else [],
+            "refinement": job.refinement,
             **self._local_record(),
             "wall_time": time.time(),
         }

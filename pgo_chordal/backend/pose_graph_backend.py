@@ -281,8 +281,15 @@ class PoseGraphBackend:
         with self._lock:
             return self._jobs.due(self._keyframes.graph)
 
-    def optimize_pending(self, force: bool = False) -> OptimizationRun | None:
-        """Run one optimisation if one is due (or, with ``force``, whenever the graph has two keyframes).
+    def refinement_due(self) -> bool:
+        """A refinement run is due (the last applied run was local, nothing else due or running:
+        ``idle_refinement``)."""
+        with self._lock:
+            return self._jobs.refinement_due(self._keyframes.graph)
+
+    def optimize_pending(self, force: bool = False, refinement: bool = False) -> OptimizationRun | None:
+        """Run one optimisation if one is due (or, with ``force``, whenever the graph has two keyframes;
+        ``refinement``: the refinement run, if it is due).
 
         ``None`` when nothing was run: nothing due, fewer than two keyframes, or a run going on another
         thread. The optimisation runs without the lock; inputs taken meanwhile are carried over or
@@ -290,7 +297,8 @@ class PoseGraphBackend:
         """
         with self._lock:
             keyframes = self._keyframes
-            job = self._jobs.start(keyframes.graph, force, keyframes.segment_ids(), len(keyframes.segments))
+            job = self._jobs.start(keyframes.graph, force, keyframes.segment_ids(), len(keyframes.segments),
+                                   refinement=refinement)
         if job is None:
             return None
         result = self._jobs.run(job)

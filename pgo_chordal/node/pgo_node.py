@@ -304,6 +304,7 @@ class _Worker:
         self._waiters: list[_Request] = []
         self._path = PathSchedule(node.settings.path_publish_period_s, self._backend.num_keyframes, published)
         self._checkpoint: tuple[dict, dict] | None = None
+        self.checkpoints_superseded = 0  # snapshots replaced by a newer one before they were written
         self._busy = False
         self._stopping = False
         self._thread = threading.Thread(target=self._loop, name="pgo_chordal optimiser", daemon=True)
@@ -330,7 +331,9 @@ class _Worker:
 
     def write_checkpoint(self, snapshot: tuple[dict, dict]) -> None:
         with self._wake:
-            self._checkpoint = snapshot  # a newer snapshot supersedes one not written yet
+            if self._checkpoint is not None:  # a newer snapshot supersedes one not written yet
+                self.checkpoints_superseded += 1
+            self._checkpoint = snapshot
             self._wake.notify()
 
     def idle(self) -> bool:
@@ -349,7 +352,8 @@ class _Worker:
 
     def _pending(self) -> bool:
         """Called with ``_wake`` held."""
-        if self._waiters or self._checkpoint is not None or self._backend.optimization_due():
+        if (self._waiters or self._checkpoint is not None or self._backend.optimization_due()
+                or self._backend.refinement_due()):
             return True
         return self._path.due(time.monotonic())
 
@@ -389,6 +393,8 @@ class _Worker:
             if sealed:
                 self._node.get_logger().info(f"~/optimize: {sealed} pending keyframe(s) sealed")
         run = self._backend.optimize_pending(force=bool(waiters))  # None: nothing was due
+        if run is None and not waiters:  # idle: the refinement after local runs, if it is due
+            run = self._backend.optimize_pending(refinement=True)
         if run is None:
             for waiter in waiters:
                 waiter.finish(False, "nothing to optimise: the graph has fewer than two keyframes")
@@ -855,9 +861,11 @@ class PgoNode(Node):
         # so "taken == sent and idle" read in this order means everything sent is processed and published
         inputs = self._counters.snapshot()
         backend_stats = self.backend.statistics()
-        idle = self._worker.idle() and not backend_stats["optimization_running"] and not self.backend.optimization_due()
+        idle = (self._worker.idle() and not backend_stats["optimization_running"]
+                and not self.backend.optimization_due() and not self.backend.refinement_due())
         stats = node_statistics(backend_stats, inputs, self.latency.summary(), idle)
         stats["checkpoints_written"] = self._checkpoints_written
+        stats["checkpoints_superseded"] = self._worker.checkpoints_superseded
         stats["last_checkpoint_keyframes"] = self._last_checkpoint_keyframes
         with self._lost_lock:  # this process's, like input_messages_taken; None: the middleware cannot say
             for name, prefix in (("odometry", "odometry"), ("loop_closure", "loop_closures")):

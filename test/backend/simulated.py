@@ -74,17 +74,18 @@ def arrivals(run: SimulatedRun, odometry_messages: list[Odometry], closures: lis
 
 
 def feed(messages: list, config: BackendConfig | None = None, optimise: bool = True,
-         backend: PoseGraphBackend | None = None) -> PoseGraphBackend:
+         backend: PoseGraphBackend | None = None, refine: bool = False) -> PoseGraphBackend:
     """Every message to a back-end (the node's defaults), optimising whenever a run is due, as the node does; a
-    final forced run."""
+    final forced run. ``refine``: the refinement run too when it is due after a run (the node's worker when
+    idle)."""
     backend = backend or PoseGraphBackend(config or BackendConfig())
     for m in messages:
         if isinstance(m, Odometry):
             assert backend.add_odometry(m.stamp_ns, m.R, m.t, m.covariance, frame_id=m.frame_id).accepted
         else:
             backend.add_loop_closure(m.stamp_i_ns, m.stamp_j_ns, m.R, m.t, m.covariance)
-        if optimise:
-            backend.optimize_pending()
+        if optimise and backend.optimize_pending() is not None and refine:
+            backend.optimize_pending(refinement=True)
     backend.optimize_pending(force=True)
     return backend
 

@@ -47,3 +47,26 @@ def test_runs_are_local_and_each_reports_the_whole_graphs_chi2_near_its_optimum(
     last = history[-1]
     optimum = Optimizer(backend.config.solver_options()).optimize(graph)
     assert last["final_chi2"] == pytest.approx(optimum.final_chi2, rel=1e-3)
+
+
+def test_the_refinement_after_each_local_run_returns_the_estimate_to_the_optimum():
+    """``idle_refinement``: after a local run, one whole-graph Gauss-Newton step (the node's worker runs it when
+    nothing else is due); the estimate it leaves is at the batch optimum of the graph it had, where the local
+    run's was not."""
+    run = drive("garage")
+    messages = arrivals(run, odometry(run), loop_closures(run))
+    backend = feed(messages, BackendConfig(), refine=True)
+    history = backend.optimization_history()[:-1]
+    refinements = [k for k, r in enumerate(history) if r["refinement"]]
+    assert refinements and all(history[k - 1]["local"] and not history[k]["local"] for k in refinements)
+    assert all(r["iterations"] == 1 for r in (history[k] for k in refinements))
+    # every local run is followed by its refinement (nothing else is due in between here)
+    assert all(history[k + 1]["refinement"] for k, r in enumerate(history[:-1]) if r["local"])
+    graph = backend.graph_copy()
+    optimum = Optimizer(BackendConfig().solver_options()).optimize(graph).final_chi2
+    last_local, last_refined = history[refinements[-1] - 1], history[refinements[-1]]
+    # measured: the last local run +5e-4 of the chi2 on this drive, its refinement +1e-7
+    assert last_refined["final_chi2"] <= optimum * (1 + 1e-5)
+    assert last_refined["final_chi2"] < last_local["final_chi2"]
+    with_refinements = [r for r in history if not r["refinement"]]
+    assert len(with_refinements) == len(backends()[1][True].optimization_history()) - 1

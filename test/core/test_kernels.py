@@ -271,6 +271,23 @@ def test_fused_chordal_assembly_is_blocks_then_assembly(rng):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
 
 
+def test_the_kernels_stay_serial_while_the_load_leaves_no_second_core(monkeypatch):
+    from pgo_chordal.core.linear_solver import mkl_runtime, set_mkl_threads
+
+    mkl = mkl_runtime()
+    assert mkl is not None and kernels.share_openmp_runtime(mkl)
+    before = mkl.MKL_Get_Max_Threads()
+    set_mkl_threads(2)
+    try:
+        for chosen, expected in ((1, 0), (2, 1), (None, 1)):  # None: adaptive threads off, MKL's setting decides
+            monkeypatch.setattr(kernels.threads, "threads_now", lambda cap, chosen=chosen: chosen)
+            assert kernels._parallel(kernels.PARALLEL_FROM_EDGES) == expected
+        set_mkl_threads(1)
+        assert kernels._parallel(kernels.PARALLEL_FROM_EDGES) == 0
+    finally:
+        set_mkl_threads(before)
+
+
 @pytest.mark.parametrize("m", [120, 121])
 def test_two_threads_give_the_serial_bits(rng, monkeypatch, m):
     """Both evaluations, the chordal assembly, the standard blocks and the assembly of blocks on MKL's OpenMP runtime
@@ -301,6 +318,7 @@ def test_two_threads_give_the_serial_bits(rng, monkeypatch, m):
     set_mkl_threads(2)
     try:
         monkeypatch.setattr(kernels, "PARALLEL_FROM_EDGES", 1)
+        monkeypatch.setattr(kernels.threads, "threads_now", lambda cap: 2)  # a free second core, whatever the load
         assert kernels._parallel(m) == 1
         parallel = run()
         monkeypatch.setattr(kernels, "PARALLEL_FROM_EDGES", 10**9)

@@ -340,4 +340,7 @@ def test_the_shutdown_checkpoint_is_the_final_state(crash):
     assert stats["keyframes"] == reference["keyframes"] and stats["optimizations"] == reference["optimizations"]
     t = backend.snapshot().translations
     np.testing.assert_allclose(t, np.array(reference["trajectory"]["optimized"])[:, :3], atol=1e-9)
-    assert reference["checkpoints_written"] >= reference["keyframes"] // CHECKPOINT_EVERY
+    # one due at every 40 keyframes: written, or replaced by a newer snapshot before the worker could write it
+    assert reference["checkpoints_written"] >= 1
+    assert (reference["checkpoints_written"] + reference["checkpoints_superseded"]
+            >= reference["keyframes"] // CHECKPOINT_EVERY)

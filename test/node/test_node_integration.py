@@ -189,10 +189,11 @@ def test_mcap_log_opens_with_rosbags_and_every_message_decodes(sample_run):
         "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
         "/pgo_chordal/optimization": "diagnostic_msgs/msg/DiagnosticArray",
     }
-    # inputs as received, all of them; one statistics message per optimisation (the service's included)
+    # inputs as received, all of them; one statistics message per optimisation (the service's included) and per
+    # refinement run
     assert decoded["/odom"] == summary["odometry_received"]
     assert decoded["/loop_closure"] == summary["loop_closures_received"]
-    assert decoded["/pgo_chordal/optimization"] == summary["optimizations"]
+    assert decoded["/pgo_chordal/optimization"] == summary["optimizations"] + summary["refinements"]
     assert decoded["/pgo_chordal/path"] >= summary["optimizations"]
 
 
@@ -250,7 +251,7 @@ def test_replay_fast_reaches_the_offline_optimum_of_the_saved_graph(ros_env, tmp
     # the summary lists the log's topics (make demo shows /tf among them), counted from the file itself
     topics = result["mcap_log_topics"]
     assert topics["/odom"] == 5497 and topics["/loop_closure"] == 45 and topics["/tf"] >= 1
-    assert topics["/pgo_chordal/optimization"] == result["optimizations"]
+    assert topics["/pgo_chordal/optimization"] == result["optimizations"] + result["refinements"]
     offline = subprocess.run([sys.executable, "-m", "pgo_chordal.cli", "optimize", str(out / "graph.g2o"),
                               "--init", "odometry", "--error", "chordal", "--solver", "gn",
                               "--iterations", "100", "--json"],

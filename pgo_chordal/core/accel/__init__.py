@@ -33,9 +33,10 @@ none of them imports it -- the solver does.
 Threads: from :data:`PARALLEL_FROM_EDGES` edges both evaluations, the chordal and standard blocks
 and the assembly run on two threads of MKL's own OpenMP runtime (:func:`share_openmp_runtime`, once the
 PARDISO backend is in use: :func:`pgo_chordal.core.linear_solver.pardiso_runtime`): the edges in two
-halves, the assembly split into diagonal and off-diagonal blocks. Each entry of ``H`` is summed in the
-same order as serially (the same bits); the chi2 is the sum of the two halves' sums whether or not a
-second thread runs them.
+halves, the assembly split into diagonal and off-diagonal blocks, while MKL may use two threads and the
+load leaves a second core free (:func:`pgo_chordal.core.threads.threads_now`, as for PARDISO's threads).
+Each entry of ``H`` is summed in the same order as serially (the same bits); the chi2 is the sum of the
+two halves' sums whether or not a second thread runs them.
 
 Why: on a graph of a few thousand edges each numpy call costs little arithmetic but a pass over
 MB-sized temporaries (``Omega`` alone is 1.2 kB an edge); fused, an edge's data is read once. The
@@ -54,6 +55,8 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+
+from pgo_chordal.core import threads
 
 __all__ = ["ACTIVE", "PARALLEL_FROM_EDGES", "assemble_blocks", "chordal_evaluate", "chordal_normal_assemble",
            "chordal_normal_blocks", "chordal_retract", "project_information", "quadratic_sum", "relative_poses",
@@ -151,8 +154,9 @@ def share_openmp_runtime(mkl: ctypes.CDLL) -> bool:
     After every PARDISO call MKL's worker thread spins on the other core (``KMP_BLOCKTIME``) waiting for its
     next parallel region; a thread of our own would share that core with it, a region on the same runtime
     starts on it at once. The kernels use two threads while MKL may use two or more (``MKL_NUM_THREADS``,
-    ``set_mkl_threads``: one thread keeps them serial). Returns whether the runtime was found (not with MKL's
-    GNU or sequential threading layers: the kernels then run serially, with the same results). Idempotent.
+    ``set_mkl_threads``: one thread keeps them serial) and the load leaves a core free. Returns whether the
+    runtime was found (not with MKL's GNU or sequential threading layers: the kernels then run serially, with
+    the same results). Idempotent.
     """
     global _THREADS_LIBRARY, _THREADS_REFUSED
     if _LIB is None:
@@ -183,7 +187,12 @@ def _parallel(m: int) -> int:
         runtime = pardiso_runtime()
         if runtime is None or runtime is _THREADS_REFUSED or not share_openmp_runtime(runtime):
             return 0
-    return int(_THREADS_LIBRARY.MKL_Get_Max_Threads() >= 2)
+    if _THREADS_LIBRARY.MKL_Get_Max_Threads() < 2:
+        return 0
+    # the load decides as it does for PARDISO's threads: a second half waiting for a core another process keeps
+    # busy makes the kernel slower than one thread would
+    chosen = threads.threads_now(None)
+    return int(chosen is None or chosen >= 2)
 
 
 def _f64(a: np.ndarray) -> np.ndarray:
