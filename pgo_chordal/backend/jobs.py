@@ -291,7 +291,7 @@ class Jobs:
                 self._counts["bridges_released"] += int(job.released.size)
             rejected = self._apply_gate(job, keyframes.graph)
             self._applied_weights = keyframes.graph.edge_weights[:job.num_edges].copy()
-            self._refinement_due = bool(self._local_record()["local"])
+            self._refinement_due = isinstance(self._optimizer, IncrementalOptimizer) and not self._optimizer.last.full
         else:
             self._counts["optimizations_fatal"] += 1
             rejected = np.zeros(0, dtype=np.int64)

@@ -98,8 +98,7 @@ class KeyframeGraph:
         self.graph = PoseGraph()
         self.sealed: list[_Keyframe] = []
         self.pending: list[_Keyframe] = []  # sorted by stamp, all later than the last sealed
-        self._stamps: list[int] = []  # of the sealed keyframes, increasing
-        self._stamps_store = np.zeros(16, dtype=np.int64)  # the same as an array, grown by doubling
+        self._stamps_store = np.zeros(16, dtype=np.int64)  # of the sealed keyframes (increasing), grown by doubling
         self._odom_R_store = np.zeros((16, 3, 3))  # raw odometry poses of the sealed keyframes, grown by doubling
         self._odom_t_store = np.zeros((16, 3))
         self.odometry = OdometryHistory(config.odometry_history_max_samples,
@@ -111,7 +110,7 @@ class KeyframeGraph:
     @property
     def stamps(self) -> np.ndarray:
         """Stamps of the sealed keyframes (a view)."""
-        return self._stamps_store[: len(self._stamps)]
+        return self._stamps_store[: len(self.sealed)]
 
     @property
     def odom_R(self) -> np.ndarray:
@@ -197,7 +196,6 @@ class KeyframeGraph:
             self.graph.add_edge(vertex_id - 1, vertex_id, ZR, Zt, information(covariance), kind=EDGE_KIND_ODOMETRY)
         keyframe.vertex_id = vertex_id
         self.sealed.append(keyframe)
-        self._stamps.append(keyframe.stamp_ns)
         if vertex_id == self._stamps_store.shape[0]:
             self._stamps_store = np.concatenate([self._stamps_store, np.zeros_like(self._stamps_store)])
         self._stamps_store[vertex_id] = keyframe.stamp_ns
@@ -307,7 +305,7 @@ class KeyframeGraph:
         segment = self.segment_of(stamp)
         last_segment = segment == len(self.segments) - 1
         lo, hi = self._segment_vertices(segment)
-        k = bisect.bisect_left(self._stamps, stamp, lo, hi)
+        k = lo + int(np.searchsorted(self.stamps[lo:hi], stamp, side="left"))
         candidates = [self.sealed[c] for c in (k - 1, k) if lo <= c < hi]
         if last_segment:
             candidates += self.pending
@@ -321,7 +319,7 @@ class KeyframeGraph:
         first, stop = self._segment_samples(segment)
         if best_gap <= tol:
             return _Match(best, history.pose_at(stamp, tol, first, stop)), ""
-        insertable = last_segment and stamp > self._stamps[-1]
+        insertable = last_segment and stamp > self.sealed[-1].stamp_ns
         if insertable and len(history):
             newest = history.sample(-1).stamp_ns
             start = max(first, history.first_index_since(newest - cfg.odometry_buffer_duration_ns),
@@ -454,7 +452,6 @@ class KeyframeGraph:
                                inserted=bool(inserted[k]), vertex_id=k if k < n else None)
                      for k in range(stamps.shape[0])]
         self.sealed, self.pending = keyframes[:n], keyframes[n:]
-        self._stamps = stamps[:n].tolist()
         capacity = max(16, 1 << max(n - 1, 0).bit_length())
         self._stamps_store = np.zeros(capacity, dtype=np.int64)
         self._stamps_store[:n] = stamps[:n]
@@ -468,7 +465,7 @@ class KeyframeGraph:
             self.latest = self.odometry.sample(-1)
         elif n:
             raise ValueError("keyframes but no odometry history")
-        if n and self._stamps[-1] > self.latest.stamp_ns:
+        if n and self.sealed[-1].stamp_ns > self.latest.stamp_ns:
             raise ValueError("a keyframe is newer than the newest odometry")
         if "segment_start_stamp" in arrays:  # (a checkpoint of before odometry segments: one segment)
             starts = np.asarray(arrays["segment_start_stamp"], dtype=np.int64)
@@ -479,6 +476,6 @@ class KeyframeGraph:
             self.segments = [Segment(int(stamps[0]), 0, "start")] if n else []
         self._segment_starts = [seg.start_ns for seg in self.segments]
         if n and not (self.segments and self.segments[0].first_vertex == 0 and all(
-                0 < b.first_vertex < n and b.start_ns == self._stamps[b.first_vertex] and a.start_ns < b.start_ns
+                0 < b.first_vertex < n and b.start_ns == stamps[b.first_vertex] and a.start_ns < b.start_ns
                 for a, b in zip(self.segments, self.segments[1:]))):
             raise ValueError("inconsistent odometry segments")
