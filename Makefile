@@ -52,7 +52,7 @@ clean:
 # docs/optima.md: chordal vs standard optimum on the public benchmarks
 # docs/performance.md: ours vs g2o vs GTSAM on the public benchmarks (~15 min)
 bench: setup
-	$(VENV)/bin/pgo-chordal bench --datasets smallGrid3D,parking-garage,sphere2500,torus3D --repeats 5 --tts-repeats 3 --out $(OUT)/bench
+	$(VENV)/bin/pgo-chordal bench --datasets tinyGrid3D,smallGrid3D,parking-garage,sphere2500,torus3D,garage-sim --repeats 5 --tts-repeats 3 --out $(OUT)/bench
 
 optima: setup
 	$(PY) scripts/compare_optima.py --datasets $(PGO_DATASETS) --out docs/optima.md

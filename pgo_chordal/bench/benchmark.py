@@ -48,10 +48,11 @@ import numpy as np
 
 from pgo_chordal.bench.config import (
     DEFAULT_DATASETS,
+    GARAGE_SIM,
     PERITER_SOLVERS,
-    PUBLIC_DATASETS,
     QUICK_DATASETS,
     SYNTHETIC_SIZES,
+    TTS_DATASETS,
     TTS_RUNS,
 )
 from pgo_chordal.bench.graphs import dataset_file
@@ -64,9 +65,10 @@ from pgo_chordal.bench.workers import run_worker
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--datasets", default=None,
                         help="comma-separated names: public datasets from $PGO_DATASETS and/or "
-                             f"{', '.join(SYNTHETIC_SIZES)} (default: all)")
+                             f"{GARAGE_SIM} (the simulated garage), {', '.join(SYNTHETIC_SIZES)} (default: all)")
     parser.add_argument("--tts-datasets", default=None,
-                        help="datasets that also get the time-to-solution runs (default: the public ones selected)")
+                        help="datasets that also get the time-to-solution runs (default: the public ones and "
+                             f"{GARAGE_SIM} among those selected)")
     parser.add_argument("--repeats", type=int, default=3, help="repeats of the per-iteration timing (default 3)")
     parser.add_argument("--iterations", type=int, default=10, help="GN iterations timed per repeat (default 10)")
     parser.add_argument("--large-iterations", type=int, default=3,
@@ -162,7 +164,7 @@ def _run_benchmark(args: argparse.Namespace) -> int:
     else:
         datasets = list(DEFAULT_DATASETS) if args.datasets is None else args.datasets.split(",")
     if args.tts_datasets is None:
-        tts_datasets = [d for d in datasets if d in PUBLIC_DATASETS]
+        tts_datasets = [d for d in datasets if d in TTS_DATASETS]
     else:
         tts_datasets = [d for d in args.tts_datasets.split(",") if d]
     out = Path(args.out)

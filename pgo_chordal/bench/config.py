@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
-PUBLIC_DATASETS = ("smallGrid3D", "parking-garage", "sphere2500", "torus3D")
+PUBLIC_DATASETS = ("tinyGrid3D", "smallGrid3D", "parking-garage", "sphere2500", "torus3D")
+# the simulator's garage drive (SimConfig(), seed 7): the graph behind bags/garage_sim.mcap, 717 keyframes
+GARAGE_SIM = "garage-sim"
 SYNTHETIC_SIZES = {"synthetic-10k": 10_000, "synthetic-50k": 50_000, "synthetic-200k": 200_000}
-DEFAULT_DATASETS = (*PUBLIC_DATASETS, *SYNTHETIC_SIZES)
+# the datasets that also get the time-to-solution runs by default (issue 18's: every public one and the garage)
+TTS_DATASETS = (*PUBLIC_DATASETS, GARAGE_SIM)
+DEFAULT_DATASETS = (*TTS_DATASETS, *SYNTHETIC_SIZES)
 QUICK_DATASETS = ("smallGrid3D",)
 
 # solver -> (library, what it runs)

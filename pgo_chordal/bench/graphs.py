@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pgo_chordal.bench.config import SYNTHETIC_SIZES
+from pgo_chordal.bench.config import GARAGE_SIM, SYNTHETIC_SIZES
 
 
 # --------------------------------------------------------------------------- synthetic graphs
@@ -89,7 +89,21 @@ def synthetic_graph(num_vertices: int, seed: int = 0):
     return PoseGraph.from_arrays(ids, R0, t0, np.zeros(num_vertices, dtype=bool), ei, ej, ZR, Zt, information, kinds)
 
 
+def garage_sim_graph():
+    """The simulator's garage drive behind ``bags/garage_sim.mcap`` (``SimConfig()``, seed 7) as a pose graph."""
+    from pgo_chordal.sim.simulator import SimConfig, graph_from_run, simulate
+
+    return graph_from_run(simulate(SimConfig(), 7)).graph
+
+
 def dataset_file(name: str, cache: Path) -> Path:
+    if name == GARAGE_SIM:
+        path = cache / f"{name}.g2o"
+        if not path.exists():
+            from pgo_chordal.io.g2o import write_g2o
+
+            write_g2o(garage_sim_graph(), path)
+        return path
     if name in SYNTHETIC_SIZES:
         path = cache / f"{name}.g2o"
         if not path.exists():

@@ -234,6 +234,13 @@ class _BlockLaplacianSystem:
 
 def _vertices_joined_to_gauge(graph: PoseGraph, gauge: np.ndarray) -> np.ndarray:
     n = graph.num_vertices
+    # an edge between every pair of consecutive vertices joins them all (the odometry chain of a SLAM graph):
+    # 20x cheaper than the components of the graph (~1 ms of a 125-pose graph's initialisation)
+    low, high = np.minimum(graph.edge_i, graph.edge_j), np.maximum(graph.edge_i, graph.edge_j)
+    chained = np.zeros(max(n - 1, 0), dtype=bool)
+    chained[low[high == low + 1]] = True
+    if gauge.size and np.all(chained):
+        return np.ones(n, dtype=bool)
     adjacency = sp.coo_matrix((np.ones(graph.num_edges), (graph.edge_i, graph.edge_j)), shape=(n, n))
     _, component = connected_components(adjacency, directed=False)
     return np.isin(component, component[gauge])

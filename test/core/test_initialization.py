@@ -20,6 +20,7 @@ from pgo_chordal.core import se3
 from pgo_chordal.core.errors import GraphError
 from pgo_chordal.core.graph import PoseGraph
 from pgo_chordal.core.initialization import (
+    _vertices_joined_to_gauge,
     chordal_initialization,
     chordal_rotation_weights,
     odometry_initialization,
@@ -206,6 +207,19 @@ def test_vertices_not_joined_to_the_gauge(rng, ground_truth):
     assert np.array_equal(R[40], given_R[40]) and np.array_equal(t[40], given_t[40])
     rot_err, trans_err = edge_errors(graph, R, t)
     assert rot_err.max() < 1e-9 and trans_err.max() < 1e-9
+
+
+@pytest.mark.parametrize("gap", [None, 0, 17, 58])
+def test_vertices_joined_to_the_gauge_match_the_graph_components(rng, ground_truth, gap):
+    """The chain shortcut (an edge between every pair of consecutive vertices) against scipy's components."""
+    R_gt, t_gt = ground_truth
+    pairs = [(k + 1, k) if k % 3 else (k, k + 1) for k in range(59) if k != gap] + [(5, 50)]
+    graph = make_graph(rng, R_gt, t_gt, pairs)
+    adjacency = sp.coo_matrix((np.ones(graph.num_edges), (graph.edge_i, graph.edge_j)), shape=(60, 60))
+    _, component = connected_components(adjacency, directed=False)
+    expected = component == component[graph.gauge_indices()[0]]
+    assert np.array_equal(_vertices_joined_to_gauge(graph, graph.gauge_indices()), expected)
+    assert expected.all() == (gap in (None, 17))  # the loop closure 5-50 bridges the gap at 17
 
 
 # ------------------------------------------------------------------- chordal relaxation
