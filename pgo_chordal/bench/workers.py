@@ -24,12 +24,11 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
 
-# a square driven once round, its loop closed, the estimate off by a tenth: the warm-up's graph
-_INFORMATION = "1 0 0 0 0 0 1 0 0 0 0 1 0 0 0 1 0 0 1 0 1"
-WARM_UP_G2O = "".join(
-    [f"VERTEX_SE3:QUAT {k} {x} {y} 0 0 0 0 1\n" for k, (x, y) in enumerate([(0, 0), (1.1, 0), (1, 0.9), (0.1, 1)])]
-    + [f"EDGE_SE3:QUAT {i} {(i + 1) % 4} 1 0 0 0 0 0.7071067811865476 0.7071067811865476 {_INFORMATION}\n"
-       for i in range(4)])
+# the warm-up's graph: the benchmark's synthetic street drive of 300 poses (1 794 unknowns), large enough that
+# MKL runs PARDISO's parallel path: its first use in a process costs up to 10 ms once (2 151 unknowns, the
+# garage's initialisation: 7 ms after this warm-up every time, 8-19 ms after a 4-pose one), which no
+# smaller graph pays off
+WARM_UP_POSES = 300
 
 
 def run_worker(spec: dict) -> dict:
@@ -47,16 +46,19 @@ def run_worker(spec: dict) -> dict:
 
 
 def _warm_up(runner, spec: dict) -> None:
-    """Run ``spec`` once on a 4-pose loop, untimed: no time-to-solution holds a library's one-time start-up.
+    """Run ``spec`` once on a 300-pose graph, untimed: no time-to-solution holds a library's one-time start-up.
 
     The first call into a library pays for what a process does once (MKL loads its CPU-specific kernels on
-    the first PARDISO call, about 10 ms; GTSAM's first InitializePose3 is a few ms slower than the next),
-    a cost of the process, like the import, not of the problem; every solver's worker does the same.
+    the first PARDISO call, about 10 ms, and its parallel path's first use costs up to 10 ms more; GTSAM's
+    first InitializePose3 is a few ms slower than the next), a cost of the process, like the import, not of
+    the problem; every solver's worker does the same.
     """
+    from pgo_chordal.bench.graphs import synthetic_graph
+    from pgo_chordal.io.g2o import write_g2o
+
     with tempfile.TemporaryDirectory() as directory:
         path = os.path.join(directory, "warm-up.g2o")
-        with open(path, "w") as f:
-            f.write(WARM_UP_G2O)
+        write_g2o(synthetic_graph(WARM_UP_POSES), path)
         runner({**spec, "path": path, "iterations": 2})
 
 
