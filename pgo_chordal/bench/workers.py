@@ -59,7 +59,9 @@ def _warm_up(runner, spec: dict) -> None:
     with tempfile.TemporaryDirectory() as directory:
         path = os.path.join(directory, "warm-up.g2o")
         write_g2o(synthetic_graph(WARM_UP_POSES), path)
-        runner({**spec, "path": path, "iterations": 2})
+        warm_up = {**spec, "path": path, "iterations": 2}
+        warm_up.pop("check_poses", None)  # the dataset's poses, not the warm-up graph's
+        runner(warm_up)
 
 
 def _initial_estimate(graph, init: str):
