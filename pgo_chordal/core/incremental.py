@@ -229,6 +229,7 @@ class IncrementalOptimizer:
         carried = np.zeros(0, dtype=np.int64)
         change = [0.0, 0.0]  # of the whole graph's standard and optimised chi2
         settled = False  # the region stopped growing: its sub-graph is optimised to convergence
+        settled_opts = opts
         while True:
             if not settled:
                 if run.rounds >= self.local.max_rounds:
@@ -245,7 +246,7 @@ class IncrementalOptimizer:
             # while the region grows, one Gauss-Newton step a round: where the boundary still pulls is known after
             # the first step, and iterating a region to convergence only to grow it wastes the iterations
             result = optimizer.optimize(sub.graph, R[sub.vertices], t[sub.vertices], callback,
-                                        options=opts if settled else probe,
+                                        options=settled_opts if settled else probe,
                                         information_12d=None if info12 is None else info12[edges])
             if result.status == STATUS_FATAL:
                 return self._whole(graph, R, t, callback, opts, f"local solve failed: {result.message}", run)
@@ -275,6 +276,12 @@ class IncrementalOptimizer:
                 if settled or status == STATUS_CONVERGED:
                     break
                 settled = True
+                # converged once an iteration changes the whole graph's chi2 by less than the boundary test ignores:
+                # the sub-graph's own relative tolerance would iterate a region of a large graph on to changes a
+                # thousand times below it (the refinement, not the region, removes what is left)
+                region_chi2 = max(result.final_error_chi2, np.finfo(float).tiny)
+                settled_opts = replace(opts, relative_chi2_tolerance=max(opts.relative_chi2_tolerance,
+                                                                         tolerance / region_chi2))
                 continue
             # the region grows from where the boundary still pulls, as far again as it reached: a change that moves a
             # long stretch of the map is reached in a logarithmic number of rounds
