@@ -24,10 +24,8 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
 
-# the warm-up's graph: the benchmark's synthetic street drive of 300 poses (1 794 unknowns), large enough that
-# MKL runs PARDISO's parallel path: its first use in a process costs up to 10 ms once (2 151 unknowns, the
-# garage's initialisation: 7 ms after this warm-up every time, 8-19 ms after a 4-pose one), which no
-# smaller graph pays off
+# the warm-up's graph: the benchmark's synthetic street drive of 300 poses (1 794 unknowns), large enough that MKL
+# runs PARDISO's parallel path, whose first use in a process costs up to 10 ms once (a 4-pose graph never reaches it)
 WARM_UP_POSES = 300
 
 

@@ -11,8 +11,9 @@ optimises a region around the change, the rest held, instead of the whole graph:
    of the graph.
 2. **Local solve.** The sub-graph of every edge touching the region, the vertices it reaches outside the
    region (the *boundary*) held, with the same error, options and projected information (rows of the whole
-   graph's, so nothing is projected twice): one Gauss-Newton step while the region grows, to convergence
-   (on the same sub-graph, its factorisation's analysis kept) once it has stopped growing.
+   graph's, so nothing is projected twice): one Gauss-Newton step while the region grows; once it has stopped
+   growing, on the same sub-graph (its factorisation's analysis kept) until an iteration changes the whole graph's
+   chi2 by less than the boundary test's tolerance (step 3).
 3. **Boundary test.** The Gauss-Newton decrement of each boundary vertex over *all* its edges
    (:meth:`~pgo_chordal.core.solver.Optimizer.vertex_decrements`: the chi2 it would give up moving alone).
    Vertices above :attr:`LocalOptions.relative_tolerance` times the whole graph's chi2 join the region with
