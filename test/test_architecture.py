@@ -22,7 +22,7 @@ ALLOWED = {
     "sim": {"core"},
     "node": {"core", "io", "backend", "msg_adapters"},
     "experiments": {"core", "io"},
-    "bench": {"core", "io"},
+    "bench": {"core", "io", "sim"},  # sim: the simulated garage graph, one of the benchmark's datasets
     "cli": {"core", "io", "backend", "node", "msg_adapters", "sim", "experiments", "bench"},
     "": set(),  # pgo_chordal/__init__.py
 }

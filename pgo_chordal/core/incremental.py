@@ -280,9 +280,9 @@ class IncrementalOptimizer:
                 # converged once an iteration changes the whole graph's chi2 by less than the boundary test ignores:
                 # the sub-graph's own relative tolerance would iterate a region of a large graph on to changes a
                 # thousand times below it (the refinement, not the region, removes what is left)
-                region_chi2 = max(result.final_error_chi2, np.finfo(float).tiny)
-                settled_opts = replace(opts, relative_chi2_tolerance=max(opts.relative_chi2_tolerance,
-                                                                         tolerance / region_chi2))
+                region_chi2 = float(result.final_error_chi2)
+                relative = 1.0 if region_chi2 <= tolerance else tolerance / region_chi2
+                settled_opts = replace(opts, relative_chi2_tolerance=max(opts.relative_chi2_tolerance, relative))
                 continue
             # the region grows from where the boundary still pulls, as far again as it reached: a change that moves a
             # long stretch of the map is reached in a logarithmic number of rounds
