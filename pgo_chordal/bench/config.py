@@ -6,7 +6,7 @@ PUBLIC_DATASETS = ("tinyGrid3D", "smallGrid3D", "parking-garage", "sphere2500", 
 # the simulator's garage drive (SimConfig(), seed 7): the graph behind bags/garage_sim.mcap, 717 keyframes
 GARAGE_SIM = "garage-sim"
 SYNTHETIC_SIZES = {"synthetic-10k": 10_000, "synthetic-50k": 50_000, "synthetic-200k": 200_000}
-# the datasets that also get the time-to-solution runs by default (issue 18's: every public one and the garage)
+# the datasets that also get the time-to-solution runs by default: every public one and the simulated garage
 TTS_DATASETS = (*PUBLIC_DATASETS, GARAGE_SIM)
 DEFAULT_DATASETS = (*TTS_DATASETS, *SYNTHETIC_SIZES)
 QUICK_DATASETS = ("smallGrid3D",)

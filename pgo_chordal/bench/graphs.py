@@ -97,19 +97,12 @@ def garage_sim_graph():
 
 
 def dataset_file(name: str, cache: Path) -> Path:
-    if name == GARAGE_SIM:
+    if name == GARAGE_SIM or name in SYNTHETIC_SIZES:  # generated once into the run's cache
         path = cache / f"{name}.g2o"
         if not path.exists():
             from pgo_chordal.io.g2o import write_g2o
 
-            write_g2o(garage_sim_graph(), path)
-        return path
-    if name in SYNTHETIC_SIZES:
-        path = cache / f"{name}.g2o"
-        if not path.exists():
-            from pgo_chordal.io.g2o import write_g2o
-
-            write_g2o(synthetic_graph(SYNTHETIC_SIZES[name]), path)
+            write_g2o(garage_sim_graph() if name == GARAGE_SIM else synthetic_graph(SYNTHETIC_SIZES[name]), path)
         return path
     directory = Path(os.environ.get("PGO_DATASETS", "/work/shared/datasets"))
     path = directory / f"{name}.g2o"
