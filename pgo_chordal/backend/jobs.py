@@ -9,6 +9,12 @@ carried over by odometry, loop closures accepted meanwhile stay pending, so any 
 are coalesced into one next run). Only one job runs at a time; a fatal or non-finite result, or
 an exception in the optimiser, leaves the estimate unchanged and is counted.
 
+The refinement run (``idle_refinement``, §5.11) gives way: a loop closure that makes a run due while it
+goes interrupts it at the next phase of its iteration (:meth:`Jobs.loop_closure_accepted`), and it ends
+not applied, out of the history, counted in ``refinements_interrupted``, still due once the closure's run
+is done. So a closure waits for at most one phase of it (the whole graph's analysis, when it grew), not
+the whole step.
+
 With ``consistency_gate`` a run whose snapshot holds loop closures not yet gated follows
 :func:`pgo_chordal.core.consistency.optimize_with_gate` (§5.6); its rejections are applied with
 the result, never by a fatal run: the edge stays in the graph with weight 0, the closure moves
@@ -18,6 +24,7 @@ closure is gated once.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field, replace
@@ -31,7 +38,7 @@ from pgo_chordal.core.consistency import GateResult, optimize_with_gate
 from pgo_chordal.core.errors import PgoError, Reason
 from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, PoseGraph
 from pgo_chordal.core.incremental import IncrementalOptimizer
-from pgo_chordal.core.solver import STATUS_FATAL, OptimizationResult, Optimizer
+from pgo_chordal.core.solver import STATUS_FATAL, STATUS_INTERRUPTED, OptimizationResult, Optimizer
 
 __all__ = ["Jobs", "OptimizationJob"]
 
@@ -78,6 +85,8 @@ class OptimizationJob:
     candidate_weights: np.ndarray | None = field(default=None, repr=False)
     refinement: bool = False
     """One whole-graph Gauss-Newton step after local runs, nothing new in it (``idle_refinement``)."""
+    interrupt: threading.Event = field(default_factory=threading.Event, repr=False)
+    """Set when a run became due while this refinement goes: it stops at the next phase."""
 
 
 class Jobs:
@@ -105,9 +114,15 @@ class Jobs:
         self._refinement_due = False  # the last applied run was local (idle_refinement)
 
     def loop_closure_accepted(self, arrival=None) -> None:
+        """Count an accepted loop closure (``arrival``: its tag, for the latency); one that makes a run due
+        interrupts a refinement going on."""
         self.loop_closures_pending += 1
         if arrival is not None:
             self._arrivals.append(arrival)
+        running = self.running
+        if (running is not None and running.refinement
+                and self.loop_closures_pending >= self.config.loop_closures_per_optimization):
+            running.interrupt.set()
 
     def due(self, graph: PoseGraph) -> bool:
         """True when a run should start now: enough new loop closures (or a request) and none running."""
@@ -203,6 +218,8 @@ class Jobs:
         start = time.perf_counter()
         try:
             result = self._attempt(job)
+            if result.status == STATUS_INTERRUPTED:
+                return result
             if job.released.size and not (_usable(job, result) and bridges.holds(
                     job.graph, job.segment_of_vertex, job.num_segments, job.released,
                     np.zeros(0, dtype=np.int64) if job.gate is None else job.gate.rejected_indices)):
@@ -241,14 +258,18 @@ class Jobs:
     def _attempt(self, job: OptimizationJob) -> OptimizationResult:
         config = self.config
         options = config.solver_options()
+        interrupt = None
         if job.refinement:
             options = replace(options, max_iterations=1)
+            interrupt = job.interrupt.is_set
         try:
             if not config.consistency_gate:
-                return self._optimizer.optimize(job.graph, job.rotations, job.translations, options=options)
+                return self._optimizer.optimize(job.graph, job.rotations, job.translations, options=options,
+                                                interrupt=interrupt)
             gated = optimize_with_gate(
                 job.graph, options, job.gate_candidates, optimizer=self._optimizer,
-                rotations=job.rotations, translations=job.translations, gate_options=config.gate_options())
+                rotations=job.rotations, translations=job.translations, gate_options=config.gate_options(),
+                interrupt=interrupt)
             job.gate = gated.gate
             return gated.result
         except Exception as exc:  # a worker thread must report, not die
@@ -272,11 +293,21 @@ class Jobs:
         return new[(job.graph.edge_kinds[new] == EDGE_KIND_LOOP_CLOSURE) & (weights[new] > 0)], False
 
     def finish(self, job: OptimizationJob, result: OptimizationResult, keyframes: KeyframeGraph) -> dict:
-        """Apply ``result`` to the live estimate (carrying over newer keyframes); returns the run record."""
+        """Apply ``result`` to the live estimate (carrying over newer keyframes); returns the run record.
+
+        An interrupted refinement is not applied and leaves no trace but its count: not in :attr:`history`, its
+        sequence number free again, the refinement still due.
+        """
         if job is not self.running:
             raise PgoError(f"job {job.sequence} is not the running job")
         self.running = None
         n = job.num_vertices
+        if result.status == STATUS_INTERRUPTED:
+            self.sequence -= 1
+            self._counts["refinements_interrupted"] += 1
+            return {"sequence": job.sequence, "status": STATUS_INTERRUPTED, "message": result.message,
+                    "applied": False, "refinement": job.refinement, "keyframes": n, "edges": job.num_edges,
+                    "wall_seconds": job.run_seconds}
         usable = _usable(job, result)
         carried = keyframes.graph.num_vertices - n
         isolated = job.isolated if usable else np.zeros(0, dtype=np.int64)

@@ -59,6 +59,7 @@ from pgo_chordal.backend.statistics import Counts, statistics
 from pgo_chordal.core import se3
 from pgo_chordal.core.errors import PgoError, Reason
 from pgo_chordal.core.graph import PoseGraph
+from pgo_chordal.core.solver import STATUS_INTERRUPTED
 from pgo_chordal.io.tum import stamp_text
 
 __all__ = ["OptimizationRun", "PoseGraphBackend", "Snapshot"]
@@ -292,7 +293,8 @@ class PoseGraphBackend:
         ``refinement``: the refinement run, if it is due).
 
         ``None`` when nothing was run: nothing due, fewer than two keyframes, or a run going on another
-        thread. The optimisation runs without the lock; inputs taken meanwhile are carried over or
+        thread; also for a refinement a loop closure interrupted (nothing applied, still due: the closure's run
+        is due now). The optimisation runs without the lock; inputs taken meanwhile are carried over or
         coalesced into the next run (docs/design.md §5.5).
         """
         with self._lock:
@@ -304,6 +306,8 @@ class PoseGraphBackend:
         result = self._jobs.run(job)
         with self._lock:
             record = self._jobs.finish(job, result, self._keyframes)
+            if record["status"] == STATUS_INTERRUPTED:
+                return None
             snapshot = self._snapshot()
         m = job.num_edges
         initial = (_frozen(job.rotations), _frozen(job.translations))

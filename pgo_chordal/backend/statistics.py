@@ -107,6 +107,7 @@ def statistics(keyframes: KeyframeGraph, jobs: Jobs, counts: Counts, config: Bac
         "optimizations": events["optimizations"],
         "optimizations_fatal": events["optimizations_fatal"],
         "refinements": events["refinements"],
+        "refinements_interrupted": events["refinements_interrupted"],
         "optimization_running": jobs.running is not None,
         "optimization_seconds": [r["seconds"] for r in history if r["applied"] and not r.get("refinement")],
         "last_optimization": None if last is None else dict(last),

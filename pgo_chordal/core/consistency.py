@@ -52,7 +52,7 @@ from scipy.stats import chi2 as chi2_distribution
 from pgo_chordal.core import standard_error
 from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, PoseGraph
 from pgo_chordal.core.robust import per_edge_chi2
-from pgo_chordal.core.solver import STATUS_FATAL, OptimizationResult, Optimizer, SolverOptions
+from pgo_chordal.core.solver import STATUS_FATAL, STATUS_INTERRUPTED, OptimizationResult, Optimizer, SolverOptions
 
 __all__ = ["GateOptions", "GateResult", "GatedOptimization", "edge_standard_chi2", "normalized_residual_gate",
            "optimize_with_gate"]
@@ -146,15 +146,16 @@ def _merged(stages: list[OptimizationResult]) -> OptimizationResult:
 
 def optimize_with_gate(graph: PoseGraph, options: SolverOptions | None = None, candidates=None, *,
                        gate_options: GateOptions | None = None, optimizer: Optimizer | None = None,
-                       rotations: np.ndarray | None = None,
-                       translations: np.ndarray | None = None) -> GatedOptimization:
+                       rotations: np.ndarray | None = None, translations: np.ndarray | None = None,
+                       interrupt=None) -> GatedOptimization:
     """The module's procedure: robust stage, gate, second opinion, weight 0 on the rejected, plain stage.
 
     ``options``: everything but the kernel (the robust stage uses ``gate_options.robust_kernel``, the
     others none; ``robust_edges`` is kept). ``candidates``: edge indices to gate (default: every loop
     closure with a non-zero weight); none gives one plain run. The weights of the rejected candidates
     are set to 0 in ``graph`` (its poses are not modified). A fatal robust stage is returned as it is.
-    ``optimizer``: reuse one (its caches); its own options are never changed.
+    ``optimizer``: reuse one (its caches); its own options are never changed. ``interrupt``: given to every
+    stage (:meth:`~pgo_chordal.core.solver.Optimizer.optimize`); an interrupted stage is returned as it is.
     """
     gate_options = gate_options or GateOptions()
     base = options or (optimizer.options if optimizer is not None else SolverOptions())
@@ -167,10 +168,10 @@ def optimize_with_gate(graph: PoseGraph, options: SolverOptions | None = None, c
     robust_options.validate()
     optimizer = optimizer or Optimizer(plain_options)
     if candidates.size == 0:
-        only = optimizer.optimize(graph, rotations, translations, options=plain_options)
+        only = optimizer.optimize(graph, rotations, translations, options=plain_options, interrupt=interrupt)
         return GatedOptimization(only, None, [only])
-    robust = optimizer.optimize(graph, rotations, translations, options=robust_options)
-    if robust.status == STATUS_FATAL:
+    robust = optimizer.optimize(graph, rotations, translations, options=robust_options, interrupt=interrupt)
+    if robust.status in (STATUS_FATAL, STATUS_INTERRUPTED):
         return GatedOptimization(robust, None, [robust])
     gate = normalized_residual_gate(graph, robust.rotations, robust.translations, candidates,
                                     quantile=gate_options.quantile, max_ratio=gate_options.max_ratio)
@@ -180,13 +181,16 @@ def optimize_with_gate(graph: PoseGraph, options: SolverOptions | None = None, c
         if np.all(weights == 1.0):
             return GatedOptimization(robust, gate, stages)
     elif gate_options.second_opinion:
-        plain = optimizer.optimize(graph, rotations, translations, options=plain_options)
+        plain = optimizer.optimize(graph, rotations, translations, options=plain_options, interrupt=interrupt)
         saved = graph.edge_weights[candidates].copy()
         graph.set_edge_weight(candidates, 0.0)
-        without = optimizer.optimize(graph, rotations, translations, options=plain_options)
+        without = optimizer.optimize(graph, rotations, translations, options=plain_options, interrupt=interrupt)
         for w in np.unique(saved):
             graph.set_edge_weight(candidates[saved == w], float(w))
         stages += [plain, without]
+        interrupted = [stage for stage in (plain, without) if stage.status == STATUS_INTERRUPTED]
+        if interrupted:
+            return GatedOptimization(interrupted[0], None, stages)
         if STATUS_FATAL not in (plain.status, without.status):
             increase = plain.final_chi2 - without.final_chi2
             threshold = gate_options.max_ratio * float(chi2_distribution.ppf(gate_options.quantile,
@@ -196,5 +200,8 @@ def optimize_with_gate(graph: PoseGraph, options: SolverOptions | None = None, c
                 return GatedOptimization(_merged([robust, without, plain]), accepted_all, [robust, without, plain])
     if gate.rejected_indices.size:
         graph.set_edge_weight(gate.rejected_indices, 0.0)
-    stages.append(optimizer.optimize(graph, robust.rotations, robust.translations, options=plain_options))
+    stages.append(optimizer.optimize(graph, robust.rotations, robust.translations, options=plain_options,
+                                     interrupt=interrupt))
+    if stages[-1].status == STATUS_INTERRUPTED:
+        return GatedOptimization(stages[-1], None, stages)
     return GatedOptimization(_merged(stages), gate, stages)

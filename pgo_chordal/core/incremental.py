@@ -47,7 +47,14 @@ from scipy.sparse.csgraph import dijkstra
 
 from pgo_chordal.core.graph import PoseGraph
 from pgo_chordal.core.robust import robust_edge_mask
-from pgo_chordal.core.solver import STATUS_CONVERGED, STATUS_FATAL, OptimizationResult, Optimizer, SolverOptions
+from pgo_chordal.core.solver import (
+    STATUS_CONVERGED,
+    STATUS_FATAL,
+    STATUS_INTERRUPTED,
+    OptimizationResult,
+    Optimizer,
+    SolverOptions,
+)
 
 __all__ = ["IncrementalOptimizer", "LocalOptions", "adjacency", "grow"]
 
@@ -197,17 +204,22 @@ class IncrementalOptimizer:
 
     def optimize(self, graph: PoseGraph, rotations: np.ndarray | None = None,
                  translations: np.ndarray | None = None, callback=None, *,
-                 options: SolverOptions | None = None) -> OptimizationResult:
+                 options: SolverOptions | None = None, interrupt=None) -> OptimizationResult:
+        """As :meth:`Optimizer.optimize`, on a region around the seeds of :meth:`changed` when there are any.
+
+        ``interrupt`` applies to a whole-graph run (the back-end's refinement); a local run is not interrupted.
+        """
         opts = options or self.whole.options
         R = np.array(graph.rotations if rotations is None else rotations, dtype=float)
         t = np.array(graph.translations if translations is None else translations, dtype=float)
         n = graph.num_vertices
         if self._seeds is None or opts.error not in ("chordal", "standard") or n == 0:
-            return self._whole(graph, R, t, callback, opts, "no seeds" if self._seeds is None else "error")
+            return self._whole(graph, R, t, callback, opts, "no seeds" if self._seeds is None else "error",
+                               interrupt=interrupt)
         seeds = np.union1d(self._seeds, self._carried)
         seeds = seeds[(seeds >= 0) & (seeds < n)]
         if seeds.size == 0:
-            return self._whole(graph, R, t, callback, opts, "no seeds")
+            return self._whole(graph, R, t, callback, opts, "no seeds", interrupt=interrupt)
         info12 = self.whole.information_12d(graph, opts.epsilon) if opts.error == "chordal" else None
         ei, ej = graph.edge_i, graph.edge_j
         held = np.zeros(n, dtype=bool)
@@ -303,10 +315,15 @@ class IncrementalOptimizer:
             initial_chi2=start[0], final_chi2=final[0], initial_error_chi2=start[1], final_error_chi2=final[1],
             rotations=R, translations=t, iterations=iterations)
 
-    def _whole(self, graph, R, t, callback, opts, why: str, run: LocalRun | None = None) -> OptimizationResult:
-        self._carried = np.zeros(0, dtype=np.int64)
-        self.last = LocalRun(full=True, why=why, rounds=0 if run is None else run.rounds)
-        result = self.whole.optimize(graph, R, t, callback, options=opts)
+    def _whole(self, graph, R, t, callback, opts, why: str, run: LocalRun | None = None,
+               interrupt=None) -> OptimizationResult:
+        carried, self._carried = self._carried, np.zeros(0, dtype=np.int64)
+        last, self.last = self.last, LocalRun(full=True, why=why, rounds=0 if run is None else run.rounds)
+        result = self.whole.optimize(graph, R, t, callback, options=opts, interrupt=interrupt)
+        if result.status == STATUS_INTERRUPTED:
+            # not applied: the estimate, the chi2 remembered and what the last local run left to do stand
+            self._carried, self.last = carried, last
+            return result
         self._memo = None
         if result.status != STATUS_FATAL and np.isfinite(result.final_error_chi2):
             self._remember(graph, result.rotations, result.translations, opts,

@@ -132,6 +132,10 @@ class SparseSPDSolver:
         self.indptr = np.ascontiguousarray(indptr, dtype=np.int64)
         self.cols = np.repeat(np.arange(self.n), np.diff(self.indptr))
 
+    def analyse(self, values: np.ndarray) -> None:
+        """The pattern's analysis (ordering, symbolic factorisation) if it is not done yet; :meth:`factorize` does
+        it when needed. Apart, so a caller can stop between the two (an interrupted refinement run)."""
+
     def factorize(self, values: np.ndarray) -> None:
         raise NotImplementedError
 
@@ -165,15 +169,17 @@ class CholmodSolver(SparseSPDSolver):
         self._symbolic = None
         self._factor = None
 
-    def factorize(self, values: np.ndarray) -> None:
+    def analyse(self, values: np.ndarray) -> None:
         A = self._A
         A.V = self._matrix(np.ascontiguousarray(values, dtype=float))
-        cholmod = self._cholmod
         if self._symbolic is None:
-            cholmod.options["supernodal"] = 2
-            self._symbolic = cholmod.symbolic(A, uplo="L")
+            self._cholmod.options["supernodal"] = 2
+            self._symbolic = self._cholmod.symbolic(A, uplo="L")
+
+    def factorize(self, values: np.ndarray) -> None:
+        self.analyse(values)
         try:
-            cholmod.numeric(A, self._symbolic)
+            self._cholmod.numeric(self._A, self._symbolic)
         except ArithmeticError as exc:
             raise NotPositiveDefiniteError(f"CHOLMOD: matrix not positive definite ({exc})") from None
         self._factor = self._symbolic
@@ -312,7 +318,7 @@ class PardisoSolver(SparseSPDSolver):
                       rhs.ctypes.data_as(_DOUBLE_P), out.ctypes.data_as(_DOUBLE_P), ctypes.byref(error))
         return int(error.value)
 
-    def factorize(self, values: np.ndarray) -> None:
+    def analyse(self, values: np.ndarray) -> None:
         # PARDISO keeps a pointer to the values between phases: hold them in our own array
         np.copyto(self._values, values, casting="same_kind")
         self._factorized = False
@@ -330,6 +336,9 @@ class PardisoSolver(SparseSPDSolver):
             if code != 0:
                 raise ArithmeticError(f"PARDISO analysis failed: {_PARDISO_ERRORS.get(code, code)}")
             self._analysed = True
+
+    def factorize(self, values: np.ndarray) -> None:
+        self.analyse(values)
         self._use_threads()
         code = self._call(22, self._values, self._dummy, self._dummy)
         if code != 0:

@@ -30,6 +30,10 @@ temporaries; unmapped and re-faulted each time they cost as much as the arithmet
 
 Stopping: ``max_iterations``, relative change of the optimised chi2 below
 ``relative_chi2_tolerance``, or step norm below ``step_tolerance`` (status ``converged``).
+An ``interrupt`` callable given to :meth:`Optimizer.optimize` is asked before each iteration's linear
+system, its factorisation's analysis, its numeric factorisation and its step; once it returns true the run
+ends there with status ``interrupted`` and the estimate of the last completed iteration (the back-end's
+refinement run gives way to a loop closure so: docs/design.md §5.11).
 """
 
 from __future__ import annotations
@@ -62,6 +66,7 @@ ALGORITHMS = ("gn", "lm")
 STATUS_CONVERGED = "converged"
 STATUS_MAX_ITERATIONS = "max_iterations"
 STATUS_FATAL = "fatal"
+STATUS_INTERRUPTED = "interrupted"
 
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
@@ -480,13 +485,16 @@ class Optimizer:
                  translations: np.ndarray | None = None,
                  callback: Callable[[IterationRecord], None] | None = None, *,
                  options: SolverOptions | None = None,
-                 information_12d: np.ndarray | None = None) -> OptimizationResult:
+                 information_12d: np.ndarray | None = None,
+                 interrupt: Callable[[], bool] | None = None) -> OptimizationResult:
         """Optimise from the graph's poses (or the given ones) with ``options`` (default: :attr:`options`).
 
         The graph is not modified, nor is the optimizer's own options: one optimizer (and its caches) serves
         runs with different options, as the consistency gate's stages do. ``information_12d``: the graph's
         projected information under the options' epsilon when the caller has it (a sub-graph's rows of its
         graph's, :mod:`pgo_chordal.core.incremental`), instead of projecting (and caching) it here.
+        ``interrupt``: asked between the phases of each iteration; true ends the run (status ``interrupted``,
+        the last completed iteration's estimate).
         """
         opts = self._resolved(options)
         R = np.array(graph.rotations if rotations is None else rotations, dtype=float)
@@ -495,22 +503,24 @@ class Optimizer:
             phase_tolerance = max(opts.chordal_phase_tolerance, opts.relative_chi2_tolerance)
             first = self._run(opts, "chordal", graph, R, t, opts.max_iterations, callback,
                               relative_tolerance=phase_tolerance, model_tolerance=phase_tolerance,
-                              information_12d=information_12d)
-            if first.status == STATUS_FATAL:
+                              information_12d=information_12d, interrupt=interrupt)
+            if first.status in (STATUS_FATAL, STATUS_INTERRUPTED):
                 first.error = opts.error
                 return first
             second = self._run(opts, "standard", graph, first.rotations, first.translations,
-                               opts.finish_iterations, callback, offset=first.num_iterations)
+                               opts.finish_iterations, callback, offset=first.num_iterations, interrupt=interrupt)
             second.iterations = first.iterations + second.iterations
             second.damped_iterations = first.damped_iterations + second.damped_iterations
             second.initial_chi2, second.initial_error_chi2 = first.initial_chi2, first.initial_error_chi2
             second.error = opts.error
             return second
-        return self._run(opts, opts.error, graph, R, t, opts.max_iterations, callback, information_12d=information_12d)
+        return self._run(opts, opts.error, graph, R, t, opts.max_iterations, callback, information_12d=information_12d,
+                         interrupt=interrupt)
 
     def _run(self, opts: SolverOptions, error: str, graph: PoseGraph, R: np.ndarray, t: np.ndarray,
              max_iterations: int, callback, offset: int = 0, relative_tolerance: float | None = None,
-             model_tolerance: float | None = None, information_12d: np.ndarray | None = None) -> OptimizationResult:
+             model_tolerance: float | None = None, information_12d: np.ndarray | None = None,
+             interrupt: Callable[[], bool] | None = None) -> OptimizationResult:
         if relative_tolerance is None:
             relative_tolerance = opts.relative_chi2_tolerance
         pattern, linear_solver = self._pattern_for(graph, opts.linear_solver)
@@ -547,8 +557,17 @@ class Optimizer:
         lm_lambda = None
         lm_nu = 2.0
         raised_last = False  # the previous Gauss-Newton step raised the cost
+        def interrupted(before: str) -> bool:
+            if interrupt is None or not interrupt():
+                return False
+            result.status = STATUS_INTERRUPTED
+            result.message = f"interrupted before iteration {offset + iteration}'s {before}"
+            return True
+
         for iteration in range(max_iterations):
             algorithm = opts.algorithm  # a GN iteration may be redone as an LM one (damped_fallback)
+            if interrupted("linear system"):
+                return result
             t0 = time.perf_counter()
             with np.errstate(all="ignore"):
                 H_values, gradient = problem.linear_system_at(state, pattern)
@@ -558,13 +577,25 @@ class Optimizer:
                 return self._fatal(result, f"iteration {offset + iteration}: non-finite linear system"
                                    + _named(result.suspect_edges))
             factorize_s = solve_s = 0.0
+            if interrupt is not None:
+                # the analysis of a new pattern (the whole graph's, when it grew) costs more than the numeric
+                # factorisation: its own phase, so an interrupt is answered after it, not after both
+                if interrupted("factorisation's analysis"):
+                    return result
+                ta = time.perf_counter()
+                linear_solver.analyse(H_values)
+                factorize_s = time.perf_counter() - ta
+                if interrupted("numeric factorisation"):
+                    return result
             if algorithm == "gn":
                 try:
                     ta = time.perf_counter()
                     linear_solver.factorize(H_values)
                     tb = time.perf_counter()
+                    if interrupted("step"):
+                        return result
                     dx = linear_solver.solve(-gradient)
-                    solve_s, factorize_s = time.perf_counter() - tb, tb - ta
+                    solve_s, factorize_s = time.perf_counter() - tb, factorize_s + tb - ta
                 except NotPositiveDefiniteError as exc:
                     return self._fatal(result, f"iteration {offset + iteration}: {exc}")
                 # the quadratic model's value at the step (H dx = -b: chi2 + 2 b.dx + dx.H dx = chi2 + b.dx)

@@ -395,6 +395,8 @@ class _Worker:
         run = self._backend.optimize_pending(force=bool(waiters))  # None: nothing was due
         if run is None and not waiters:  # idle: the refinement after local runs, if it is due
             run = self._backend.optimize_pending(refinement=True)
+            if run is None and self._backend.optimization_due():
+                return  # a loop closure came (and interrupted the refinement): its run publishes the path
         if run is None:
             for waiter in waiters:
                 waiter.finish(False, "nothing to optimise: the graph has fewer than two keyframes")

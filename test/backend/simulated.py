@@ -74,10 +74,10 @@ def arrivals(run: SimulatedRun, odometry_messages: list[Odometry], closures: lis
 
 
 def feed(messages: list, config: BackendConfig | None = None, optimise: bool = True,
-         backend: PoseGraphBackend | None = None, refine: bool = False) -> PoseGraphBackend:
+         backend: PoseGraphBackend | None = None, refine: bool = False, final: bool = True) -> PoseGraphBackend:
     """Every message to a back-end (the node's defaults), optimising whenever a run is due, as the node does; a
-    final forced run. ``refine``: the refinement run too when it is due after a run (the node's worker when
-    idle)."""
+    final forced run (unless not ``final``). ``refine``: the refinement run too when it is due after a run (the
+    node's worker when idle)."""
     backend = backend or PoseGraphBackend(config or BackendConfig())
     for m in messages:
         if isinstance(m, Odometry):
@@ -86,7 +86,8 @@ def feed(messages: list, config: BackendConfig | None = None, optimise: bool = T
             backend.add_loop_closure(m.stamp_i_ns, m.stamp_j_ns, m.R, m.t, m.covariance)
         if optimise and backend.optimize_pending() is not None and refine:
             backend.optimize_pending(refinement=True)
-    backend.optimize_pending(force=True)
+    if final:
+        backend.optimize_pending(force=True)
     return backend
 
 

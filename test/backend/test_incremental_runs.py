@@ -3,13 +3,15 @@ ends at the optimum the whole-graph back-end reaches, stays near it along the wa
 
 from __future__ import annotations
 
+import threading
 from functools import cache
 
 import numpy as np
 import pytest
-from simulated import arrivals, backend_ate, drive, feed, loop_closures, odometry
+from simulated import LoopClosure, arrivals, backend_ate, drive, feed, loop_closures, odometry
 
 from pgo_chordal.backend import BackendConfig
+from pgo_chordal.core.linear_solver import make_solver
 from pgo_chordal.core.metrics import standard_chi2
 from pgo_chordal.core.solver import Optimizer
 
@@ -70,3 +72,59 @@ def test_the_refinement_after_each_local_run_returns_the_estimate_to_the_optimum
     assert last_refined["final_chi2"] < last_local["final_chi2"]
     with_refinements = [r for r in history if not r["refinement"]]
     assert len(with_refinements) == len(backends()[1][True].optimization_history()) - 1
+
+
+def test_a_loop_closure_interrupts_the_refinement_which_runs_again_after_the_closures_run(monkeypatch):
+    """A loop closure accepted while the refinement runs stops it at its next phase (docs/design.md §5.11): nothing
+    applied, published or recorded but the count, the closure's run next (with the sequence number the refinement
+    had), then the refinement again. The refinement is held in its analysis until the closure is in."""
+    run = drive("garage")
+    messages = arrivals(run, odometry(run), loop_closures(run))
+    closures = [k for k, m in enumerate(messages) if isinstance(m, LoopClosure)]
+    late = closures[len(closures) // 3]  # after a local run (the runs at the middle of this drive are whole)
+    # everything before the late closure and two seconds of odometry after it (its keyframes sealed), not the closure
+    until = messages[late].stamp_j_ns + 2_000_000_000
+    before = [m for k, m in enumerate(messages) if k != late and (k < late or getattr(m, "stamp_ns", 0) < until)]
+    backend = feed(before, BackendConfig(), final=False)
+    assert backend.refinement_due(), backend.optimization_history()[-1]
+    history = backend.optimization_history()
+    estimate = backend.snapshot()
+    stats = backend.statistics()
+
+    in_analysis, release = threading.Event(), threading.Event()
+    solver_class = type(make_solver("auto", 1, np.zeros(1, dtype=np.int64), np.array([0, 1])))
+    analyse = solver_class.analyse
+
+    def held_analyse(self, values):
+        if not release.is_set():
+            in_analysis.set()
+            assert release.wait(60)
+        analyse(self, values)
+
+    monkeypatch.setattr(solver_class, "analyse", held_analyse)
+    refinement = {}
+    worker = threading.Thread(target=lambda: refinement.update(run=backend.optimize_pending(refinement=True)))
+    worker.start()
+    assert in_analysis.wait(60)
+    closure = messages[late]
+    assert backend.add_loop_closure(closure.stamp_i_ns, closure.stamp_j_ns, closure.R, closure.t,
+                                    closure.covariance).accepted
+    release.set()
+    worker.join(60)
+    assert refinement["run"] is None  # interrupted: nothing to publish
+    after = backend.statistics()
+    assert after["refinements_interrupted"] == stats["refinements_interrupted"] + 1 == 1
+    assert after["refinements"] == stats["refinements"] and after["optimizations_fatal"] == 0
+    assert backend.optimization_history() == history
+    np.testing.assert_array_equal(backend.snapshot().rotations, estimate.rotations)
+    np.testing.assert_array_equal(backend.snapshot().translations, estimate.translations)
+
+    assert backend.optimization_due()
+    closure_run = backend.optimize_pending()
+    assert closure_run.applied and not closure_run.record["refinement"]
+    assert closure_run.record["sequence"] == history[-1]["sequence"] + 1
+    assert closure_run.record["loop_closures_coalesced"] == 1
+    assert backend.refinement_due()
+    refined = backend.optimize_pending(refinement=True)
+    assert refined.applied and refined.record["refinement"] and refined.record["iterations"] == 1
+    assert refined.record["sequence"] == closure_run.record["sequence"] + 1

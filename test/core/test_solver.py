@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from functools import cache
 
 import numpy as np
@@ -294,6 +295,49 @@ def test_pattern_is_reused_while_topology_is_unchanged(rng):
     opt.optimize(g)
     assert opt._pattern is not pattern
     assert opt.information_12d(g).shape == (g.num_edges, 12, 12)
+
+
+# ---------------------------------------------------------------- interrupt
+class InterruptAt:
+    """An ``interrupt`` callable true from its ``at``-th question on (1-based); counts the questions."""
+
+    def __init__(self, at: int | None) -> None:
+        self.at, self.asked = at, 0
+
+    def __call__(self) -> bool:
+        self.asked += 1
+        return self.at is not None and self.asked >= self.at
+
+
+@pytest.mark.parametrize("backend", ["pardiso", "cholmod", "splu"])
+@pytest.mark.parametrize("error", ["standard", "chordal", "chordal-then-standard"])
+def test_an_interrupted_run_ends_at_its_last_completed_iteration(error, backend, rng):
+    """Asked before each iteration's linear system, analysis, numeric factorisation and step (four a GN iteration):
+    true at question ``q`` ends the run with the estimate of the iterations completed before it, which a run with
+    that many iterations gives; never true, the run is the one without an interrupt."""
+    g = random_graph(rng)
+    options = SolverOptions(error=error, max_iterations=4, finish_iterations=2, relative_chi2_tolerance=0,
+                            linear_solver=backend)
+    plain = Optimizer(options).optimize(g)
+    never = InterruptAt(None)
+    unasked = Optimizer(options).optimize(g, interrupt=never)
+    assert [it.chi2 for it in unasked.iterations] == [it.chi2 for it in plain.iterations]
+    assert unasked.status == plain.status and never.asked == 4 * plain.num_iterations
+    for at in range(1, never.asked + 1):
+        interrupt = InterruptAt(at)
+        result = Optimizer(options).optimize(g, interrupt=interrupt)
+        assert result.status == "interrupted" and interrupt.asked == at, result.message
+        completed = (at - 1) // 4
+        assert result.num_iterations == completed
+        assert [it.chi2 for it in result.iterations] == [it.chi2 for it in plain.iterations[:completed]]
+        # the run that stops there by itself: that many iterations (split between the phases as they were)
+        chordal_phase = sum(it.error == "chordal" for it in plain.iterations) if error == "chordal-then-standard" else 0
+        truncated = (replace(options, max_iterations=completed) if error != "chordal-then-standard" else
+                     replace(options, max_iterations=min(completed, chordal_phase),
+                             finish_iterations=max(completed - chordal_phase, 0)))
+        reference = Optimizer(truncated).optimize(g)
+        np.testing.assert_array_equal(result.rotations, reference.rotations)
+        np.testing.assert_array_equal(result.translations, reference.translations)
 
 
 # ---------------------------------------------------------------- CLI
