@@ -128,7 +128,8 @@ pgo_chordal:
     incremental_tolerance: 1.0e-07
     # After a local run, once nothing else is due, one whole-graph Gauss-Newton step: local runs leave the estimate
     # ~5e-4 of the chi2 above the batch optimum, a smooth deformation of the whole map that one step removes
-    # (docs/design.md §5.11). A loop closure arriving during it waits for it.
+    # (docs/design.md §5.11). A loop closure arriving during it interrupts it at the step's next phase; it runs
+    # again after the closure's run.
     idle_refinement: true
 
     # --- wrong loop closures ----------------------------------------------------------------

@@ -164,7 +164,8 @@ class BackendConfig:
     idle_refinement: bool = setting(
         True, "After a local run, once nothing else is due, one whole-graph Gauss-Newton step (a refinement run): "
         "local runs leave the estimate ~5e-4 of the chi2 above the batch optimum, a smooth deformation of the "
-        "whole map that one step removes. A loop closure arriving during it waits for it.", group=_SOLVER)
+        "whole map that one step removes. A loop closure arriving during it interrupts it (at the step's next "
+        "phase); it runs again after the closure's run.", group=_SOLVER)
 
     # -- wrong loop closures (pgo_chordal.core.robust, pgo_chordal.core.consistency; §5.6)
     robust_kernel: str = setting(
