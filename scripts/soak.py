@@ -94,7 +94,10 @@ class NodeMonitor:
         self.optimizations: list[dict] = []
         self._prefix = f"{node_name}:"
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, qos)
-        self.node.create_subscription(DiagnosticArray, f"/{node_name}/optimization", self._on_optimization, qos)
+        # the node keeps its last 100 records for a late subscriber: matching after its first run loses none
+        records = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.node.create_subscription(DiagnosticArray, f"/{node_name}/optimization", self._on_optimization, records)
         self._executor = SingleThreadedExecutor(context=self.context)
         self._executor.add_node(self.node)
         self._stop = threading.Event()

@@ -167,7 +167,9 @@ class _Outputs:
         self._markers = (node.create_publisher(MarkerArray, "~/graph_markers", _qos(10))
                          if settings.publish_markers else None)
         self._diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", _qos(10))
-        self._optimization = node.create_publisher(DiagnosticArray, "~/optimization", _qos(100))
+        # transient-local: a monitor that matches late (discovery under load takes seconds) still gets every run
+        self._optimization = node.create_publisher(DiagnosticArray, "~/optimization",
+                                                   _qos(100, DurabilityPolicy.TRANSIENT_LOCAL))
         self._input_count = node.create_publisher(UInt64, "~/input_count", _qos(10))
         self.tf = (node.create_publisher(TFMessage, "/tf", _qos(_TF_QOS_DEPTH))
                    if (TFMessage is not None and settings.publish_tf) else None)
