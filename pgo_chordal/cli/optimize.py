@@ -62,7 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"(default: {_DEFAULTS.finish_iterations})")
     parser.add_argument("--g2o-compatible", action="store_true",
                         help="the standard error's increment exactly as g2o's (|dq| > 1: no rotation, not a half-turn)")
-    parser.add_argument("--linear-solver", choices=["auto", "pardiso", "cholmod", "splu"],
+    parser.add_argument("--linear-solver", choices=["auto", "pardiso", "cholmod", "splu", "dense"],
                         default=_DEFAULTS.linear_solver)
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
 

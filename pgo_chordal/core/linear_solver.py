@@ -4,7 +4,7 @@ The normal equations of a pose graph keep their pattern for as long as the graph
 topology is unchanged, so a solver is built once per pattern (symbolic analysis and
 fill-reducing ordering included) and then only refactorised with new values.
 
-Backends (``auto`` takes the first available, in this order):
+Backends (``auto`` takes ``dense`` up to ``DENSE_UP_TO`` unknowns, else the first available, in this order):
 
 * ``pardiso`` -- Intel MKL PARDISO (the ``mkl`` wheel), called through ``ctypes``:
   supernodal Cholesky (matrix type 2, real SPD) with MKL's AVX-512 kernels and MKL's
@@ -20,6 +20,9 @@ Backends (``auto`` takes the first available, in this order):
 * ``splu`` -- scipy's SuperLU, the fallback. The ``MMD_AT_PLUS_A`` column ordering of
   the first factorisation is kept and applied to later matrices by permuting the
   values, and later factorisations run in symmetric mode without re-ordering.
+* ``dense`` -- LAPACK's dense Cholesky (``scipy.linalg.cho_factor``) of the whole matrix, for
+  systems of a few poses: there a sparse solver's fixed cost per call (PARDISO's analysis, its
+  thread set-up) is most of the time, and a dense factorisation of ``n`` unknowns costs ``n^3/3``.
 
 Both take the *lower triangle plus diagonal* in CSC order (``rows``/``indptr`` fixed,
 ``values`` per call). A matrix that is not numerically positive definite raises
@@ -37,13 +40,17 @@ import sys
 from functools import cache
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from pgo_chordal.core import threads
 
-__all__ = ["NotPositiveDefiniteError", "PardisoSolver", "SparseSPDSolver", "available_backends",
-           "block_nested_dissection", "make_solver", "set_mkl_threads"]
+__all__ = ["DENSE_UP_TO", "DenseCholeskySolver", "NotPositiveDefiniteError", "PardisoSolver", "SparseSPDSolver",
+           "available_backends", "block_nested_dissection", "make_solver", "set_mkl_threads"]
+
+DENSE_UP_TO = 120
+"""``auto`` factorises systems of at most this many unknowns (20 poses) densely (:class:`DenseCholeskySolver`)."""
 
 
 class NotPositiveDefiniteError(ArithmeticError):
@@ -118,7 +125,7 @@ def _thread_cap() -> int | None:
 
 def available_backends() -> list[str]:
     return ((["pardiso"] if mkl_runtime() is not None else []) + (["cholmod"] if _importable("cvxopt.cholmod") else [])
-            + ["splu"])
+            + ["splu", "dense"])
 
 
 class SparseSPDSolver:
@@ -376,6 +383,36 @@ class PardisoSolver(SparseSPDSolver):
                 pass
 
 
+class DenseCholeskySolver(SparseSPDSolver):
+    """The pattern's matrix as a dense array, factorised by LAPACK (``potrf``): the module docstring says when."""
+
+    name = "dense"
+
+    def __init__(self, n: int, rows: np.ndarray, indptr: np.ndarray) -> None:
+        super().__init__(n, rows, indptr)
+        self._factor: tuple[np.ndarray, bool] | None = None
+
+    def factorize(self, values: np.ndarray) -> None:
+        self._factor = None
+        matrix = np.zeros((self.n, self.n))
+        matrix[self.rows, self.cols] = values  # the lower triangle: potrf reads no other
+        try:
+            self._factor = sla.cho_factor(matrix, lower=True, overwrite_a=True, check_finite=False)
+        except np.linalg.LinAlgError as exc:
+            raise NotPositiveDefiniteError(f"dense Cholesky: {exc}") from None
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        return self.solve_columns(np.asarray(rhs, dtype=float)[:, None])[:, 0]
+
+    def solve_columns(self, rhs: np.ndarray) -> np.ndarray:
+        if self._factor is None:
+            raise RuntimeError("solve() before a successful factorize()")
+        return sla.cho_solve(self._factor, np.asarray(rhs, dtype=float), check_finite=False)
+
+    def factor_nonzeros(self) -> int | None:
+        return self.n * (self.n + 1) // 2 if self._factor is not None else None
+
+
 class SuperLUSolver(SparseSPDSolver):
     name = "splu"
 
@@ -436,7 +473,10 @@ class SuperLUSolver(SparseSPDSolver):
 
 
 def make_solver(backend: str, n: int, rows: np.ndarray, indptr: np.ndarray) -> SparseSPDSolver:
-    """A solver for a lower-triangular CSC pattern; ``backend``: ``auto``, ``pardiso``, ``cholmod`` or ``splu``."""
+    """A solver for a lower-triangular CSC pattern; ``backend``: ``auto``, ``pardiso``, ``cholmod``, ``splu`` or
+    ``dense``."""
+    if backend == "dense" or (backend == "auto" and n <= DENSE_UP_TO):
+        return DenseCholeskySolver(n, rows, indptr)
     if backend == "auto":
         # the first of available_backends(), without importing cvxopt (10 ms) when MKL is there
         backend = "pardiso" if mkl_runtime() is not None else available_backends()[0]
@@ -448,4 +488,4 @@ def make_solver(backend: str, n: int, rows: np.ndarray, indptr: np.ndarray) -> S
         return CholmodSolver(n, rows, indptr)
     if backend == "splu":
         return SuperLUSolver(n, rows, indptr)
-    raise ValueError(f"unknown linear solver backend {backend!r} (expected auto, pardiso, cholmod or splu)")
+    raise ValueError(f"unknown linear solver backend {backend!r} (expected auto, pardiso, cholmod, splu or dense)")

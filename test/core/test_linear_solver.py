@@ -11,28 +11,31 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from pgo_chordal.core.linear_solver import NotPositiveDefiniteError, available_backends, make_solver
+from pgo_chordal.core.linear_solver import DENSE_UP_TO, NotPositiveDefiniteError, available_backends, make_solver
 
 BACKENDS = available_backends()
 
 
 def test_every_backend_is_installed():
-    # mkl (PARDISO) and cvxopt (CHOLMOD) are runtime dependencies; SuperLU ships with scipy
-    assert BACKENDS == ["pardiso", "cholmod", "splu"]
+    # mkl (PARDISO) and cvxopt (CHOLMOD) are runtime dependencies; SuperLU and LAPACK ship with scipy
+    assert BACKENDS == ["pardiso", "cholmod", "splu", "dense"]
 
 
-def test_auto_is_pardiso_without_importing_cvxopt():
-    """"auto" is the first installed backend; finding it must not import the others (cvxopt: 10 ms a process)."""
+@pytest.mark.parametrize("n", [1, DENSE_UP_TO, DENSE_UP_TO + 1])
+def test_auto_is_dense_for_a_few_poses_else_pardiso_without_importing_cvxopt(n):
+    """"auto" is ``dense`` up to DENSE_UP_TO unknowns, else the first installed backend; finding it must not import
+    the others (cvxopt: 10 ms a process)."""
     import subprocess
     import sys
 
     script = ("import sys, numpy as np\n"
               "from pgo_chordal.core.linear_solver import make_solver\n"
-              "s = make_solver('auto', 1, np.array([0]), np.array([0, 1]))\n"
-              "s.factorize(np.array([4.0]))\n"
-              "print(s.name, 'cvxopt' in sys.modules, float(s.solve(np.array([2.0]))[0]))\n")
+              f"n = {n}\n"
+              "s = make_solver('auto', n, np.arange(n), np.arange(n + 1))\n"
+              "s.factorize(np.full(n, 4.0))\n"
+              "print(s.name, 'cvxopt' in sys.modules, float(s.solve(np.full(n, 2.0))[-1]))\n")
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout.split()
-    assert out == [BACKENDS[0], "False", "0.5"]
+    assert out == ["dense" if n <= DENSE_UP_TO else BACKENDS[0], "False", "0.5"]
 
 
 def random_spd_pattern(rng, n_blocks=40, block=6, extra_pairs=60):

@@ -271,7 +271,7 @@ def test_unconstrained_vertex_is_fatal(error, rng):
 
 
 # ---------------------------------------------------------------- backends, caching
-@pytest.mark.parametrize("backend", ["pardiso", "cholmod"])
+@pytest.mark.parametrize("backend", ["pardiso", "cholmod", "dense"])
 @pytest.mark.parametrize("error", ["standard", "chordal"])
 def test_backends_agree(error, backend):
     assert backend in available_backends()  # mkl and cvxopt are runtime dependencies
@@ -309,7 +309,7 @@ class InterruptAt:
         return self.at is not None and self.asked >= self.at
 
 
-@pytest.mark.parametrize("backend", ["pardiso", "cholmod", "splu"])
+@pytest.mark.parametrize("backend", ["pardiso", "cholmod", "splu", "dense"])
 @pytest.mark.parametrize("error", ["standard", "chordal", "chordal-then-standard"])
 def test_an_interrupted_run_ends_at_its_last_completed_iteration(error, backend, rng):
     """Asked before each iteration's linear system, analysis, numeric factorisation and step (four a GN iteration):
