@@ -11,7 +11,7 @@ import pytest
 from simulated import LoopClosure, arrivals, backend_ate, drive, feed, loop_closures, odometry
 
 from pgo_chordal.backend import BackendConfig
-from pgo_chordal.core.linear_solver import make_solver
+from pgo_chordal.core.linear_solver import DENSE_UP_TO, make_solver
 from pgo_chordal.core.metrics import standard_chi2
 from pgo_chordal.core.solver import Optimizer
 
@@ -92,7 +92,8 @@ def test_a_loop_closure_interrupts_the_refinement_which_runs_again_after_the_clo
     stats = backend.statistics()
 
     in_analysis, release = threading.Event(), threading.Event()
-    solver_class = type(make_solver("auto", 1, np.zeros(1, dtype=np.int64), np.array([0, 1])))
+    n = DENSE_UP_TO + 1  # the whole graph's size class, not a few poses' (those are factorised densely)
+    solver_class = type(make_solver("auto", n, np.arange(n), np.arange(n + 1)))
     analyse = solver_class.analyse
 
     def held_analyse(self, values):
