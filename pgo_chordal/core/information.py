@@ -359,13 +359,20 @@ def canonical_information_12d(information_6d: np.ndarray, epsilon: Epsilon) -> n
     return _PARITY_BASIS.T @ omega_parity @ _PARITY_BASIS
 
 
+def _row_key_weights(size: int) -> np.ndarray:
+    return np.random.default_rng(20261214).standard_normal(size)
+
+
+_ROW_KEY_WEIGHTS = _row_key_weights(36)  # a 6x6 information's entries (a generator costs more than the keys)
+
+
 def _distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(distinct, index)`` with ``rows == distinct[index]``; ``np.unique(axis=0)`` but ~100x faster.
 
     Rows are keyed by a fixed random projection; equal keys are then checked to be equal rows,
     and any collision falls back to ``np.unique``.
     """
-    weights = np.random.default_rng(20261214).standard_normal(rows.shape[1])
+    weights = _ROW_KEY_WEIGHTS if rows.shape[1] == _ROW_KEY_WEIGHTS.size else _row_key_weights(rows.shape[1])
     _, first, index = np.unique((rows * weights).sum(axis=1), return_index=True, return_inverse=True)
     distinct = rows[first]
     if not np.array_equal(distinct[index], rows):

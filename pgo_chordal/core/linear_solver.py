@@ -40,9 +40,10 @@ import sys
 from functools import cache
 
 import numpy as np
-import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.linalg.lapack import dpotrf as _potrf
+from scipy.linalg.lapack import dpotrs as _potrs
 
 from pgo_chordal.core import threads
 
@@ -390,24 +391,34 @@ class DenseCholeskySolver(SparseSPDSolver):
 
     def __init__(self, n: int, rows: np.ndarray, indptr: np.ndarray) -> None:
         super().__init__(n, rows, indptr)
-        self._factor: tuple[np.ndarray, bool] | None = None
+        # entry (r, c) of the lower triangle in a C-ordered matrix is (c, r) of its F-ordered transpose: the
+        # upper triangle LAPACK reads in place (no copy into Fortran order)
+        self._flat = self.rows * self.n + self.cols
+        self._factor: np.ndarray | None = None
 
     def factorize(self, values: np.ndarray) -> None:
         self._factor = None
-        matrix = np.zeros((self.n, self.n))
-        matrix[self.rows, self.cols] = values  # the lower triangle: potrf reads no other
-        try:
-            self._factor = sla.cho_factor(matrix, lower=True, overwrite_a=True, check_finite=False)
-        except np.linalg.LinAlgError as exc:
-            raise NotPositiveDefiniteError(f"dense Cholesky: {exc}") from None
+        matrix = np.zeros(self.n * self.n)
+        matrix[self._flat] = values
+        factor, info = _potrf(matrix.reshape(self.n, self.n).T, lower=0, clean=0, overwrite_a=1)
+        if info > 0:
+            raise NotPositiveDefiniteError(f"dense Cholesky: the leading minor of order {info} is not positive "
+                                           "definite")
+        if info < 0:
+            raise ValueError(f"dense Cholesky: LAPACK potrf's argument {-info} is invalid")
+        self._factor = factor
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
-        return self.solve_columns(np.asarray(rhs, dtype=float)[:, None])[:, 0]
+        return self.solve_columns(rhs)
 
     def solve_columns(self, rhs: np.ndarray) -> np.ndarray:
+        """Also a single ``(n,)`` right-hand side (:meth:`solve`)."""
         if self._factor is None:
             raise RuntimeError("solve() before a successful factorize()")
-        return sla.cho_solve(self._factor, np.asarray(rhs, dtype=float), check_finite=False)
+        solution, info = _potrs(self._factor, np.asarray(rhs, dtype=float), lower=0)
+        if info != 0:
+            raise ValueError(f"dense Cholesky: LAPACK potrs's argument {-info} is invalid")
+        return solution
 
     def factor_nonzeros(self) -> int | None:
         return self.n * (self.n + 1) // 2 if self._factor is not None else None

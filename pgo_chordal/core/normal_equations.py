@@ -87,9 +87,8 @@ class NormalEquationsPattern:
         diag_position, off_position = self._entry_positions()
         diag_blocks = np.arange(n_diag)[:, None]
         nnz = int(self.indptr[-1])
-        self.rows, self.cols = np.empty(nnz, dtype=np.int64), np.empty(nnz, dtype=np.int64)
+        self.rows = np.empty(nnz, dtype=np.int64)
         self.rows[diag_position], self.rows[off_position] = diag_blocks * 6 + _R6[_LOWER], off_rows[:, None] * 6 + _R6
-        self.cols[diag_position], self.cols[off_position] = diag_blocks * 6 + _C6[_LOWER], off_cols[:, None] * 6 + _C6
         self.diagonal_positions = self._diag_start.ravel()  # (c6, c6) of a diagonal block comes first in its column
 
         # per edge: the free index of i and j (-1: gauge), its off-diagonal block (-1: none) and whether H_ij (rows of
@@ -144,6 +143,11 @@ class NormalEquationsPattern:
     def _pair_gradient_operator(self) -> sp.csc_matrix:
         g_i, g_j = self._gradient_target
         return _column_operator(self.dim, [(g_j, 1.0), (g_i, -1.0)])
+
+    @cached_property
+    def cols(self) -> np.ndarray:
+        """The column of every stored entry (CSC: the same for a column's entries; a linear solver derives its own)."""
+        return np.repeat(np.arange(self.dim, dtype=np.int64), np.diff(self.indptr))
 
     @property
     def nnz_lower(self) -> int:

@@ -314,7 +314,7 @@ class _Problem:
     def retract(self, R, t, dx):
         if self.error == "chordal":
             return accel.chordal_retract(R, t, dx)
-        return self.module.retract(R, t, dx, self.g2o_compatible)
+        return accel.standard_retract(R, t, dx, self.g2o_compatible)
 
 
 class _ModuleProblem(_Problem):

@@ -115,6 +115,28 @@ def test_chordal_retract_matches_numpy_including_the_svd_fallback(rng):
     assert np.all(np.linalg.det(R_new) > 0)
 
 
+@pytest.mark.parametrize("g2o_compatible", [False, True])
+def test_standard_retract_matches_numpy_on_both_sides_of_the_unit_ball(rng, g2o_compatible):
+    """Vector parts inside the unit ball (q_w = sqrt(1 - |q_v|^2)) and outside it (our half-turn, or g2o's
+    identity): the same poses as standard_error.retract."""
+    R, t = random_poses(rng, 400)
+    dx = rng.normal(size=(400, 6)) * 0.8
+    outside = np.sum(dx[:, 3:] ** 2, axis=1) > 1.0
+    assert 50 < outside.sum() < 350
+    R_new, t_new = kernels.standard_retract(R, t, dx, g2o_compatible)
+    R_ref, t_ref = standard_error.retract(R, t, dx, g2o_compatible)
+    assert relative_max(R_new, R_ref) < 1e-14 and relative_max(t_new, t_ref) < 1e-14
+    if g2o_compatible:
+        np.testing.assert_allclose(R_new[outside], R[outside], atol=1e-15)
+
+
+def test_an_index_outside_the_vertices_is_refused_before_the_kernel_reads_it(rng):
+    R, t = random_poses(rng, 5)
+    for bad in (5, -1):
+        with pytest.raises(ValueError, match=r"kernels.relative_poses: an index is outside \[0, 5\)"):
+            kernels.relative_poses(R, t, np.array([0, 1]), np.array([2, bad]))
+
+
 def test_standard_chi2_of_relative_both_quaternion_branches(rng):
     ZR, Zt = random_poses(rng, 500)  # rotations up to ~4 rad: both the w branch and the general routine
     RA, tA = random_poses(rng, 500)

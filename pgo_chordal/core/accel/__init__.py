@@ -9,6 +9,7 @@
   (:func:`pgo_chordal.core.chordal_error.normal_blocks`), without forming ``J`` in memory;
 * :func:`chordal_retract`: the chordal error's retraction with its re-orthonormalisation
   (:func:`pgo_chordal.core.chordal_error.retract`);
+* :func:`standard_retract`: the standard error's retraction (:func:`pgo_chordal.core.standard_error.retract`);
 * :func:`standard_chi2_of_relative`: the standard chi2 from the relative poses (what a chordal
   run reports every iteration);
 * :func:`chordal_evaluate`: the three above and the chordal residual in one pass (a chordal
@@ -61,7 +62,7 @@ from pgo_chordal.core import threads
 __all__ = ["ACTIVE", "PARALLEL_FROM_EDGES", "assemble_blocks", "chordal_evaluate", "chordal_normal_assemble",
            "chordal_normal_blocks", "chordal_retract", "project_information", "quadratic_sum", "relative_poses",
            "rotate_information", "share_openmp_runtime", "standard_chi2_of_relative", "standard_evaluate",
-           "standard_normal_blocks"]
+           "standard_normal_blocks", "standard_retract"]
 
 
 def _load() -> ctypes.CDLL | None:
@@ -131,6 +132,10 @@ def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.pgo_set_parallel.restype = None
     lib.pgo_standard_normal_blocks.argtypes = [i64] + [ptr] * 11 + [i64]
     lib.pgo_standard_normal_blocks.restype = None
+    lib.pgo_standard_retract.argtypes = [i64, ptr, ptr, ptr, i64, ptr, ptr]
+    lib.pgo_standard_retract.restype = None
+    lib.pgo_indices_outside.argtypes = [i64, ptr, i64]
+    lib.pgo_indices_outside.restype = i64
     lib.pgo_source_stamp.argtypes = []
     lib.pgo_source_stamp.restype = ctypes.c_char_p
     return lib
@@ -203,16 +208,34 @@ def _i64(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.int64)
 
 
+def _address(array: np.ndarray) -> int:
+    """The address of a contiguous array's data: a buffer export (a quarter of ``array.ctypes.data``'s cost,
+    which adds up over a dozen arguments a call on a small graph); read-only or empty arrays have none."""
+    try:
+        return ctypes.addressof(ctypes.c_char.from_buffer(array))
+    except (TypeError, ValueError):
+        return array.ctypes.data
+
+
 def _shapes(name: str, **arrays: tuple[np.ndarray, tuple]) -> None:
     """Raise ValueError unless every array has its shape (``-1``: any): C reads past a wrong one, numpy would raise."""
     for label, (array, shape) in arrays.items():
-        if array.ndim != len(shape) or any(want not in (-1, got) for want, got in zip(shape, array.shape)):
-            raise ValueError(f"kernels.{name}: {label} has shape {array.shape}, expected {shape}")
+        got = array.shape
+        if got == shape:
+            continue
+        if len(got) == len(shape):
+            for want, size in zip(shape, got):
+                if want != -1 and want != size:
+                    break
+            else:
+                continue
+        raise ValueError(f"kernels.{name}: {label} has shape {array.shape}, expected {shape}")
 
 
 def _indices(name: str, n: int, *indices: np.ndarray) -> None:
+    """Raise ValueError unless every (contiguous int64) index lies in ``[0, n)``."""
     for index in indices:
-        if index.size and (int(index.min()) < 0 or int(index.max()) >= n):
+        if index.size and _LIB.pgo_indices_outside(index.size, _address(index), n):
             raise ValueError(f"kernels.{name}: an index is outside [0, {n})")
 
 
@@ -227,8 +250,8 @@ def relative_poses(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.
     _shapes("relative_poses", R=(R, (-1, 3, 3)), t=(t, (R.shape[0], 3)), edge_j=(edge_j, (m,)))
     _indices("relative_poses", R.shape[0], edge_i, edge_j)
     RA, tA = np.empty((m, 3, 3)), np.empty((m, 3))
-    _LIB.pgo_relative_poses(m, edge_i.ctypes.data, edge_j.ctypes.data, R.ctypes.data, t.ctypes.data,
-                            RA.ctypes.data, tA.ctypes.data)
+    _LIB.pgo_relative_poses(m, _address(edge_i), _address(edge_j), _address(R), _address(t),
+                            _address(RA), _address(tA))
     return RA, tA
 
 
@@ -240,7 +263,7 @@ def quadratic_sum(e: np.ndarray, information: np.ndarray, use_compiled: bool = T
         return float(np.sum((information @ e[..., None])[..., 0] * e))
     e, information = _f64(e), _f64(information)
     _shapes("quadratic_sum", e=(e, (-1, -1)), information=(information, (e.shape[0], e.shape[1], e.shape[1])))
-    return float(_LIB.pgo_quadratic_sum(e.shape[0], e.shape[1], e.ctypes.data, information.ctypes.data))
+    return float(_LIB.pgo_quadratic_sum(e.shape[0], e.shape[1], _address(e), _address(information)))
 
 
 def chordal_normal_blocks(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray, e: np.ndarray,
@@ -260,8 +283,8 @@ def chordal_normal_blocks(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge
             e=(e, (m, 12)), information=(information, (m, 12, 12)))
     _indices("chordal_normal_blocks", R.shape[0], edge_i, edge_j)
     A, g = np.empty((m, 6, 6)), np.empty((m, 6))
-    _LIB.pgo_chordal_normal_blocks(m, edge_i.ctypes.data, edge_j.ctypes.data, R.ctypes.data, t.ctypes.data,
-                                   e.ctypes.data, information.ctypes.data, A.ctypes.data, g.ctypes.data)
+    _LIB.pgo_chordal_normal_blocks(m, _address(edge_i), _address(edge_j), _address(R), _address(t),
+                                   _address(e), _address(information), _address(A), _address(g))
     return A, g
 
 
@@ -278,11 +301,27 @@ def chordal_retract(R: np.ndarray, t: np.ndarray, dx: np.ndarray, max_iterations
     n = R.shape[0]
     _shapes("chordal_retract", R=(R, (-1, 3, 3)), t=(t, (n, 3)), dx=(dx, (n, 6)))
     R_out, t_out, bad = np.empty((n, 3, 3)), np.empty((n, 3)), np.empty(n, dtype=np.uint8)
-    flagged = _LIB.pgo_chordal_retract(n, R.ctypes.data, t.ctypes.data, dx.ctypes.data, max_iterations,
-                                       R_out.ctypes.data, t_out.ctypes.data, bad.ctypes.data)
+    flagged = _LIB.pgo_chordal_retract(n, _address(R), _address(t), _address(dx), max_iterations,
+                                       _address(R_out), _address(t_out), _address(bad))
     if flagged:
         bad = bad.astype(bool)
         R_out[bad] = project_to_so3(ev2t(dx[bad])[0] @ R[bad])
+    return R_out, t_out
+
+
+def standard_retract(R: np.ndarray, t: np.ndarray, dx: np.ndarray, g2o_compatible: bool = False,
+                     use_compiled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pgo_chordal.core.standard_error.retract`, ``X <- X v2t_quat(dx)``."""
+    if _LIB is None or not use_compiled:
+        from pgo_chordal.core.standard_error import retract
+
+        return retract(R, t, dx, g2o_compatible)
+    R, t, dx = _f64(R), _f64(t), _f64(dx)
+    n = R.shape[0]
+    _shapes("standard_retract", R=(R, (-1, 3, 3)), t=(t, (n, 3)), dx=(dx, (n, 6)))
+    R_out, t_out = np.empty((n, 3, 3)), np.empty((n, 3))
+    _LIB.pgo_standard_retract(n, _address(R), _address(t), _address(dx), int(g2o_compatible), _address(R_out),
+                              _address(t_out))
     return R_out, t_out
 
 
@@ -299,8 +338,8 @@ def standard_chi2_of_relative(RA: np.ndarray, tA: np.ndarray, ZR: np.ndarray, Zt
     _shapes("standard_chi2_of_relative", RA=(RA, (-1, 3, 3)), tA=(tA, (m, 3)), ZR=(ZR, (m, 3, 3)), Zt=(Zt, (m, 3)),
             information=(information, (m, 6, 6)))
     slow = np.empty(RA.shape[0], dtype=np.uint8)
-    total = _LIB.pgo_standard_chi2(RA.shape[0], RA.ctypes.data, tA.ctypes.data, ZR.ctypes.data, Zt.ctypes.data,
-                                   information.ctypes.data, slow.ctypes.data)
+    total = _LIB.pgo_standard_chi2(RA.shape[0], _address(RA), _address(tA), _address(ZR), _address(Zt),
+                                   _address(information), _address(slow))
     return total + _slow_standard_chi2(slow, RA, tA, ZR, Zt, information)
 
 
@@ -342,7 +381,7 @@ def chordal_evaluate(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: n
     _indices("chordal_evaluate", R.shape[0], edge_i, edge_j)
     RA, tA, e, slow = np.empty((m, 3, 3)), np.empty((m, 3)), np.empty((m, 12)), np.empty(m, dtype=np.uint8)
     standard = np.zeros(1)
-    chordal = _LIB.pgo_chordal_evaluate(m, *(x.ctypes.data for x in (edge_i, edge_j, R, t, Z_flat, information_12d,
+    chordal = _LIB.pgo_chordal_evaluate(m, *(_address(x) for x in (edge_i, edge_j, R, t, Z_flat, information_12d,
                                                                       ZR, Zt, information_6d, RA, tA, e, slow,
                                                                       standard)), _parallel(m))
     return RA, tA, e, float(chordal), float(standard[0] + _slow_standard_chi2(slow, RA, tA, ZR, Zt, information_6d))
@@ -371,7 +410,7 @@ def standard_evaluate(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, edge_j: 
     _indices("standard_evaluate", R.shape[0], edge_i, edge_j)
     RA, tA, e, RE, q = np.empty((m, 3, 3)), np.empty((m, 3)), np.empty((m, 6)), np.empty((m, 3, 3)), np.empty((m, 4))
     slow = np.empty(m, dtype=np.uint8)
-    chi2 = _LIB.pgo_standard_evaluate(m, *(x.ctypes.data for x in (edge_i, edge_j, R, t, ZR, Zt, information, RA, tA,
+    chi2 = _LIB.pgo_standard_evaluate(m, *(_address(x) for x in (edge_i, edge_j, R, t, ZR, Zt, information, RA, tA,
                                                                     e, RE, q, slow)), _parallel(m))
     if slow.any():
         k = slow.astype(bool)
@@ -390,7 +429,7 @@ def rotate_information(omega0: np.ndarray, index: np.ndarray, R: np.ndarray, use
     _shapes("rotate_information", omega0=(omega0, (-1, 12, 12)), index=(index, (-1,)), R=(R, (index.shape[0], 3, 3)))
     _indices("rotate_information", omega0.shape[0], index)
     out = np.empty((R.shape[0], 12, 12))
-    _LIB.pgo_rotate_information(R.shape[0], index.ctypes.data, omega0.ctypes.data, R.ctypes.data, out.ctypes.data)
+    _LIB.pgo_rotate_information(R.shape[0], _address(index), _address(omega0), _address(R), _address(out))
     return out
 
 
@@ -422,15 +461,15 @@ def project_information(distinct: np.ndarray, index: np.ndarray, R: np.ndarray, 
         if 2 * distinct.shape[0] > m:
             per_edge = np.ascontiguousarray(distinct[index])
             failed = np.empty(m, dtype=np.uint8)
-            failures = _LIB.pgo_project_information(m, per_edge.ctypes.data, R.ctypes.data, *constants,
-                                                    out.ctypes.data, failed.ctypes.data)
+            failures = _LIB.pgo_project_information(m, _address(per_edge), _address(R), *constants,
+                                                    _address(out), _address(failed))
         else:
             omega0 = np.empty((distinct.shape[0], 12, 12))
             failed = np.empty(distinct.shape[0], dtype=np.uint8)
-            failures = _LIB.pgo_canonical_information(distinct.shape[0], distinct.ctypes.data, *constants,
-                                                      omega0.ctypes.data, failed.ctypes.data)
+            failures = _LIB.pgo_canonical_information(distinct.shape[0], _address(distinct), *constants,
+                                                      _address(omega0), _address(failed))
             if not failures:
-                _LIB.pgo_rotate_information(m, index.ctypes.data, omega0.ctypes.data, R.ctypes.data, out.ctypes.data)
+                _LIB.pgo_rotate_information(m, _address(index), _address(omega0), _address(R), _address(out))
         if not failures:
             return out
     return rotate_information(info.canonical_information_12d(distinct, epsilon), index, R, use_compiled=False)
@@ -456,7 +495,7 @@ def assemble_blocks(a: np.ndarray, b: np.ndarray, off: np.ndarray, transposed: n
     for label, out in (("values", values), ("gradient", gradient)):
         if not (out.flags.c_contiguous and out.dtype == np.float64):
             raise ValueError(f"assemble_blocks: {label} must be a contiguous float64 array")
-    _LIB.pgo_assemble_blocks(m, *(x.ctypes.data for x in (*indices, H_ii, H_jj, H_ij, g_i, g_j, signs, values,
+    _LIB.pgo_assemble_blocks(m, *(_address(x) for x in (*indices, H_ii, H_jj, H_ij, g_i, g_j, signs, values,
                                                            gradient)), _parallel(m))
 
 
@@ -493,7 +532,7 @@ def chordal_normal_assemble(R: np.ndarray, t: np.ndarray, edge_i: np.ndarray, ed
     parallel = _parallel(m)
     # the per-edge blocks between the two parallel steps (serially they go straight into H)
     A, g = (np.empty((m, 6, 6)), np.empty((m, 6))) if parallel else (np.empty(0), np.empty(0))
-    _LIB.pgo_chordal_normal_assemble(m, *(x.ctypes.data for x in (edge_i, edge_j, R, t, e, information, *indices,
+    _LIB.pgo_chordal_normal_assemble(m, *(_address(x) for x in (edge_i, edge_j, R, t, e, information, *indices,
                                                                    values, gradient, A, g)), parallel)
     return values, gradient
 
@@ -513,8 +552,8 @@ def standard_normal_blocks(tA: np.ndarray, RE: np.ndarray, q: np.ndarray, ZR: np
     _shapes("standard_normal_blocks", tA=(tA, (-1, 3)), RE=(RE, (m, 3, 3)), q=(q, (m, 4)), ZR=(ZR, (m, 3, 3)),
             information=(information, (m, 6, 6)), e=(e, (m, 6)))
     out = [np.empty((m, 6, 6)) for _ in range(3)] + [np.empty((m, 6)) for _ in range(2)]
-    _LIB.pgo_standard_normal_blocks(m, tA.ctypes.data, RE.ctypes.data, q.ctypes.data, ZR.ctypes.data,
-                                    information.ctypes.data, e.ctypes.data, *(a.ctypes.data for a in out), _parallel(m))
+    _LIB.pgo_standard_normal_blocks(m, _address(tA), _address(RE), _address(q), _address(ZR),
+                                    _address(information), _address(e), *(_address(a) for a in out), _parallel(m))
     return tuple(out)
 
 

@@ -662,6 +662,49 @@ int64_t pgo_chordal_retract(int64_t n, const double *R, const double *t, const d
     return flagged;
 }
 
+/* X <- X v2t_quat(dx) (standard_error.retract, g2o's VertexSE3::oplusImpl): dx = (dt, q_v), q_w =
+ * sqrt(1 - |q_v|^2); a vector part of norm > 1 is normalised (q_w = 0), or with g2o_compatible the identity
+ * rotation (se3.v2t_quat). The quaternion is normalised before its matrix is formed, as se3.quat_to_rotmat.
+ * R' = R dR, t' = t + R dt. */
+void pgo_standard_retract(int64_t n, const double *R, const double *t, const double *dx, int64_t g2o_compatible,
+                          double *R_out, double *t_out)
+{
+    for (int64_t k = 0; k < n; ++k) {
+        const double *v = dx + 6 * k, *Rk = R + 9 * k, *tk = t + 3 * k;
+        double x = v[3], y = v[4], z = v[5], w;
+        const double n2 = x * x + y * y + z * z;
+        if (n2 <= 1.0) {
+            w = sqrt(1.0 - n2);
+        } else if (g2o_compatible) {
+            x = y = z = 0.0;
+            w = 1.0;
+        } else {
+            const double norm = sqrt(n2);
+            x /= norm, y /= norm, z /= norm;
+            w = 0.0;
+        }
+        const double norm = sqrt(x * x + y * y + z * z + w * w);
+        x /= norm, y /= norm, z /= norm, w /= norm;
+        const double dR[3][3] = {{1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)},
+                                 {2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)},
+                                 {2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)}};
+        for (int r = 0; r < 3; ++r) {
+            for (int c = 0; c < 3; ++c)
+                R_out[9 * k + 3 * r + c] = Rk[3 * r] * dR[0][c] + Rk[3 * r + 1] * dR[1][c] + Rk[3 * r + 2] * dR[2][c];
+            t_out[3 * k + r] = tk[r] + Rk[3 * r] * v[0] + Rk[3 * r + 1] * v[1] + Rk[3 * r + 2] * v[2];
+        }
+    }
+}
+
+/* How many of index[0..m) lie outside [0, n): the wrappers' check before a kernel gathers by them. */
+int64_t pgo_indices_outside(int64_t m, const int64_t *index, int64_t n)
+{
+    int64_t outside = 0;
+    for (int64_t k = 0; k < m; ++k)
+        outside += (uint64_t)index[k] >= (uint64_t)n;
+    return outside;
+}
+
 /* H_ii = J_i^T Omega J_i, H_jj = J_j^T Omega J_j, H_ij = J_i^T Omega J_j, g_i = J_i^T Omega e, g_j = J_j^T Omega e
  * per edge for the standard error (solver._Problem.linear_system_at), with standard_error.jacobians:
  * J_j = [[R_E, 0], [0, w I + [v]_x]], J_i = [[-R_Z^T, 2 R_Z^T [t_A]_x], [0, ([v]_x - w I) R_Z^T]],
