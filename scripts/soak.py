@@ -120,7 +120,9 @@ class NodeMonitor:
             values = {kv.key: kv.value for kv in status.values}
             latencies = [float(x) for x in values.get("latency_ms", "").split(",") if x]
             record = {"wall_s": now, "sequence": int(values.get("sequence", -1)),
-                      "seconds": float(values.get("seconds", "nan")), "keyframes": int(values.get("keyframes", 0)),
+                      "seconds": float(values.get("seconds", "nan")),
+                      "wall_seconds": float(values.get("wall_seconds", "nan")),
+                      "keyframes": int(values.get("keyframes", 0)),
                       "edges": int(values.get("edges", 0)), "iterations": int(values.get("iterations", 0)),
                       "status": values.get("status", ""), "latency_ms": latencies,
                       "final_chi2": float(values.get("final_chi2", "nan")), "local": values.get("local", ""),

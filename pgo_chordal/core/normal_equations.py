@@ -48,7 +48,9 @@ class NormalEquationsPattern:
     """Sparsity pattern and scatter indices of ``H`` for one graph topology."""
 
     def __init__(self, num_vertices: int, edge_i: np.ndarray, edge_j: np.ndarray,
-                 gauge_indices: np.ndarray) -> None:
+                 gauge_indices: np.ndarray, diagonal_only: bool = False) -> None:
+        """``diagonal_only``: the diagonal blocks alone (every edge's ``H_ij`` dropped), for what needs only them
+        (:meth:`pgo_chordal.core.solver.Optimizer.vertex_decrements`) without the off-diagonal layout's cost."""
         edge_i = np.asarray(edge_i, dtype=np.int64)
         edge_j = np.asarray(edge_j, dtype=np.int64)
         free = np.ones(num_vertices, dtype=bool)
@@ -60,7 +62,7 @@ class NormalEquationsPattern:
         free_index = np.full(num_vertices, -1, dtype=np.int64)
         free_index[self.free_vertices] = np.arange(self.num_free)
         a, b = free_index[edge_i], free_index[edge_j]
-        both = (a >= 0) & (b >= 0)
+        both = (a >= 0) & (b >= 0) & (not diagonal_only)
 
         # off-diagonal blocks: (row block, col block) with row > col, one per distinct vertex pair
         hi, lo = np.maximum(a[both], b[both]), np.minimum(a[both], b[both])

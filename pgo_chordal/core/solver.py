@@ -468,7 +468,8 @@ class Optimizer:
         with a fraction of the whole graph's chi2 to decide where the estimate is not yet at the optimum.
         """
         problem = self._problem(graph, self._resolved(options), information_12d)
-        pattern = NormalEquationsPattern(graph.num_vertices, graph.edge_i, graph.edge_j, graph.gauge_indices())
+        pattern = NormalEquationsPattern(graph.num_vertices, graph.edge_i, graph.edge_j, graph.gauge_indices(),
+                                         diagonal_only=True)
         decrement = np.zeros(graph.num_vertices)
         if pattern.dim == 0:
             return decrement

@@ -128,6 +128,27 @@ def test_hessian_equals_dense_jacobian_product(error, rng):
     np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-10 * np.abs(expected).max())
 
 
+@pytest.mark.parametrize("error", ["chordal", "standard"])
+def test_a_diagonal_only_pattern_assembles_the_diagonal_blocks_and_gradient_of_the_full_one(error, rng):
+    g = random_graph(rng, n=8, extra=6)
+    g.set_fixed(3)
+    opt = Optimizer(SolverOptions(error=error))
+    problem = _Problem(error, g, opt.information_12d(g) if error == "chordal" else g.information)
+    full = NormalEquationsPattern(g.num_vertices, g.edge_i, g.edge_j, g.gauge_indices())
+    diagonal = NormalEquationsPattern(g.num_vertices, g.edge_i, g.edge_j, g.gauge_indices(), diagonal_only=True)
+    (values, gradient), _ = problem.linear_system(g.rotations, g.translations, full)
+    (diagonal_values, diagonal_gradient), _ = problem.linear_system(g.rotations, g.translations, diagonal)
+    H = np.zeros((full.dim, full.dim))
+    H[full.rows, full.cols] = values
+    block_diagonal = np.kron(np.eye(full.num_free), np.ones((6, 6))) * H
+    got = np.zeros_like(H)
+    got[diagonal.rows, diagonal.cols] = diagonal_values
+    assert diagonal.nnz_lower == 21 * full.num_free
+    np.testing.assert_array_equal(got, block_diagonal)
+    np.testing.assert_array_equal(diagonal_gradient, gradient)
+    np.testing.assert_array_equal(diagonal_values[diagonal.diagonal_positions], values[full.diagonal_positions])
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_pattern_is_the_canonical_lower_csc_of_the_block_structure(seed):
     """The block-by-block CSC layout is what a sort of the scalar entries gives: canonical lower CSC
