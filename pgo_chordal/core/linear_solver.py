@@ -20,7 +20,7 @@ Backends (``auto`` takes ``dense`` up to ``DENSE_UP_TO`` unknowns, else the firs
 * ``splu`` -- scipy's SuperLU, the fallback. The ``MMD_AT_PLUS_A`` column ordering of
   the first factorisation is kept and applied to later matrices by permuting the
   values, and later factorisations run in symmetric mode without re-ordering.
-* ``dense`` -- LAPACK's dense Cholesky (``scipy.linalg.cho_factor``) of the whole matrix, for
+* ``dense`` -- LAPACK's dense Cholesky (``potrf`` / ``potrs`` from ``scipy.linalg.lapack``) of the whole matrix, for
   systems of a few poses: there a sparse solver's fixed cost per call (PARDISO's analysis, its
   thread set-up) is most of the time, and a dense factorisation of ``n`` unknowns costs ``n^3/3``.
 

@@ -120,7 +120,9 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     # branch and component was 3x slower at 50k rotations); the largest component itself is s / 4
     a, b, c = r21 - r12, r02 - r20, r10 - r01
     d, e, f = r01 + r10, r02 + r20, r12 + r21
-    numerators = np.empty((diag.shape[0], 4, 4))
+    # zeros, not empty: the slot of the largest component is never written, and garbage there (a NaN or inf) made
+    # the division warn before the slot is overwritten
+    numerators = np.zeros((diag.shape[0], 4, 4))
     numerators[:, 0, 0], numerators[:, 0, 1], numerators[:, 0, 2] = a, b, c
     numerators[:, 1, 1], numerators[:, 1, 2], numerators[:, 1, 3] = d, e, a
     numerators[:, 2, 0], numerators[:, 2, 2], numerators[:, 2, 3] = d, f, b
