@@ -54,6 +54,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 
@@ -359,11 +360,10 @@ def canonical_information_12d(information_6d: np.ndarray, epsilon: Epsilon) -> n
     return _PARITY_BASIS.T @ omega_parity @ _PARITY_BASIS
 
 
+@cache
 def _row_key_weights(size: int) -> np.ndarray:
+    """The fixed random projection of :func:`_distinct_rows` (made once: a generator costs more than the keys)."""
     return np.random.default_rng(20261214).standard_normal(size)
-
-
-_ROW_KEY_WEIGHTS = _row_key_weights(36)  # a 6x6 information's entries (a generator costs more than the keys)
 
 
 def _distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -372,7 +372,7 @@ def _distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Rows are keyed by a fixed random projection; equal keys are then checked to be equal rows,
     and any collision falls back to ``np.unique``.
     """
-    weights = _ROW_KEY_WEIGHTS if rows.shape[1] == _ROW_KEY_WEIGHTS.size else _row_key_weights(rows.shape[1])
+    weights = _row_key_weights(rows.shape[1])
     _, first, index = np.unique((rows * weights).sum(axis=1), return_index=True, return_inverse=True)
     distinct = rows[first]
     if not np.array_equal(distinct[index], rows):
