@@ -61,8 +61,13 @@ def test_rss_sampled_with_diagnostics(tiny_soak):
 def test_every_optimisation_observed(tiny_soak):
     _, result = tiny_soak
     replay = result["replay"]
-    assert len(result["optimizations"]) == replay["optimizations"] > 0
-    latencies = [x for r in result["optimizations"] for x in r["latency_ms"]]
+    # a refinement (the idle whole-graph pass) publishes its record too; the node counts it apart
+    refinements = [r for r in result["optimizations"] if r["refinement"]]
+    runs = [r for r in result["optimizations"] if not r["refinement"]]
+    assert len(runs) == replay["optimizations"] > 0
+    assert len(refinements) == replay["refinements"]
+    assert not any(r["latency_ms"] for r in refinements)
+    latencies = [x for r in runs for x in r["latency_ms"]]
     assert len(latencies) == replay["loop_closures_accepted"] == result["bag"]["loop_closures"]
     assert max(latencies) == pytest.approx(replay["latency_ms_max"], abs=1e-2)  # 3 decimals on the topic
 
