@@ -61,7 +61,7 @@ from msg_adapters import outputs
 from msg_adapters.bag import type_name_of
 from msg_adapters.loop_closure import parse_loop_closure
 from msg_adapters.odometry import odometry_to_pose
-from msg_adapters.path_cdr import QuaternionCache, path_cdr
+from msg_adapters.path_cdr import PathWriter
 from msg_adapters.stamps import stamp_to_ns
 from pgo_chordal.backend import CurrentPose, PoseGraphBackend, Snapshot
 from pgo_chordal.backend.bookkeeping import (
@@ -160,7 +160,7 @@ class _Outputs:
     def __init__(self, node: Node, settings: NodeSettings, logs: NodeLogs) -> None:
         self._node, self._settings, self._logs = node, settings, logs
         self._newest_stamp_ns = 0
-        self._quaternions = QuaternionCache()
+        self._path_cdr = PathWriter()
         self._path = node.create_publisher(PathMessage, "~/path", _qos(1, DurabilityPolicy.TRANSIENT_LOCAL))
         self._pose = node.create_publisher(PoseWithCovarianceStamped, "~/pose", _qos(10))
         self._map_to_odom = node.create_publisher(TransformStamped, "~/map_to_odom", _qos(10))
@@ -248,7 +248,7 @@ class _Outputs:
             return time.monotonic()
         s, stamp = self._settings, snapshot.last_stamp_ns
         # CDR straight from the arrays (~1 ms for 2000 poses instead of ~60 ms through message objects)
-        path_data = path_cdr(stamps, R, t, s.map_frame, quaternions=self._quaternions)
+        path_data = self._path_cdr(stamps, R, t, s.map_frame)
         self._path.publish(path_data)
         path_published = time.monotonic()
         self._logs.write_serialized(self._path.topic_name, "nav_msgs/msg/Path", path_data, self.log_stamp(stamp))

@@ -11,7 +11,7 @@ from visualization_msgs.msg import MarkerArray
 
 from msg_adapters import outputs
 from msg_adapters.bag import canonical_cdr
-from msg_adapters.path_cdr import QuaternionCache, path_cdr
+from msg_adapters.path_cdr import PathWriter, path_cdr
 from pgo_chordal.core import se3
 from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, EDGE_KIND_ODOMETRY, EDGE_KIND_OTHER
 
@@ -32,20 +32,31 @@ def test_bytes_equal_rclpy_serialisation_with_zero_padding(rng, frame_id, n):
     assert deserialize_message(ours, Path) == outputs.path_message(stamps, R, t, frame_id)
 
 
-def test_a_quaternion_cache_gives_the_same_bytes_along_a_growing_path_whose_poses_move(rng):
-    cache = QuaternionCache()
+def test_a_path_writer_gives_path_cdrs_bytes_along_a_growing_path_whose_poses_move(rng):
+    writer = PathWriter()
     R, t = se3.exp_so3(rng.normal(size=(40, 3))), rng.normal(size=(40, 3))
-    for step in range(6):
+    stamps = T0 + np.arange(40) * 10**8
+    frame = "map"
+    for step in range(12):
         n = 40 + 7 * step
-        if step:  # a region moves (as after a local run), new poses are appended, one shrink (a restore)
+        if step:  # a region moves (as after a local run), new poses are appended
             R = np.concatenate([R, se3.exp_so3(rng.normal(size=(n - R.shape[0], 3)))])
             t = np.concatenate([t, rng.normal(size=(n - t.shape[0], 3))])
+            stamps = T0 + np.arange(n) * 10**8
             moved = rng.choice(n, size=5, replace=False)
             R[moved] = se3.exp_so3(rng.normal(size=(5, 3)))
-        stamps = T0 + np.arange(n) * 10**8
-        assert path_cdr(stamps, R, t, "map", quaternions=cache) == path_cdr(stamps, R, t, "map")
-    assert path_cdr(stamps[:10], R[:10], t[:10], "map", quaternions=cache) == path_cdr(stamps[:10], R[:10], t[:10],
-                                                                                       "map")
+            t[moved[:2]] += 1.0
+        if step == 3:
+            R[0] = se3.exp_so3(rng.normal(size=3))  # the first pose (its own alignment) moves
+        if step == 5:
+            stamps = stamps.copy()
+            stamps[20:] += 1  # a stamp differs: that pose and every later one are written anew
+        if step == 7:
+            frame = "world_"  # another frame: every offset moves
+        header = None if step % 2 else int(stamps[0]) + 3
+        assert writer(stamps, R, t, frame, header) == path_cdr(stamps, R, t, frame, header), step
+    for n in (10, 1, 0, 30):  # shorter (a restore), empty, then growing again
+        assert writer(stamps[:n], R[:n], t[:n], frame) == path_cdr(stamps[:n], R[:n], t[:n], frame), n
 
 
 def test_header_stamp_override_and_default(rng):
