@@ -29,6 +29,7 @@ import numpy as np
 
 from msg_adapters.stamps import NS_PER_S
 from pgo_chordal.core import se3
+from pgo_chordal.core.arrays import differing_rows
 
 __all__ = ["CDR_LE_HEADER", "PathWriter", "path_cdr"]
 
@@ -96,9 +97,9 @@ class PathWriter:
         buffer[: len(CDR_LE_HEADER)] = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
         payload = buffer[len(CDR_LE_HEADER):size]
         layout.write_header(payload, stamps, header_stamp_ns)
-        moved = np.any(R[:known] != self._rotations[:known], axis=(1, 2))
-        moved |= np.any(t[:known] != self._translations[:known], axis=1)
-        layout.write_poses(payload, np.flatnonzero(moved), known, stamps, R, t)
+        moved = np.union1d(differing_rows(R[:known], self._rotations[:known]),
+                           differing_rows(t[:known], self._translations[:known]))
+        layout.write_poses(payload, moved, known, stamps, R, t)
         self._frame, self._stamps, self._rotations, self._translations = layout.frame, stamps.copy(), R.copy(), t.copy()
         return buffer[:size].tobytes()
 

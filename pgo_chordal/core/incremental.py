@@ -45,6 +45,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
+from pgo_chordal.core.arrays import differing_rows
 from pgo_chordal.core.graph import PoseGraph
 from pgo_chordal.core.robust import robust_edge_mask
 from pgo_chordal.core.solver import (
@@ -154,6 +155,17 @@ class _Chi2Memo:
     runs: int = 0  # since it was computed over every edge
 
 
+@dataclass
+class _WeightsMemo:
+    """The kernel's edges' IRLS weights the last :meth:`IncrementalOptimizer.robust_weights` computed."""
+
+    graph: PoseGraph  # held: an id could be reused by another graph
+    key: tuple  # the options the weights depend on
+    edges: np.ndarray  # the kernel's edges (the graph only grows: the next call's start with these)
+    ends: np.ndarray  # (edges, 25): each edge's end poses and weight then
+    weights: np.ndarray
+
+
 _EXACT_EVERY = 64
 """Runs between two whole-graph chi2 passes: the memo's sum of differences does not drift."""
 
@@ -177,6 +189,7 @@ class IncrementalOptimizer:
         self._carried = np.zeros(0, dtype=np.int64)  # the last local run's boundary vertices still pulling
         self._radius = 0  # how far (edges) the last local run reached from its seeds
         self._memo: _Chi2Memo | None = None
+        self._weights_memo: _WeightsMemo | None = None
         self.last = LocalRun()
 
     @property
@@ -188,18 +201,37 @@ class IncrementalOptimizer:
         self._seeds = None if seeds is None else np.unique(np.asarray(seeds, dtype=np.int64))
 
     def robust_weights(self, graph: PoseGraph, rotations, translations, *, options=None) -> np.ndarray:
-        """The whole graph's IRLS weights, from the sub-graph of the kernel's edges only (a few percent of a
-        drive's: the loop closures), not a pass over every edge."""
+        """The whole graph's IRLS weights, from the kernel's edges only (a few percent of a drive's: the loop
+        closures), and of those only the ones whose end poses or weight differ from the last call's: an edge's
+        weight is a function of its own residual."""
         opts = options or self.whole.options
         robust = np.flatnonzero(robust_edge_mask(graph.edge_kinds, opts.robust_edges))
         weights = np.ones(graph.num_edges)
         if opts.robust_kernel == "none" or robust.size == 0:
             return weights
-        sub = _edge_graph(graph, np.asarray(rotations, dtype=float), np.asarray(translations, dtype=float), robust)
-        info12 = (self.whole.information_12d(graph, opts.epsilon)[robust]
-                  if opts.error == "chordal" else None)
-        weights[robust] = Optimizer(opts).robust_weights(sub, sub.rotations, sub.translations, options=opts,
-                                                         information_12d=info12)
+        R, t = np.asarray(rotations, dtype=float), np.asarray(translations, dtype=float)
+        ei, ej = graph.edge_i[robust], graph.edge_j[robust]
+        ends = np.concatenate([R[ei].reshape(-1, 9), t[ei], R[ej].reshape(-1, 9), t[ej],
+                               graph.edge_weights[robust, None]], axis=1)
+        memo, key = self._weights_memo, _chi2_key(opts)
+        known = 0
+        if memo is not None and memo.graph is graph and memo.key == key and memo.edges.size <= robust.size \
+                and np.array_equal(memo.edges, robust[: memo.edges.size]):
+            known = memo.edges.size
+        values = np.empty(robust.size)
+        redo = np.arange(known, robust.size)
+        if known:
+            values[:known] = memo.weights
+            redo = np.concatenate([differing_rows(ends[:known], memo.ends), redo])
+        if redo.size:
+            edges = robust[redo]
+            sub = _edge_graph(graph, R, t, edges)
+            info12 = (self.whole.information_12d(graph, opts.epsilon)[edges]
+                      if opts.error == "chordal" else None)
+            values[redo] = Optimizer(opts).robust_weights(sub, sub.rotations, sub.translations, options=opts,
+                                                          information_12d=info12)
+        self._weights_memo = _WeightsMemo(graph, key, robust, ends, values)
+        weights[robust] = values
         return weights
 
     def optimize(self, graph: PoseGraph, rotations: np.ndarray | None = None,
@@ -350,8 +382,8 @@ class IncrementalOptimizer:
             return chi2
         n0, m0 = memo.rotations.shape[0], memo.weights.size
         moved = np.zeros(n0, dtype=bool)
-        moved |= np.any(R[:n0] != memo.rotations, axis=(1, 2))
-        moved |= np.any(t[:n0] != memo.translations, axis=1)
+        moved[differing_rows(R[:n0], memo.rotations)] = True
+        moved[differing_rows(t[:n0], memo.translations)] = True
         old = np.flatnonzero(moved[graph.edge_i[:m0]] | moved[graph.edge_j[:m0]]
                              | (graph.edge_weights[:m0] != memo.weights))
         then = self._edges_chi2(graph, memo.rotations, memo.translations, old, opts, info12, memo.weights[old])

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from scipy.sparse.csgraph import shortest_path
 
-from pgo_chordal.core import chordal_error
+from pgo_chordal.core import chordal_error, se3
 from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, PoseGraph
 from pgo_chordal.core.incremental import IncrementalOptimizer, adjacency, grow
 from pgo_chordal.core.solver import Optimizer, SolverOptions
@@ -195,6 +195,38 @@ def test_robust_weights_from_the_kernels_edges_are_the_whole_graphs(rng):
         whole = Optimizer(options).robust_weights(graph, graph.rotations, t)
         assert np.count_nonzero(whole < 1.0) > 5
         np.testing.assert_array_equal(ours, whole)
+
+
+def test_robust_weights_of_successive_calls_are_the_whole_graphs(rng):
+    """One optimizer along a growing graph whose poses move and whose edge weights change: the weights it keeps
+    from the last call are the ones a fresh evaluation of the whole graph gives."""
+    from dataclasses import replace
+
+    drive = drive_graph()
+    drive_closures = np.flatnonzero(drive.edge_kinds == EDGE_KIND_LOOP_CLOSURE)
+    half = int(drive_closures[drive_closures.size // 2])  # half the closures in the first graph
+    graph = PoseGraph.from_arrays(
+        np.arange(drive.num_vertices), drive.rotations, drive.translations, drive.fixed, drive.edge_i[:half],
+        drive.edge_j[:half], drive.measurement_rotations[:half], drive.measurement_translations[:half],
+        drive.information[:half], kinds=drive.edge_kinds[:half])
+    options = replace(OPTIONS, robust_kernel="dcs", robust_edges="loop_closures")
+    ours = IncrementalOptimizer(options)
+    R, t = graph.rotations.copy(), graph.translations.copy()
+    for step in range(6):
+        if step == 2:  # the graph grows: new closures among the robust edges
+            for k in range(half, drive.num_edges):
+                e = drive.edge(k)
+                graph.add_edge(e.i, e.j, e.rotation, e.translation, e.information, kind=e.kind)
+        if step == 4:  # a gate's decision: a closure's weight changes, its poses do not
+            graph.set_edge_weight(np.flatnonzero(graph.edge_kinds == EDGE_KIND_LOOP_CLOSURE)[3:4], 0.5)
+        closures = np.flatnonzero(graph.edge_kinds == EDGE_KIND_LOOP_CLOSURE)
+        moved = rng.choice(np.unique(graph.edge_j[closures]), size=15, replace=False)  # closures' ends move
+        t[moved] += rng.normal(scale=0.5, size=(15, 3))
+        if step == 3:
+            R[moved[:5]] = R[moved[:5]] @ se3.exp_so3(rng.normal(scale=0.2, size=(5, 3)))
+        whole = Optimizer(options).robust_weights(graph, R, t)
+        assert np.count_nonzero(whole < 1.0) > 2
+        np.testing.assert_array_equal(ours.robust_weights(graph, R, t), whole)
 
 
 def _poses(result):
