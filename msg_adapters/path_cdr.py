@@ -49,7 +49,8 @@ def _sec_nanosec(stamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _write_poses(block: np.ndarray, frame: bytes, pose_offset: int, sec, nanosec, values) -> None:
-    """Fill ``block`` (K, size) uint8 rows, one PoseStamped each, starting 4-aligned."""
+    """Fill ``block`` (K, size) uint8 rows, one PoseStamped each, starting 4-aligned; ``values``: (K, 56) bytes of
+    x y z qx qy qz qw (little-endian float64)."""
     length = len(frame)
     block[:, 0:4] = sec.view(np.uint8).reshape(-1, 4)
     block[:, 4:8] = nanosec.view(np.uint8).reshape(-1, 4)
@@ -97,9 +98,12 @@ class PathWriter:
         buffer[: len(CDR_LE_HEADER)] = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
         payload = buffer[len(CDR_LE_HEADER):size]
         layout.write_header(payload, stamps, header_stamp_ns)
-        moved = np.union1d(differing_rows(R[:known], self._rotations[:known]),
-                           differing_rows(t[:known], self._translations[:known]))
-        layout.write_poses(payload, moved, known, stamps, R, t)
+        moved = np.zeros(known, dtype=bool)
+        moved[differing_rows(R[:known], self._rotations[:known])] = True
+        moved[differing_rows(t[:known], self._translations[:known])] = True
+        if np.count_nonzero(moved) > known // 4:  # most poses moved (a whole-graph run): slices beat scattered rows
+            moved, known = moved[:0], 0
+        layout.write_poses(payload, np.flatnonzero(moved), known, stamps, R, t)
         self._frame, self._stamps, self._rotations, self._translations = layout.frame, stamps.copy(), R.copy(), t.copy()
         return buffer[:size].tobytes()
 

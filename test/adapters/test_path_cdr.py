@@ -53,6 +53,8 @@ def test_a_path_writer_gives_path_cdrs_bytes_along_a_growing_path_whose_poses_mo
             stamps[20:] += 1  # a stamp differs: that pose and every later one are written anew
         if step == 7:
             frame = "world_"  # another frame: every offset moves
+        if step == 9:
+            t = t + 0.5  # every pose moved (a whole-graph run)
         header = None if step % 2 else int(stamps[0]) + 3
         assert writer(stamps, R, t, frame, header) == path_cdr(stamps, R, t, frame, header), step
     for n in (10, 1, 0, 30):  # shorter (a restore), empty, then growing again
