@@ -161,7 +161,7 @@ class _WeightsMemo:
 
     graph: PoseGraph  # held: an id could be reused by another graph
     key: tuple  # the options the weights depend on
-    edges: np.ndarray  # the kernel's edges (the graph only grows: the next call's start with these)
+    edges: np.ndarray  # the kernel's edges (the graph only grows: the next call's edges start with these)
     ends: np.ndarray  # (edges, 25): each edge's end poses and weight then
     weights: np.ndarray
 
