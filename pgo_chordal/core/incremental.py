@@ -47,7 +47,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from pgo_chordal.core.arrays import differing_rows
 from pgo_chordal.core.graph import PoseGraph
-from pgo_chordal.core.robust import robust_edge_mask
+from pgo_chordal.core.robust import cost, resolve_delta, robust_edge_mask, weight
 from pgo_chordal.core.solver import (
     STATUS_CONVERGED,
     STATUS_FATAL,
@@ -143,8 +143,9 @@ class LocalRun:
 
 @dataclass
 class _Chi2Memo:
-    """The whole graph's chi2 at the estimate a run returned, to start the next run from without a pass over every
-    edge."""
+    """The whole graph's chi2 without a kernel at the estimate a run returned, to start the next run from without a
+    pass over every edge (a kernel's chi2 is this plus the kernel's edges' :func:`~pgo_chordal.core.robust.cost`
+    less their own ``s``)."""
 
     graph: PoseGraph  # held: an id could be reused by another graph
     key: tuple  # the options the chi2 depends on
@@ -156,22 +157,24 @@ class _Chi2Memo:
 
 
 @dataclass
-class _WeightsMemo:
-    """The kernel's edges' IRLS weights the last :meth:`IncrementalOptimizer.robust_weights` computed."""
+class _KernelMemo:
+    """Each of the kernel's edges' ``s`` (:meth:`~pgo_chordal.core.solver.Optimizer.edge_chi2`) at the estimate
+    :meth:`IncrementalOptimizer._kernel_chi2` last saw: what the kernel's weights and cost are functions of."""
 
     graph: PoseGraph  # held: an id could be reused by another graph
-    key: tuple  # the options the weights depend on
+    key: tuple  # the options ``s`` depends on
     edges: np.ndarray  # the kernel's edges (the graph only grows: the next call's edges start with these)
     ends: np.ndarray  # (edges, 25): each edge's end poses and weight then
-    weights: np.ndarray
+    chi2: np.ndarray
 
 
 _EXACT_EVERY = 64
 """Runs between two whole-graph chi2 passes: the memo's sum of differences does not drift."""
 
 
-def _chi2_key(opts: SolverOptions) -> tuple:
-    return (opts.error, opts.epsilon, opts.robust_kernel, opts.robust_delta, opts.robust_edges, opts.g2o_compatible)
+def _plain_key(opts: SolverOptions) -> tuple:
+    """What an edge's chi2 before any kernel depends on, besides the graph and the estimate."""
+    return (opts.error, opts.epsilon, opts.robust_edges, opts.g2o_compatible)
 
 
 class IncrementalOptimizer:
@@ -189,7 +192,7 @@ class IncrementalOptimizer:
         self._carried = np.zeros(0, dtype=np.int64)  # the last local run's boundary vertices still pulling
         self._radius = 0  # how far (edges) the last local run reached from its seeds
         self._memo: _Chi2Memo | None = None
-        self._weights_memo: _WeightsMemo | None = None
+        self._kernel_memo: _KernelMemo | None = None
         self.last = LocalRun()
 
     @property
@@ -202,37 +205,55 @@ class IncrementalOptimizer:
 
     def robust_weights(self, graph: PoseGraph, rotations, translations, *, options=None) -> np.ndarray:
         """The whole graph's IRLS weights, from the kernel's edges only (a few percent of a drive's: the loop
-        closures), and of those only the ones whose end poses or weight differ from the last call's: an edge's
-        weight is a function of its own residual."""
+        closures): an edge's weight is a function of its own ``s`` (:meth:`_kernel_chi2`)."""
         opts = options or self.whole.options
-        robust = np.flatnonzero(robust_edge_mask(graph.edge_kinds, opts.robust_edges))
         weights = np.ones(graph.num_edges)
-        if opts.robust_kernel == "none" or robust.size == 0:
+        if opts.robust_kernel == "none":
             return weights
-        R, t = np.asarray(rotations, dtype=float), np.asarray(translations, dtype=float)
+        robust, s = self._kernel_chi2(graph, np.asarray(rotations, dtype=float),
+                                      np.asarray(translations, dtype=float), opts)
+        with np.errstate(all="ignore"):
+            weights[robust] = weight(opts.robust_kernel, s, resolve_delta(opts.robust_kernel, opts.robust_delta))
+        return weights
+
+    def _kernel_chi2(self, graph: PoseGraph, R: np.ndarray, t: np.ndarray,
+                     opts: SolverOptions) -> tuple[np.ndarray, np.ndarray]:
+        """The kernel's edges (``opts.robust_edges``) and each one's ``s`` at ``(R, t)``: the last call's for the edges
+        whose end poses and weight are the same, evaluated for the others. Whatever ran in between (a local run, a
+        whole-graph one, another kernel's or none), only the edges whose ends moved are evaluated."""
+        robust = np.flatnonzero(robust_edge_mask(graph.edge_kinds, opts.robust_edges))
+        if robust.size == 0:
+            return robust, np.zeros(0)
         ei, ej = graph.edge_i[robust], graph.edge_j[robust]
         ends = np.concatenate([R[ei].reshape(-1, 9), t[ei], R[ej].reshape(-1, 9), t[ej],
                                graph.edge_weights[robust, None]], axis=1)
-        memo, key = self._weights_memo, _chi2_key(opts)
+        memo, key = self._kernel_memo, _plain_key(opts)
         known = 0
         if memo is not None and memo.graph is graph and memo.key == key and memo.edges.size <= robust.size \
                 and np.array_equal(memo.edges, robust[: memo.edges.size]):
             known = memo.edges.size
-        values = np.empty(robust.size)
+        s = np.empty(robust.size)
         redo = np.arange(known, robust.size)
         if known:
-            values[:known] = memo.weights
+            s[:known] = memo.chi2
             redo = np.concatenate([differing_rows(ends[:known], memo.ends), redo])
         if redo.size:
             edges = robust[redo]
             sub = _edge_graph(graph, R, t, edges)
-            info12 = (self.whole.information_12d(graph, opts.epsilon)[edges]
-                      if opts.error == "chordal" else None)
-            values[redo] = Optimizer(opts).robust_weights(sub, sub.rotations, sub.translations, options=opts,
-                                                          information_12d=info12)
-        self._weights_memo = _WeightsMemo(graph, key, robust, ends, values)
-        weights[robust] = values
-        return weights
+            info12 = self.whole.information_12d(graph, opts.epsilon)[edges] if opts.error == "chordal" else None
+            s[redo] = Optimizer(opts).edge_chi2(sub, sub.rotations, sub.translations, options=opts,
+                                                information_12d=info12)
+        self._kernel_memo = _KernelMemo(graph, key, robust, ends, s)
+        return robust, s
+
+    def _kernel_share(self, graph: PoseGraph, R: np.ndarray, t: np.ndarray, opts: SolverOptions) -> float:
+        """What the options' kernel adds to the whole graph's chi2 at ``(R, t)``: ``sum(rho(s) - s)`` over its
+        edges (0 without a kernel)."""
+        if opts.robust_kernel == "none":
+            return 0.0
+        _, s = self._kernel_chi2(graph, R, t, opts)
+        with np.errstate(all="ignore"):
+            return float(np.sum(cost(opts.robust_kernel, s, resolve_delta(opts.robust_kernel, opts.robust_delta)) - s))
 
     def optimize(self, graph: PoseGraph, rotations: np.ndarray | None = None,
                  translations: np.ndarray | None = None, callback=None, *,
@@ -364,31 +385,36 @@ class IncrementalOptimizer:
 
     def _remember(self, graph: PoseGraph, R: np.ndarray, t: np.ndarray, opts: SolverOptions,
                   chi2: tuple[float, float], runs: int) -> None:
-        self._memo = _Chi2Memo(graph, _chi2_key(opts), R.copy(), t.copy(), graph.edge_weights.copy(), chi2, runs)
+        """Keep ``chi2`` (the options' kernel's, at ``(R, t)``) as the chi2 without a kernel."""
+        plain = (chi2[0], chi2[1] - self._kernel_share(graph, R, t, opts))
+        self._memo = _Chi2Memo(graph, _plain_key(opts), R.copy(), t.copy(), graph.edge_weights.copy(), plain, runs)
 
     def _start_chi2(self, graph: PoseGraph, R: np.ndarray, t: np.ndarray, opts: SolverOptions,
                     info12: np.ndarray | None) -> tuple[float, float]:
-        """The whole graph's ``(standard, optimised error's)`` chi2 at ``(R, t)``: the last run's, less what the
-        edges that changed since (new, re-weighted, or touching a vertex that moved) had then, plus what they have
-        now; over every edge when nothing is remembered for this graph and these options, or every
-        :data:`_EXACT_EVERY` runs. The graph only grows, and its edges' measurements never change."""
+        """The whole graph's ``(standard, optimised error's)`` chi2 at ``(R, t)``: the last run's without a kernel, less
+        what the edges that changed since (new, re-weighted, or touching a vertex that moved) had then, plus what
+        they have now, plus the options' kernel's share (:meth:`_kernel_share`); over every edge when nothing is
+        remembered for this graph and these options, or every :data:`_EXACT_EVERY` runs. The graph only grows, and
+        its edges' measurements never change."""
         memo = self._memo
         n, m = graph.num_vertices, graph.num_edges
-        if (memo is None or memo.graph is not graph or memo.key != _chi2_key(opts) or memo.runs >= _EXACT_EVERY
+        plain = replace(opts, robust_kernel="none")
+        if (memo is None or memo.graph is not graph or memo.key != _plain_key(opts) or memo.runs >= _EXACT_EVERY
                 or memo.rotations.shape[0] > n or memo.weights.size > m):
             self._memo = None
-            chi2 = self.whole.chi2(graph, R, t, options=opts, information_12d=info12)
-            self._remember(graph, R, t, opts, chi2, 0)
-            return chi2
-        n0, m0 = memo.rotations.shape[0], memo.weights.size
-        moved = np.zeros(n0, dtype=bool)
-        moved[differing_rows(R[:n0], memo.rotations)] = True
-        moved[differing_rows(t[:n0], memo.translations)] = True
-        old = np.flatnonzero(moved[graph.edge_i[:m0]] | moved[graph.edge_j[:m0]]
-                             | (graph.edge_weights[:m0] != memo.weights))
-        then = self._edges_chi2(graph, memo.rotations, memo.translations, old, opts, info12, memo.weights[old])
-        now = self._edges_chi2(graph, R, t, np.concatenate([old, np.arange(m0, m)]), opts, info12)
-        return memo.chi2[0] - then[0] + now[0], memo.chi2[1] - then[1] + now[1]
+            chi2 = self.whole.chi2(graph, R, t, options=plain, information_12d=info12)
+            self._remember(graph, R, t, plain, chi2, 0)
+        else:
+            n0, m0 = memo.rotations.shape[0], memo.weights.size
+            moved = np.zeros(n0, dtype=bool)
+            moved[differing_rows(R[:n0], memo.rotations)] = True
+            moved[differing_rows(t[:n0], memo.translations)] = True
+            old = np.flatnonzero(moved[graph.edge_i[:m0]] | moved[graph.edge_j[:m0]]
+                                 | (graph.edge_weights[:m0] != memo.weights))
+            then = self._edges_chi2(graph, memo.rotations, memo.translations, old, plain, info12, memo.weights[old])
+            now = self._edges_chi2(graph, R, t, np.concatenate([old, np.arange(m0, m)]), plain, info12)
+            chi2 = (memo.chi2[0] - then[0] + now[0], memo.chi2[1] - then[1] + now[1])
+        return chi2[0], chi2[1] + self._kernel_share(graph, R, t, opts)
 
     def _edges_chi2(self, graph: PoseGraph, R: np.ndarray, t: np.ndarray, edges: np.ndarray, opts: SolverOptions,
                     info12: np.ndarray | None, weights: np.ndarray | None = None) -> tuple[float, float]:

@@ -52,7 +52,7 @@ from pgo_chordal.core.graph import PoseGraph
 from pgo_chordal.core.information import DEFAULT_EPSILON, Epsilon, RelativeEpsilon
 from pgo_chordal.core.linear_solver import NotPositiveDefiniteError, make_solver
 from pgo_chordal.core.normal_equations import NormalEquationsPattern
-from pgo_chordal.core.robust import RobustProblem
+from pgo_chordal.core.robust import RobustProblem, per_edge_chi2
 from pgo_chordal.core.robust import validate_options as validate_robust_options
 from pgo_chordal.core.robust import wrap_problem as robust_problem
 from pgo_chordal.core.se3 import flatten
@@ -437,6 +437,21 @@ class Optimizer:
         R, t = np.asarray(rotations, dtype=float), np.asarray(translations, dtype=float)
         with np.errstate(all="ignore"):
             return problem.irls_weights(problem.evaluate(R, t))
+
+    def edge_chi2(self, graph: PoseGraph, rotations: np.ndarray, translations: np.ndarray, *,
+                  options: SolverOptions | None = None, information_12d: np.ndarray | None = None) -> np.ndarray:
+        """``(M,)`` each edge's ``s = e^T (w Omega) e`` at an estimate, before any kernel (``w``: the edge's weight).
+
+        In the metric of the error a run ends with, as :meth:`robust_weights`: the options' kernel turns ``s``
+        into the edge's cost and IRLS weight (:func:`pgo_chordal.core.robust.cost`, ``weight``).
+        """
+        opts = replace(self._resolved(options), robust_kernel="none")
+        if self.error_module is not None:
+            raise SolverError("edge_chi2 is not available with an error_module")
+        problem = self._problem(graph, opts, information_12d)
+        with np.errstate(all="ignore"):
+            state = problem.evaluate(np.asarray(rotations, dtype=float), np.asarray(translations, dtype=float))
+            return per_edge_chi2(state.e, problem.information)
 
     def chi2(self, graph: PoseGraph, rotations: np.ndarray, translations: np.ndarray, *,
              options: SolverOptions | None = None, information_12d: np.ndarray | None = None) -> tuple[float, float]:

@@ -229,6 +229,70 @@ def test_robust_weights_of_successive_calls_are_the_whole_graphs(rng):
         np.testing.assert_array_equal(ours.robust_weights(graph, R, t), whole)
 
 
+def test_a_kernel_run_after_a_whole_graph_run_without_kernel_evaluates_only_what_moved(rng, monkeypatch):
+    """The back-end's sequence: a robust local run, the gate's weights, a whole-graph step without kernel (the
+    refinement), the next robust local run. The chi2 the run starts from and the weights are every edge's, yet
+    neither takes a pass over the graph: the kernel's edges are evaluated where their ends moved, the chi2 of the
+    others is the refinement's."""
+    from dataclasses import replace
+
+    from pgo_chordal.core import se3
+
+    graph = drive_graph().copy()
+    options = replace(OPTIONS, robust_kernel="dcs", robust_edges="loop_closures")
+    refinement = replace(options, robust_kernel="none", max_iterations=1)
+    incremental = IncrementalOptimizer(options)
+    batch = Optimizer(options)
+    incremental.changed(None)
+    graph.set_poses(*_poses(incremental.optimize(graph)))
+    closures = np.flatnonzero(graph.edge_kinds == EDGE_KIND_LOOP_CLOSURE)
+    evaluated = []
+    edge_chi2 = Optimizer.edge_chi2
+
+    def counting(self, sub, *args, **kwargs):
+        evaluated.append(sub.num_edges)
+        return edge_chi2(self, sub, *args, **kwargs)
+
+    whole_passes = []
+
+    def whole_pass(*args, **kwargs):
+        whole_passes.append(1)
+        return batch.chi2(*args, **kwargs)
+
+    monkeypatch.setattr(Optimizer, "edge_chi2", counting)
+    for step in range(3):
+        R, t = graph.rotations.copy(), graph.translations.copy()
+        moved = graph.edge_j[closures[rng.choice(closures.size, 2, replace=False)]]
+        R[moved], t[moved] = se3.compose(R[moved], t[moved], se3.exp_so3(rng.normal(scale=0.05, size=(2, 3))),
+                                         rng.normal(scale=0.3, size=(2, 3)))
+        incremental.changed(moved)
+        whole_passes.clear()
+        monkeypatch.setattr(incremental.whole, "chi2", whole_pass)
+        evaluated.clear()
+        local = incremental.optimize(graph, R, t)
+        weights = incremental.robust_weights(graph, local.rotations, local.translations)
+        monkeypatch.undo()
+        assert not incremental.last.full and not whole_passes
+        assert (local.initial_chi2, local.initial_error_chi2) == pytest.approx(batch.chi2(graph, R, t), rel=1e-11)
+        assert (local.final_chi2, local.final_error_chi2) == pytest.approx(
+            batch.chi2(graph, local.rotations, local.translations), rel=1e-11)
+        np.testing.assert_array_equal(weights, batch.robust_weights(graph, local.rotations, local.translations))
+        # the kernel's edges evaluated: at the start those whose ends moved (every one after a refinement), at the
+        # end those touching the vertices the run moved, then none for the weights
+        def touching(vertices):
+            return int(np.count_nonzero(np.isin(graph.edge_i[closures], vertices)
+                                        | np.isin(graph.edge_j[closures], vertices)))
+        ran = np.flatnonzero(np.any(local.translations != t, axis=1) | np.any(local.rotations != R, axis=(1, 2)))
+        assert evaluated == [closures.size if step else touching(moved), touching(ran)]
+        assert touching(ran) < closures.size / 2
+        graph.set_poses(*_poses(local))
+        incremental.changed(None)
+        whole = incremental.optimize(graph, options=refinement)
+        assert whole.final_error_chi2 < local.final_error_chi2
+        graph.set_poses(*_poses(whole))
+        monkeypatch.setattr(Optimizer, "edge_chi2", counting)
+
+
 def _poses(result):
     return result.rotations, result.translations
 

@@ -415,6 +415,25 @@ def test_robust_weights_are_the_kernel_derivative_of_each_edges_chi2(kernel):
     assert np.all(no_kernel == 1.0)
 
 
+@pytest.mark.parametrize("error", ["standard", "chordal"])
+def test_edge_chi2_is_each_edges_weighted_chi2_before_the_kernel(error):
+    graph, R, t = small_grid_near_optimum()
+    graph = graph.copy()
+    halved = np.arange(0, graph.num_edges, 5)
+    graph.set_edge_weight(halved, 0.5)
+    options = SolverOptions(error=error, robust_kernel="dcs", robust_delta=3.0, robust_edges="all")
+    optimizer = Optimizer(options)
+    s = optimizer.edge_chi2(graph, R, t)
+    w = graph.edge_weights
+    if error == "standard":
+        np.testing.assert_allclose(s, w * standard_s(graph, R, t), rtol=1e-12)
+    # every edge's, before the kernel: they sum to the chi2 without kernel, and the kernel of each is its weight
+    plain = Optimizer(replace(options, robust_kernel="none")).chi2(graph, R, t)[1]
+    assert np.sum(s) == pytest.approx(plain, rel=1e-12)
+    assert np.count_nonzero(robust.weight("dcs", s, 3.0) < 1) > 10
+    np.testing.assert_array_equal(robust.weight("dcs", s, 3.0), optimizer.robust_weights(graph, R, t))
+
+
 def test_robust_optimum_with_unit_weights_is_the_plain_optimum():
     """The backend skips the plain re-optimisation when every kernel weight is 1 at the robust optimum: the plain
     run from there must not move (same chi2, same poses)."""
