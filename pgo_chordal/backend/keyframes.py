@@ -362,8 +362,8 @@ class KeyframeGraph:
         (its bridge edge: no motion). Returns how many were carried over.
         """
         n = R.shape[0]
-        rotations, translations = self.graph.rotations.copy(), self.graph.translations.copy()
-        rotations[:n], translations[:n] = R, t
+        rotations = np.concatenate([R, self.graph.rotations[n:]])
+        translations = np.concatenate([t, self.graph.translations[n:]])
         carried = self.graph.num_vertices - n
         if carried:
             segment_ids = self.segment_ids()

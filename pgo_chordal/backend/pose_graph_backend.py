@@ -66,9 +66,18 @@ __all__ = ["OptimizationRun", "PoseGraphBackend", "Snapshot"]
 
 
 def _frozen(array: np.ndarray) -> np.ndarray:
-    array = np.array(array)  # a copy
+    """A read-only copy: of an array that changes in place (the poses)."""
+    array = np.array(array)
     array.setflags(write=False)
     return array
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    """A read-only view: of an array nothing writes to any more (a finished job's, a run's result), or of the
+    filled rows of an append-only store (stamps, odometry, edges: a row is written once, when it is added)."""
+    view = array.view()
+    view.setflags(write=False)
+    return view
 
 
 @dataclass(frozen=True)
@@ -310,11 +319,12 @@ class PoseGraphBackend:
                 return None
             snapshot = self._snapshot()
         m = job.num_edges
-        initial = (_frozen(job.rotations), _frozen(job.translations))
-        optimized = (_frozen(result.rotations), _frozen(result.translations)) if record["applied"] else initial
+        initial = (_read_only(job.rotations), _read_only(job.translations))
+        optimized = (_read_only(result.rotations), _read_only(result.translations)) if record["applied"] else initial
         return OptimizationRun(
             record=MappingProxyType(dict(record)), snapshot=snapshot, initial=initial, optimized=optimized,
-            edges=(_frozen(job.graph.edge_i[:m]), _frozen(job.graph.edge_j[:m]), _frozen(job.graph.edge_kinds[:m])),
+            edges=(_read_only(job.graph.edge_i[:m]), _read_only(job.graph.edge_j[:m]),
+                   _read_only(job.graph.edge_kinds[:m])),
             arrivals=job.arrivals)
 
     # ================================================================= reading
@@ -328,10 +338,10 @@ class PoseGraphBackend:
         g = keyframes.graph
         map_R, map_t = keyframes.map_to_odom()
         return Snapshot(
-            stamps=_frozen(keyframes.stamps), rotations=_frozen(g.rotations), translations=_frozen(g.translations),
-            odometry_rotations=_frozen(keyframes.odom_R), odometry_translations=_frozen(keyframes.odom_t),
-            edge_i=_frozen(g.edge_i), edge_j=_frozen(g.edge_j), edge_kinds=_frozen(g.edge_kinds),
-            edge_in_use=_frozen(g.edge_weights > 0), map_R=_frozen(map_R), map_t=_frozen(map_t),
+            stamps=_read_only(keyframes.stamps), rotations=_frozen(g.rotations), translations=_frozen(g.translations),
+            odometry_rotations=_read_only(keyframes.odom_R), odometry_translations=_read_only(keyframes.odom_t),
+            edge_i=_read_only(g.edge_i), edge_j=_read_only(g.edge_j), edge_kinds=_read_only(g.edge_kinds),
+            edge_in_use=_read_only(g.edge_weights > 0), map_R=_frozen(map_R), map_t=_frozen(map_t),
             current=keyframes.current_pose())
 
     def current_pose(self) -> CurrentPose | None:

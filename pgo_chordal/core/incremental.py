@@ -23,11 +23,12 @@ optimises a region around the change, the rest held, instead of the whole graph:
 
 Only the region's vertices move, and every edge touching them is in its sub-graph, so the whole graph's
 chi2 after the run is the one before plus the sub-graph's change; the one before is the last run's, updated
-on the edges that changed since (:meth:`IncrementalOptimizer._start_chi2`). The work is the region's (plus
-a few O(edges) array passes: masks, the adjacency, the comparison with the last run's estimate), not the
-graph's. A region over :attr:`LocalOptions.full_fraction` of the vertices, :attr:`LocalOptions.max_rounds`
-rounds, or a failed local solve make it a whole-graph run, as
-:class:`~pgo_chordal.core.solver.Optimizer` does.
+on the edges that changed since (:meth:`IncrementalOptimizer._start_chi2`), and the robust kernel's share and
+weights come from the kernel's edges' own chi2, evaluated where their ends moved
+(:meth:`IncrementalOptimizer._kernel_chi2`). The work is the region's (plus a few O(edges) array passes: masks,
+the adjacency's extension, the comparison with the last run's estimate), not the graph's. A region over
+:attr:`LocalOptions.full_fraction` of the vertices, :attr:`LocalOptions.max_rounds` rounds, or a failed local
+solve make it a whole-graph run, as :class:`~pgo_chordal.core.solver.Optimizer` does.
 
 The single-vertex decrement underestimates what moving a long stretch together would give (the stiff
 low-frequency modes of a chain), so the estimate after a local run is near the batch optimum, not at it
@@ -57,7 +58,7 @@ from pgo_chordal.core.solver import (
     SolverOptions,
 )
 
-__all__ = ["IncrementalOptimizer", "LocalOptions", "adjacency", "grow"]
+__all__ = ["IncrementalOptimizer", "LocalOptions", "adjacency", "extend_adjacency", "grow"]
 
 
 @dataclass(frozen=True)
@@ -83,6 +84,22 @@ def adjacency(num_vertices: int, edge_i: np.ndarray, edge_j: np.ndarray) -> sp.c
     ones = np.ones(2 * edge_i.size)
     return sp.csr_matrix((ones, (np.concatenate([edge_i, edge_j]), np.concatenate([edge_j, edge_i]))),
                          shape=(num_vertices, num_vertices))
+
+
+def extend_adjacency(links: sp.csr_matrix, num_vertices: int, edge_i: np.ndarray, edge_j: np.ndarray) -> sp.csr_matrix:
+    """``links`` (:func:`adjacency`) grown to ``num_vertices`` with the edges ``edge_i``, ``edge_j`` added.
+
+    Each new entry goes after its row's others: copies of the entries, not the sort of all of them that
+    :func:`adjacency` does (a graph that only grows adds a few edges between two runs).
+    """
+    n0 = links.shape[0]
+    src, dst = np.concatenate([edge_i, edge_j]), np.concatenate([edge_j, edge_i])
+    order = np.argsort(src, kind="stable")
+    src, dst = src[order], dst[order]
+    indptr = np.concatenate([links.indptr, np.full(num_vertices - n0, links.indptr[-1])])
+    indices = np.insert(links.indices, indptr[src + 1], dst)
+    indptr = indptr + np.concatenate([[0], np.cumsum(np.bincount(src, minlength=num_vertices))])
+    return sp.csr_matrix((np.ones(indices.size), indices, indptr), shape=(num_vertices, num_vertices))
 
 
 def grow(graph_adjacency: sp.csr_matrix, mask: np.ndarray, hops: int) -> np.ndarray:
@@ -193,6 +210,7 @@ class IncrementalOptimizer:
         self._radius = 0  # how far (edges) the last local run reached from its seeds
         self._memo: _Chi2Memo | None = None
         self._kernel_memo: _KernelMemo | None = None
+        self._links: tuple[PoseGraph, int, sp.csr_matrix] | None = None  # graph, its edges then, their adjacency
         self.last = LocalRun()
 
     @property
@@ -279,7 +297,7 @@ class IncrementalOptimizer:
         held[graph.gauge_indices()] = True
         seeded = np.zeros(n, dtype=bool)
         seeded[seeds] = True
-        links = adjacency(n, ei, ej)
+        links = self._adjacency(graph)
         # the last run's reach is the best guess of this one's (consecutive loop closures revisit alike places), but
         # not one that makes this run the whole graph's: a short reach grows where it must
         radius = max(self.local.hops, self._radius // 2)
@@ -367,6 +385,18 @@ class IncrementalOptimizer:
             error=opts.error, algorithm=opts.algorithm, backend=backend,
             initial_chi2=start[0], final_chi2=final[0], initial_error_chi2=start[1], final_error_chi2=final[1],
             rotations=R, translations=t, iterations=iterations)
+
+    def _adjacency(self, graph: PoseGraph) -> sp.csr_matrix:
+        """The graph's vertex adjacency: the last run's, extended with the vertices and edges added since."""
+        n, m = graph.num_vertices, graph.num_edges
+        cached = self._links
+        if cached is not None and cached[0] is graph and cached[1] <= m and cached[2].shape[0] <= n:
+            m0 = cached[1]
+            links = extend_adjacency(cached[2], n, graph.edge_i[m0:], graph.edge_j[m0:])
+        else:
+            links = adjacency(n, graph.edge_i, graph.edge_j)
+        self._links = (graph, m, links)
+        return links
 
     def _whole(self, graph, R, t, callback, opts, why: str, run: LocalRun | None = None,
                interrupt=None) -> OptimizationResult:

@@ -843,6 +843,37 @@ def test_loop_closures_and_optimisation_at_least_halve_the_ate():
     assert stamp == run.stamps[-1]
 
 
+def _run_arrays(run) -> list[np.ndarray]:
+    snapshot = run.snapshot
+    return [snapshot.stamps, snapshot.rotations, snapshot.translations, snapshot.odometry_rotations,
+            snapshot.odometry_translations, snapshot.edge_i, snapshot.edge_j, snapshot.edge_kinds, snapshot.edge_in_use,
+            snapshot.map_R, snapshot.map_t, *run.initial, *run.optimized, *run.edges]
+
+
+def test_what_a_run_hands_out_stays_as_it_was_while_the_back_end_goes_on():
+    """The path publisher and the logs read a run's snapshot and arrays on another thread while the back-end takes
+    more input, optimises and grows its stores: they are read-only and never change."""
+    run = circle_run(90.0, yaw_bias=4e-4, sigma_t=0.005, sigma_r=5e-4, seed=7)
+    backend = PoseGraphBackend(BackendConfig(incremental=True, idle_refinement=True))
+    kept = []
+    for j in range(run.stamps.shape[0]):
+        backend.add_odometry(int(run.stamps[j]), run.odom_R[j], run.odom_t[j])
+        if j % 40 or (stamp_i := revisit_keyframe(backend, run, j)) is None:
+            continue
+        R, t = gt_loop_closure(run, stamp_i, int(run.stamps[j]))
+        assert backend.add_loop_closure(stamp_i, int(run.stamps[j]), R, t, LOOP_COV).accepted
+        for refinement in (False, True):
+            handed = backend.optimize_pending(refinement=refinement)
+            if handed is not None:
+                kept.append((handed, [np.array(a) for a in _run_arrays(handed)]))
+    assert len(kept) >= 8
+    assert len({h.snapshot.stamps.size for h, _ in kept}) >= 5  # the stores grew in between
+    for handed, then in kept:
+        for now, copy in zip(_run_arrays(handed), then):
+            assert not now.flags.writeable
+            np.testing.assert_array_equal(now, copy)
+
+
 def loop_closing_prefix(run: Run, backend: PoseGraphBackend, stop: int) -> None:
     feed(backend, run, 0, stop)
     stamps, _, _ = corrected(backend)

@@ -17,7 +17,7 @@ from scipy.sparse.csgraph import shortest_path
 
 from pgo_chordal.core import chordal_error, se3
 from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, PoseGraph
-from pgo_chordal.core.incremental import IncrementalOptimizer, adjacency, grow
+from pgo_chordal.core.incremental import IncrementalOptimizer, adjacency, extend_adjacency, grow
 from pgo_chordal.core.solver import Optimizer, SolverOptions
 
 OPTIONS = SolverOptions(error="chordal", max_iterations=30, relative_chi2_tolerance=1e-12)
@@ -45,6 +45,25 @@ def test_grow_reaches_exactly_the_vertices_within_hops(rng):
         seeds[rng.choice(n, 3, replace=False)] = True
         expected = distance[seeds].min(axis=0) <= hops
         np.testing.assert_array_equal(grow(links, seeds, hops), expected)
+
+
+def test_an_adjacency_extended_piece_by_piece_is_the_adjacency_of_all_the_edges(rng):
+    n, m = 80, 200
+    edge_i = rng.integers(0, n, m)
+    edge_j = (edge_i + rng.integers(1, n, m)) % n
+    edge_i[:5], edge_j[:5] = 3, 7  # repeated edges
+    links, edges, vertices = adjacency(10, edge_i[:0], edge_j[:0]), 0, 10
+    for cut in (0, 1, 40, 41, 120, m):
+        within = np.maximum(edge_i[:cut], edge_j[:cut]).max(initial=9) + 1
+        vertices = max(vertices, int(within))
+        links = extend_adjacency(links, vertices, edge_i[edges:cut], edge_j[edges:cut])
+        edges = cut
+        whole = adjacency(vertices, edge_i[:cut], edge_j[:cut])
+        assert links.shape == whole.shape
+        np.testing.assert_array_equal(links.toarray() != 0, whole.toarray() != 0)
+        seeds = np.zeros(vertices, dtype=bool)
+        seeds[rng.choice(vertices, 2, replace=False)] = True
+        np.testing.assert_array_equal(grow(links, seeds, 3), grow(whole, seeds, 3))
 
 
 def test_vertex_decrements_vanish_at_the_optimum_and_are_the_newton_decrement_of_each_coordinate():
