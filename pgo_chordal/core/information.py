@@ -362,8 +362,11 @@ def canonical_information_12d(information_6d: np.ndarray, epsilon: Epsilon) -> n
 
 @cache
 def _row_key_weights(size: int) -> np.ndarray:
-    """The fixed random projection of :func:`_distinct_rows` (made once: a generator costs more than the keys)."""
-    return np.random.default_rng(20261214).standard_normal(size)
+    """The fixed random projection of :func:`_distinct_rows` (made once: a generator costs more than the keys;
+    read-only, every caller shares it)."""
+    weights = np.random.default_rng(20261214).standard_normal(size)
+    weights.setflags(write=False)
+    return weights
 
 
 def _distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
