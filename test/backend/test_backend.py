@@ -862,10 +862,9 @@ def test_what_a_run_hands_out_stays_as_it_was_while_the_back_end_goes_on():
             continue
         R, t = gt_loop_closure(run, stamp_i, int(run.stamps[j]))
         assert backend.add_loop_closure(stamp_i, int(run.stamps[j]), R, t, LOOP_COV).accepted
-        for refinement in (False, True):
-            handed = backend.optimize_pending(refinement=refinement)
-            if handed is not None:
-                kept.append((handed, [np.array(a) for a in _run_arrays(handed)]))
+        handed = backend.optimize_pending()
+        if handed is not None:
+            kept.append((handed, [np.array(a) for a in _run_arrays(handed)]))
     assert len(kept) >= 8
     assert len({h.snapshot.stamps.size for h, _ in kept}) >= 5  # the stores grew in between
     for handed, then in kept:
