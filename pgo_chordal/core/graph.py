@@ -61,7 +61,7 @@ class PoseGraph:
         self._n = 0
         self._m = 0
         self._ids: list[int] = []
-        self._index: dict[int, int] = {}
+        self._index: dict[int, int] | None = {}  # id -> index; None: not built yet (:meth:`_lookup`)
         self._R = np.zeros((0, 3, 3))
         self._t = np.zeros((0, 3))
         self._fixed = np.zeros(0, dtype=bool)
@@ -132,7 +132,7 @@ class PoseGraph:
         g = cls()
         g._n, g._m = n, m
         g._ids = ids.tolist()
-        g._index = dict(zip(g._ids, range(n)))
+        g._index = None
         g._R, g._t, g._fixed = R, t, fixed_arr
         g._ei, g._ej = ei.astype(np.int64), ej.astype(np.int64)
         g._ZR, g._Zt, g._info, g._kind = ZR, Zt, info, kind
@@ -142,10 +142,37 @@ class PoseGraph:
         g.topology_version = n + m  # what n add_vertex + m add_edge calls would give
         return g
 
+    @classmethod
+    def of_indices(cls, rotations: np.ndarray, translations: np.ndarray, fixed: np.ndarray, edge_i: np.ndarray,
+                   edge_j: np.ndarray, measurement_rotations: np.ndarray, measurement_translations: np.ndarray,
+                   information: np.ndarray, kinds: np.ndarray, weights: np.ndarray) -> PoseGraph:
+        """A graph whose vertex ids are ``0 .. N-1``, its edges given by vertex index, over the arrays handed over:
+        not copied and not checked, so they must be what :meth:`from_arrays` would make (C-contiguous float64 poses
+        and measurements, ``int64`` indices in range and no self loop, ``int8`` kinds, weights >= 0) and no one else's
+        to write. What a solver cuts out of a graph it already holds (:mod:`pgo_chordal.core.incremental`), many times
+        a loop closure: :meth:`from_arrays`' copies and checks were most of that cost."""
+        g = cls()
+        g._n, g._m = rotations.shape[0], edge_i.shape[0]
+        g._ids = list(range(g._n))
+        g._index = None
+        g._R, g._t, g._fixed = rotations, translations, fixed
+        g._ei, g._ej = edge_i, edge_j
+        g._ZR, g._Zt, g._info, g._kind, g._weight = (measurement_rotations, measurement_translations, information,
+                                                     kinds, weights)
+        g.topology_version = g._n + g._m
+        return g
+
+    def _lookup(self) -> dict[int, int]:
+        """Vertex id -> index, built on first use (a graph made from arrays may never look an id up)."""
+        if self._index is None:
+            self._index = dict(zip(self._ids, range(self._n)))
+        return self._index
+
     def add_vertex(self, vertex_id: int, rotation, translation, fixed: bool = False) -> int:
         """Add a vertex; returns its index. Raises :class:`GraphError` on a duplicate id."""
         vertex_id = int(vertex_id)
-        if vertex_id in self._index:
+        index = self._lookup()
+        if vertex_id in index:
             raise GraphError(f"duplicate vertex id {vertex_id}")
         k = self._n
         self._R = _grow(self._R, k + 1)
@@ -155,7 +182,7 @@ class PoseGraph:
         self._t[k] = translation
         self._fixed[k] = bool(fixed)
         self._ids.append(vertex_id)
-        self._index[vertex_id] = k
+        index[vertex_id] = k
         self._n += 1
         self.topology_version += 1
         return k
@@ -164,7 +191,8 @@ class PoseGraph:
                  kind: int = EDGE_KIND_OTHER) -> int:
         """Add an edge between two existing vertex *ids*; returns the edge index."""
         try:
-            i, j = self._index[int(from_id)], self._index[int(to_id)]
+            index = self._lookup()
+            i, j = index[int(from_id)], index[int(to_id)]
         except KeyError as exc:
             raise GraphError(f"edge {from_id}->{to_id} refers to unknown vertex {exc.args[0]}") from None
         if i == j:
@@ -212,12 +240,12 @@ class PoseGraph:
 
     def index_of(self, vertex_id: int) -> int:
         try:
-            return self._index[int(vertex_id)]
+            return self._lookup()[int(vertex_id)]
         except KeyError:
             raise GraphError(f"unknown vertex id {vertex_id}") from None
 
     def has_vertex(self, vertex_id: int) -> bool:
-        return int(vertex_id) in self._index
+        return int(vertex_id) in self._lookup()
 
     @property
     def rotations(self) -> np.ndarray:

@@ -133,10 +133,11 @@ def _sub_graph(graph: PoseGraph, R: np.ndarray, t: np.ndarray, free: np.ndarray,
     local = np.full(graph.num_vertices, -1, dtype=np.int64)
     local[vertices] = np.arange(vertices.size)
     is_free = free[vertices] & ~held[vertices]
-    sub = PoseGraph.from_arrays(
-        np.arange(vertices.size), R[vertices], t[vertices], ~is_free, local[ei], local[ej],
-        graph.measurement_rotations[edges], graph.measurement_translations[edges], graph.information[edges],
-        kinds=graph.edge_kinds[edges], weights=graph.edge_weights[edges] if weights is None else weights)
+    # every array a fresh gather of the graph's (checked when they entered it): handed over, not copied again
+    sub = PoseGraph.of_indices(
+        R[vertices], t[vertices], ~is_free, local[ei], local[ej], graph.measurement_rotations[edges],
+        graph.measurement_translations[edges], graph.information[edges], graph.edge_kinds[edges],
+        graph.edge_weights[edges] if weights is None else np.array(weights, dtype=float))
     return _SubGraph(sub, vertices, is_free)
 
 
@@ -415,7 +416,15 @@ class IncrementalOptimizer:
 
     def _remember(self, graph: PoseGraph, R: np.ndarray, t: np.ndarray, opts: SolverOptions,
                   chi2: tuple[float, float], runs: int) -> None:
-        """Keep ``chi2`` (the options' kernel's, at ``(R, t)``) as the chi2 without a kernel."""
+        """Keep ``chi2`` (the options' kernel's, at ``(R, t)``) as the chi2 without a kernel.
+
+        After a run without a kernel, the kernel's edges' ``s`` too when a kernel's run keeps them for this graph: such
+        a run (the back-end's refinement) moves every vertex, and the next kernel run, the one a loop closure waits
+        for, would otherwise evaluate them all at its start."""
+        kernel = self._kernel_memo
+        if (opts.robust_kernel == "none" and kernel is not None and kernel.graph is graph
+                and kernel.key == _plain_key(opts)):
+            self._kernel_chi2(graph, R, t, opts)
         plain = (chi2[0], chi2[1] - self._kernel_share(graph, R, t, opts))
         self._memo = _Chi2Memo(graph, _plain_key(opts), R.copy(), t.copy(), graph.edge_weights.copy(), plain, runs)
 

@@ -15,6 +15,7 @@ threads). ``PGO_ADAPTIVE_THREADS=0`` keeps the cap.
 from __future__ import annotations
 
 import os
+import time
 
 __all__ = ["others_busy_cores", "others_running", "threads_now", "usable_cpus"]
 
@@ -46,8 +47,10 @@ def others_running() -> int | None:
 
 
 _WINDOW_TICKS = 20  # CPU-time ticks (1/100 s on Linux) the load is averaged over at least
+_TICK_SECONDS = 0.01
 _last: tuple[int, int, int] | None = None  # (all CPUs' busy ticks, all ticks, this process's ticks) at the last look
 _last_busy: float | None = None
+_last_read = -1.0  # time.monotonic() of the last read of /proc
 
 
 def _ticks() -> tuple[int, int, int] | None:
@@ -66,15 +69,21 @@ def _ticks() -> tuple[int, int, int] | None:
 
 def others_busy_cores() -> float | None:
     """Cores other processes kept busy, on average since the last call (at least ``_WINDOW_TICKS`` ago; else the
-    last figure), or at this instant (:func:`others_running`, the least of three looks) on the first call."""
-    global _last, _last_busy
+    last figure), or at this instant (:func:`others_running`, the least of three looks) on the first call.
+
+    Within a tick of the last read the last figure stands without reading ``/proc`` again (its counters move a tick
+    at a time): the kernels and every PARDISO analysis ask, several times an iteration.
+    """
+    global _last, _last_busy, _last_read
+    clock = time.monotonic()
+    if _last is not None and clock - _last_read < _TICK_SECONDS:
+        return _last_busy
+    _last_read = clock
     now = _ticks()
     if now is None:
         return None
     if _last is None or now[1] - _last[1] >= _WINDOW_TICKS * usable_cpus():
         if _last is None:
-            import time
-
             looks = []
             for _ in range(3):
                 looks.append(others_running())

@@ -279,7 +279,7 @@ def test_a_kernel_run_after_a_whole_graph_run_without_kernel_evaluates_only_what
         return batch.chi2(*args, **kwargs)
 
     monkeypatch.setattr(Optimizer, "edge_chi2", counting)
-    for step in range(3):
+    for _ in range(3):
         R, t = graph.rotations.copy(), graph.translations.copy()
         moved = graph.edge_j[closures[rng.choice(closures.size, 2, replace=False)]]
         R[moved], t[moved] = se3.compose(R[moved], t[moved], se3.exp_so3(rng.normal(scale=0.05, size=(2, 3))),
@@ -296,20 +296,22 @@ def test_a_kernel_run_after_a_whole_graph_run_without_kernel_evaluates_only_what
         assert (local.final_chi2, local.final_error_chi2) == pytest.approx(
             batch.chi2(graph, local.rotations, local.translations), rel=1e-11)
         np.testing.assert_array_equal(weights, batch.robust_weights(graph, local.rotations, local.translations))
-        # the kernel's edges evaluated: at the start those whose ends moved (every one after a refinement), at the
-        # end those touching the vertices the run moved, then none for the weights
+        # the kernel's edges evaluated: at the start those whose ends moved since the last run (the refinement's
+        # end evaluated them all), at the end those touching the vertices the run moved, then none for the weights
         def touching(vertices):
             return int(np.count_nonzero(np.isin(graph.edge_i[closures], vertices)
                                         | np.isin(graph.edge_j[closures], vertices)))
         ran = np.flatnonzero(np.any(local.translations != t, axis=1) | np.any(local.rotations != R, axis=(1, 2)))
-        assert evaluated == [closures.size if step else touching(moved), touching(ran)]
+        assert evaluated == [touching(moved), touching(ran)]
         assert touching(ran) < closures.size / 2
         graph.set_poses(*_poses(local))
         incremental.changed(None)
+        monkeypatch.setattr(Optimizer, "edge_chi2", counting)
+        evaluated.clear()
         whole = incremental.optimize(graph, options=refinement)
         assert whole.final_error_chi2 < local.final_error_chi2
+        assert evaluated == [closures.size]  # every vertex moved: the kernel's edges, once, before the next run
         graph.set_poses(*_poses(whole))
-        monkeypatch.setattr(Optimizer, "edge_chi2", counting)
 
 
 def _poses(result):

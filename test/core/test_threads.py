@@ -7,6 +7,7 @@ import ctypes
 import subprocess
 import sys
 import time
+import types
 
 import numpy as np
 import pytest
@@ -59,3 +60,18 @@ def test_each_pardiso_handle_keeps_the_threads_of_its_analysis(monkeypatch, rng)
     assert mkl.MKL_Get_Max_Threads() == 1  # the first handle's phases ran on its own thread count
     np.testing.assert_allclose(full @ x, np.ones(n), rtol=1e-10)
     mkl.MKL_Set_Num_Threads_Local(ctypes.c_int(0))
+
+
+def test_a_look_within_a_tick_of_the_last_reads_nothing(monkeypatch):
+    reads, clock = [], [time.monotonic() + 1.0]
+    real = threads._ticks
+    monkeypatch.setattr(threads, "_ticks", lambda: reads.append(1) or real())
+    monkeypatch.setattr(threads, "time", types.SimpleNamespace(monotonic=lambda: clock[0], sleep=time.sleep))
+    threads.others_busy_cores()
+    first = len(reads)
+    clock[0] += 0.9 * threads._TICK_SECONDS
+    figures = {threads.others_busy_cores() for _ in range(50)}
+    assert len(reads) == first and len(figures) == 1
+    clock[0] += 0.2 * threads._TICK_SECONDS
+    threads.others_busy_cores()
+    assert len(reads) == first + 1  # a tick after the last read /proc is read again

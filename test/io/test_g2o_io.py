@@ -501,6 +501,30 @@ def test_from_arrays_equals_incremental_building(rng):
     assert bulk.num_vertices == n + 1 and bulk.num_edges == m + 1
 
 
+def test_of_indices_is_from_arrays_with_ids_0_to_n(rng):
+    n, m = 5, 7
+    R, t = se3.exp_so3(rng.normal(size=(n, 3))), rng.normal(size=(n, 3))
+    fixed = np.arange(n) == 0
+    ei = rng.integers(0, n, size=m)
+    ej = (ei + rng.integers(1, n, size=m)) % n
+    ZR, Zt = se3.exp_so3(rng.normal(size=(m, 3))), rng.normal(size=(m, 3))
+    A = rng.normal(size=(m, 6, 6))
+    info = A @ np.swapaxes(A, 1, 2)
+    kinds = rng.integers(0, 3, size=m).astype(np.int8)
+    weights = rng.random(m)
+    bulk = PoseGraph.from_arrays(np.arange(n), R, t, fixed, ei, ej, ZR, Zt, info, kinds, weights)
+    handed = PoseGraph.of_indices(R.copy(), t.copy(), fixed.copy(), ei.astype(np.int64), ej.astype(np.int64),
+                                  ZR.copy(), Zt.copy(), info.copy(), kinds.copy(), weights.copy())
+    assert_graphs_equal(handed, bulk, atol=0)
+    np.testing.assert_array_equal(handed.edge_weights, bulk.edge_weights)
+    assert handed.topology_version == bulk.topology_version
+    assert [handed.index_of(v) for v in range(n)] == list(range(n))
+    with pytest.raises(GraphError, match="duplicate vertex id 3"):
+        handed.add_vertex(3, np.eye(3), np.zeros(3))
+    handed.add_vertex(n, np.eye(3), np.zeros(3))
+    assert handed.index_of(n) == n and handed.has_vertex(n) and not handed.has_vertex(n + 1)
+
+
 @pytest.mark.parametrize(("ids", "edges", "message"), [
     ([1, 2, 1], [(1, 2)], "duplicate vertex id 1"),
     ([1, 2, 3], [(1, 2), (2, 4)], "edge 2->4 refers to unknown vertex 4"),
