@@ -150,7 +150,7 @@ class PoseGraph:
         not copied and not checked, so they must be what :meth:`from_arrays` would make (C-contiguous float64 poses
         and measurements, ``int64`` indices in range and no self loop, ``int8`` kinds, weights >= 0) and no one else's
         to write. What a solver cuts out of a graph it already holds (:mod:`pgo_chordal.core.incremental`), many times
-        a loop closure: :meth:`from_arrays`' copies and checks were most of that cost."""
+        a loop closure, where :meth:`from_arrays`' copies and checks would be most of the cost."""
         g = cls()
         g._n, g._m = rotations.shape[0], edge_i.shape[0]
         g._ids = list(range(g._n))
