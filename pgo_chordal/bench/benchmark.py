@@ -17,10 +17,11 @@ after the other, so peak memory is the child's own ``ru_maxrss`` and nothing is 
   separately and included in its figure; GTSAM LM is also run from that same estimate, computed
   and timed the same way in its own worker, so both figures include it. The ratio "after the
   initialisation" leaves it out of both. Before the timed run every worker runs the same spec once,
-  untimed, on a 300-pose synthetic graph (:func:`pgo_chordal.bench.workers._warm_up`), so no figure
-  holds a library's one-time start-up in the process (MKL loading its CPU-specific kernels on the
-  first PARDISO call, about 10 ms, and the first use of its parallel path, up to 10 ms, which a
-  4-pose graph does not reach; GTSAM's first ``InitializePose3``).
+  untimed, on a 300-pose synthetic graph and on an 8-pose loop (:func:`pgo_chordal.bench.workers._warm_up`),
+  so no figure holds a library's one-time start-up in the process (MKL loading its CPU-specific kernels
+  on the first PARDISO call, about 10 ms, and the first use of its parallel path, up to 10 ms, which a
+  4-pose graph does not reach; GTSAM's first ``InitializePose3``; the first run of code that only a
+  few poses take, our dense path's).
 
 GTSAM's factor graph is built from our :class:`PoseGraph`: ``BetweenFactorPose3`` with the
 6x6 information re-ordered from g2o's ``(t, q_v)`` to GTSAM's tangent ``(omega, rho)`` with

@@ -89,6 +89,34 @@ def synthetic_graph(num_vertices: int, seed: int = 0):
     return PoseGraph.from_arrays(ids, R0, t0, np.zeros(num_vertices, dtype=bool), ei, ej, ZR, Zt, information, kinds)
 
 
+def loop_graph(num_vertices: int = 8, seed: int = 0):
+    """A small closed drive: ``num_vertices`` poses evenly round a circle of 1 m a pose, odometry and the loop
+    closure from the last pose to the first, noisy as :func:`synthetic_graph`'s, the initial estimate the composed
+    odometry. The bench's warm-up for a few poses (a chain, without the closure, is indeterminate to GTSAM's
+    ``InitializePose3``)."""
+    from pgo_chordal.core.graph import PoseGraph
+    from pgo_chordal.core.se3 import compose, exp_so3, relative
+
+    rng = np.random.default_rng(seed)
+    yaw = np.arange(num_vertices) * (2 * np.pi / num_vertices)
+    R = exp_so3(np.outer(yaw, [0.0, 0.0, 1.0]))
+    radius = num_vertices / (2 * np.pi)
+    t = radius * np.stack([np.sin(yaw), 1 - np.cos(yaw), np.zeros(num_vertices)], axis=1)
+    ei = np.r_[np.arange(num_vertices - 1), num_vertices - 1]
+    ej = np.r_[np.arange(1, num_vertices), 0]
+    sigma_t, sigma_r = 0.02, 0.005
+    ZR, Zt = relative(R[ei], t[ei], R[ej], t[ej])
+    ZR, Zt = compose(ZR, Zt, exp_so3(rng.normal(scale=sigma_r, size=(ei.size, 3))),
+                     rng.normal(scale=sigma_t, size=(ei.size, 3)))
+    info = np.diag(np.r_[np.full(3, sigma_t ** -2), np.full(3, (sigma_r / 2) ** -2)])
+    R0, t0 = R.copy(), t.copy()
+    for k in range(1, num_vertices):
+        R0[k], t0[k] = compose(R0[k - 1], t0[k - 1], ZR[k - 1], Zt[k - 1])
+    kinds = np.r_[np.zeros(num_vertices - 1, dtype=np.int64), 1]
+    return PoseGraph.from_arrays(np.arange(num_vertices), R0, t0, np.zeros(num_vertices, dtype=bool), ei, ej, ZR,
+                                 Zt, np.broadcast_to(info, (ei.size, 6, 6)).copy(), kinds)
+
+
 def garage_sim_graph():
     """The simulator's garage drive behind ``bags/garage_sim.mcap`` (``SimConfig()``, seed 7) as a pose graph."""
     from pgo_chordal.sim.simulator import SimConfig, graph_from_run, simulate

@@ -24,8 +24,9 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
 
 
-# the warm-up's graph: the benchmark's synthetic street drive of 300 poses (1 794 unknowns), large enough that MKL
-# runs PARDISO's parallel path, whose first use in a process costs up to 10 ms once (a 4-pose graph never reaches it)
+# the warm-up's graphs: the benchmark's synthetic street drive of 300 poses (1 794 unknowns), large enough that MKL
+# runs PARDISO's parallel path, whose first use in a process costs up to 10 ms once (a 4-pose graph never reaches
+# it), and a loop of 8 poses, small enough for our dense path (linear_solver.DENSE_UP_TO), whose code runs only there
 WARM_UP_POSES = 300
 
 
@@ -44,22 +45,25 @@ def run_worker(spec: dict) -> dict:
 
 
 def _warm_up(runner, spec: dict) -> None:
-    """Run ``spec`` once on a 300-pose graph, untimed: no time-to-solution holds a library's one-time start-up.
+    """Run ``spec`` once on a 300-pose graph and once on an 8-pose loop, untimed: no time-to-solution holds a
+    library's one-time start-up.
 
     The first call into a library pays for what a process does once (MKL loads its CPU-specific kernels on
     the first PARDISO call, about 10 ms, and its parallel path's first use costs up to 10 ms more; GTSAM's
-    first InitializePose3 is a few ms slower than the next), a cost of the process, like the import, not of
+    first InitializePose3 is a few ms slower than the next; code that has not run yet is paged in, a few
+    tenths of a millisecond for our dense small-graph path), a cost of the process, like the import, not of
     the problem; every solver's worker does the same.
     """
-    from pgo_chordal.bench.graphs import synthetic_graph
+    from pgo_chordal.bench.graphs import loop_graph, synthetic_graph
     from pgo_chordal.io.g2o import write_g2o
 
     with tempfile.TemporaryDirectory() as directory:
-        path = os.path.join(directory, "warm-up.g2o")
-        write_g2o(synthetic_graph(WARM_UP_POSES), path)
-        warm_up = {**spec, "path": path, "iterations": 2}
-        warm_up.pop("check_poses", None)  # the dataset's poses, not the warm-up graph's
-        runner(warm_up)
+        for name, graph in (("street", synthetic_graph(WARM_UP_POSES)), ("loop", loop_graph(8))):
+            path = os.path.join(directory, f"warm-up-{name}.g2o")
+            write_g2o(graph, path)
+            warm_up = {**spec, "path": path, "iterations": 2}
+            warm_up.pop("check_poses", None)  # the dataset's poses, not the warm-up graph's
+            runner(warm_up)
 
 
 def _initial_estimate(graph, init: str):

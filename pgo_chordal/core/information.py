@@ -332,14 +332,22 @@ def project_information_12d(
     return rotate_blocks(canonical_information_12d(distinct, epsilon)[index], ZR)
 
 
+DISTINCT_FROM = 32
+"""Batches of fewer edges are projected edge by edge (:func:`distinct_informations`): for a few edges finding the
+distinct informations costs more than the decompositions it saves (compiled, about 2 µs an edge)."""
+
+
 def distinct_informations(ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray, epsilon: Epsilon):
     """``(ZR, distinct (U,6,6), index (M,))`` of a checked batch, ``information_6d == distinct[index]``.
 
-    The projection's input checks and its one-decomposition-per-distinct-information split, shared by
+    The projection's input checks and its one-decomposition-per-distinct-information split (every edge its own
+    below :data:`DISTINCT_FROM` edges), shared by
     :func:`project_information_12d` and the compiled path (:func:`pgo_chordal.core.accel.project_information_12d`).
     """
     ZR, Zt, information_6d = _check_batch(ZR, Zt, information_6d, 6)
     _check_epsilon(epsilon)
+    if information_6d.shape[0] < DISTINCT_FROM:
+        return ZR, information_6d, np.arange(information_6d.shape[0])
     distinct, index = _distinct_rows(information_6d.reshape(-1, 36))
     return ZR, distinct.reshape(-1, 6, 6), index
 

@@ -24,10 +24,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
-from pgo_chordal.core import se3
+from pgo_chordal.core import accel, se3
 from pgo_chordal.core.errors import GraphError
 from pgo_chordal.core.graph import PoseGraph
-from pgo_chordal.core.linear_solver import NotPositiveDefiniteError, make_solver
+from pgo_chordal.core.linear_solver import DENSE_UP_TO, NotPositiveDefiniteError, make_solver
 
 __all__ = ["chordal_initialization", "odometry_initialization", "spanning_tree_initialization"]
 
@@ -258,6 +258,27 @@ def chordal_rotation_weights(information: np.ndarray) -> np.ndarray:
     return np.trace(information[:, 3:6, 3:6], axis1=1, axis2=2) / 3.0
 
 
+def _dense_chordal_initialization(graph: PoseGraph, free: np.ndarray, R: np.ndarray,
+                                  t: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Both stages on dense systems in one compiled call (:func:`pgo_chordal.core.accel.dense_chordal_initialization`:
+    for a few poses the sparse path's set-up costs far more than its arithmetic); None where the numpy path is to
+    run: no compiled kernels, or a relaxed rotation whose projection needs the SVD."""
+    free_index = np.full(graph.num_vertices, -1, dtype=np.int64)
+    free_index[free] = np.arange(free.size)
+    R_out, t_out = R.copy(), t.copy()
+    done = accel.dense_chordal_initialization(graph.edge_i, graph.edge_j, free_index, free.size,
+                                              graph.measurement_rotations, graph.measurement_translations,
+                                              graph.information, R_out, t_out)
+    if done is None or done[0] == 3:
+        return None
+    code, order = done
+    if code:
+        raise GraphError(f"chordal initialisation: the {('rotation', 'translation')[code - 1]} system is singular "
+                         f"(edges without information?): dense Cholesky: the leading minor of order {order} is not "
+                         "positive definite")
+    return R_out, t_out
+
+
 def chordal_initialization(graph: PoseGraph) -> tuple[np.ndarray, np.ndarray]:
     """Chordal relaxation (Martinec & Pajdla; Carlone et al. 2015), as GTSAM's ``InitializePose3``.
 
@@ -273,8 +294,10 @@ def chordal_initialization(graph: PoseGraph) -> tuple[np.ndarray, np.ndarray]:
        right one since the rotations are fixed at this stage). Gauge translations are held.
 
     Both stages assemble the normal equations from numpy index arrays (no per-edge Python loop)
-    and solve them with a sparse Cholesky factorisation. Vertices that no edge path joins to a gauge vertex keep
-    their current pose. Raises :class:`GraphError` if a system is singular (e.g. a part of the
+    and solve them with a sparse Cholesky factorisation; a graph of at most ``DENSE_UP_TO / 3`` free
+    vertices runs both in one compiled call on dense systems instead (the same solution to rounding;
+    the numpy path where a relaxed rotation's projection needs the SVD). Vertices that no edge path joins
+    to a gauge vertex keep their current pose. Raises :class:`GraphError` if a system is singular (e.g. a part of the
     graph held only by edges with zero information).
     """
     n = graph.num_vertices
@@ -291,6 +314,10 @@ def chordal_initialization(graph: PoseGraph) -> tuple[np.ndarray, np.ndarray]:
     ei, ej = graph.edge_i, graph.edge_j
     ZR, Zt, information = graph.measurement_rotations, graph.measurement_translations, graph.information
 
+    if 3 * free.size <= DENSE_UP_TO:
+        dense = _dense_chordal_initialization(graph, free, R, t)
+        if dense is not None:
+            return dense
     system = _BlockLaplacianSystem(n, ei, ej, free)
 
     # Stage 1: cost sum_e w ||Y_j - Z^T Y_i||^2 -> H_ii = H_jj = w I, H_ij = -w Z.

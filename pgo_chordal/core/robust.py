@@ -67,6 +67,7 @@ __all__ = [
     "RobustProblem",
     "cost",
     "g2o_robust_chi2_per_edge",
+    "is_plain",
     "per_edge_chi2",
     "resolve_delta",
     "robust_edge_mask",
@@ -255,9 +256,13 @@ class RobustProblem:
         return self._base.retract(R, t, dx)
 
 
+def is_plain(graph: PoseGraph, kernel: str) -> bool:
+    """Whether there is nothing to do: kernel ``"none"`` and every edge weight 1 (the plain least squares)."""
+    return kernel == "none" and bool(np.all(graph.edge_weights == 1.0))
+
+
 def wrap_problem(problem, graph: PoseGraph, kernel: str, delta: float | None, edges: str):
-    """``problem`` itself when there is nothing to do (kernel ``"none"``, all edge weights 1), else a
-    :class:`RobustProblem`."""
-    if kernel == "none" and np.all(graph.edge_weights == 1.0):
+    """``problem`` itself when there is nothing to do (:func:`is_plain`), else a :class:`RobustProblem`."""
+    if is_plain(graph, kernel):
         return problem
     return RobustProblem(problem, graph, kernel, delta, edges)

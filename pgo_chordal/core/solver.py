@@ -50,9 +50,9 @@ from pgo_chordal.core import accel, chordal_error, standard_error
 from pgo_chordal.core.errors import PgoError, SolverError
 from pgo_chordal.core.graph import PoseGraph
 from pgo_chordal.core.information import DEFAULT_EPSILON, Epsilon, RelativeEpsilon
-from pgo_chordal.core.linear_solver import NotPositiveDefiniteError, make_solver
+from pgo_chordal.core.linear_solver import DENSE_UP_TO, DenseCholeskySolver, NotPositiveDefiniteError, make_solver
 from pgo_chordal.core.normal_equations import NormalEquationsPattern
-from pgo_chordal.core.robust import RobustProblem, per_edge_chi2
+from pgo_chordal.core.robust import RobustProblem, is_plain, per_edge_chi2
 from pgo_chordal.core.robust import validate_options as validate_robust_options
 from pgo_chordal.core.robust import wrap_problem as robust_problem
 from pgo_chordal.core.se3 import flatten
@@ -374,6 +374,8 @@ class Optimizer:
         self._info12_key = None
         self._info12 = np.zeros((0, 12, 12))
         self._info12_done = 0  # rows of _info12 projected (its capacity may be larger)
+        self._dense_key = None
+        self._dense: accel.DenseProblem | None = None
 
     @property
     def options(self) -> SolverOptions:
@@ -418,6 +420,25 @@ class Optimizer:
                                               pattern.indptr)
             self._pattern, self._pattern_key = pattern, key
         return self._pattern, self._linear_solver
+
+    def _dense_for(self, graph: PoseGraph, opts: SolverOptions, error: str) -> accel.DenseProblem | None:
+        """The graph's :class:`~pgo_chordal.core.accel.DenseProblem` when a run of ``opts`` takes the dense path
+        (:meth:`_run_dense`), else None (cached per graph topology, as the pattern)."""
+        gauge = graph.gauge_indices()
+        num_free = graph.num_vertices - gauge.size
+        if (not 0 < 6 * num_free <= DENSE_UP_TO or accel.ACTIVE != "compiled" or self.error_module is not None
+                or opts.algorithm != "gn" or opts.damped_fallback or opts.linear_solver not in ("auto", "dense")
+                or graph.num_edges == 0 or not is_plain(graph, opts.robust_kernel)):
+            return None
+        key = (id(graph), graph.num_vertices, graph.num_edges, tuple(gauge.tolist()), opts.g2o_compatible)
+        if key != self._dense_key:
+            free = np.ones(graph.num_vertices, dtype=bool)
+            free[gauge] = False
+            free_index = np.full(graph.num_vertices, -1, dtype=np.int64)
+            free_index[free] = np.arange(num_free)
+            self._dense = accel.DenseProblem(graph.edge_i, graph.edge_j, free_index, num_free, opts.g2o_compatible)
+            self._dense_key = key
+        return self._dense
 
     def robust_weights(self, graph: PoseGraph, rotations: np.ndarray, translations: np.ndarray, *,
                        options: SolverOptions | None = None, information_12d: np.ndarray | None = None) -> np.ndarray:
@@ -525,9 +546,7 @@ class Optimizer:
                 return first
             second = self._run(opts, "standard", graph, first.rotations, first.translations,
                                opts.finish_iterations, callback, offset=first.num_iterations, interrupt=interrupt)
-            second.iterations = first.iterations + second.iterations
-            second.damped_iterations = first.damped_iterations + second.damped_iterations
-            second.initial_chi2, second.initial_error_chi2 = first.initial_chi2, first.initial_error_chi2
+            second = _continued(first, second)
             second.error = opts.error
             return second
         return self._run(opts, opts.error, graph, R, t, opts.max_iterations, callback, information_12d=information_12d,
@@ -536,14 +555,19 @@ class Optimizer:
     def _run(self, opts: SolverOptions, error: str, graph: PoseGraph, R: np.ndarray, t: np.ndarray,
              max_iterations: int, callback, offset: int = 0, relative_tolerance: float | None = None,
              model_tolerance: float | None = None, information_12d: np.ndarray | None = None,
-             interrupt: Callable[[], bool] | None = None) -> OptimizationResult:
+             interrupt: Callable[[], bool] | None = None, general: bool = False) -> OptimizationResult:
+        """One error's run. A small graph's Gauss-Newton run takes the dense path (:meth:`_run_dense`) unless
+        ``general``."""
         if relative_tolerance is None:
             relative_tolerance = opts.relative_chi2_tolerance
-        pattern, linear_solver = self._pattern_for(graph, opts.linear_solver)
+        # an interrupt is asked between an iteration's phases, which the dense path runs in one call
+        dense = None if general or interrupt is not None else self._dense_for(graph, opts, error)
+        if dense is None:
+            pattern, linear_solver = self._pattern_for(graph, opts.linear_solver)
         result = OptimizationResult(
             status=STATUS_MAX_ITERATIONS, message="", error=error, algorithm=opts.algorithm,
-            backend=linear_solver.name, initial_chi2=np.nan, final_chi2=np.nan,
-            initial_error_chi2=np.nan, final_error_chi2=np.nan, rotations=R, translations=t)
+            backend=DenseCholeskySolver.name if dense is not None else linear_solver.name, initial_chi2=np.nan,
+            final_chi2=np.nan, initial_error_chi2=np.nan, final_error_chi2=np.nan, rotations=R, translations=t)
         try:
             if self.error_module is not None:
                 information = self.error_module.information(graph, opts.epsilon)
@@ -556,6 +580,16 @@ class Optimizer:
             # a non-finite or degenerate edge cannot be projected: a numerical failure like any other
             result.suspect_edges = suspect_edges(graph.information)
             return self._fatal(result, f"information projection failed (non-finite or degenerate edge?): {exc}")
+        if dense is not None:
+            done = self._run_dense(dense, result, opts, error, graph, information, R, t, max_iterations, callback,
+                                   offset, relative_tolerance, model_tolerance)
+            if done is not None:
+                return done
+            # an edge or vertex the dense kernels leave to the general routines: on from the last estimate
+            rest = self._run(opts, error, graph, result.rotations, result.translations,
+                             max_iterations - result.num_iterations, callback, offset + result.num_iterations,
+                             relative_tolerance, model_tolerance, information_12d, general=True)
+            return _continued(result, rest) if result.iterations else rest
         problem = (_Problem(error, graph, information, opts.g2o_compatible) if self.error_module is None
                    else _ModuleProblem(self.error_module, graph, information))
         problem = robust_problem(problem, graph, opts.robust_kernel, opts.robust_delta, opts.robust_edges)
@@ -674,27 +708,59 @@ class Optimizer:
             R, t = state.R, state.t
             with np.errstate(all="ignore"):
                 std_chi2 = problem.state_standard_chi2(state)
-            seconds = time.perf_counter() - t0
             record = IterationRecord(
                 iteration=offset + iteration, error=error, chi2=float(std_chi2), error_chi2=float(new_error_chi2),
-                seconds=seconds, linearize_seconds=t1 - t0, factorize_seconds=factorize_s,
+                seconds=time.perf_counter() - t0, linearize_seconds=t1 - t0, factorize_seconds=factorize_s,
                 solve_seconds=solve_s, step_norm=step_norm, lm_lambda=lm_lambda)
-            result.iterations.append(record)
-            result.rotations, result.translations = R, t
-            result.final_chi2, result.final_error_chi2 = float(std_chi2), float(new_error_chi2)
-            if callback is not None:
-                callback(record)
-            relative_change = abs(error_chi2 - new_error_chi2) / max(error_chi2, 1e-300)
+            if _recorded(result, record, R, t, callback, error_chi2, model_chi2, relative_tolerance, model_tolerance,
+                         opts.step_tolerance):
+                return result
             error_chi2 = new_error_chi2
-            if relative_change < relative_tolerance:
-                result.status, result.message = STATUS_CONVERGED, "relative chi2 change below tolerance"
+        result.message = f"stopped after {max_iterations} iterations"
+        return result
+
+    def _run_dense(self, dense: accel.DenseProblem, result: OptimizationResult, opts: SolverOptions, error: str,
+                   graph: PoseGraph, information: np.ndarray, R: np.ndarray, t: np.ndarray, max_iterations: int,
+                   callback, offset: int, relative_tolerance: float,
+                   model_tolerance: float | None) -> OptimizationResult | None:
+        """:meth:`_run`'s Gauss-Newton loop for a small graph, each iteration one dense kernel call.
+
+        The same iterations as the general path (its kernels, a dense Cholesky), stopping rules and records.
+        Returns None where an edge or vertex needs the general routines (an error rotation of 120 degrees or
+        more, a retraction Newton's iteration does not make orthonormal, a non-finite linear system: what the
+        general path handles or names): ``result`` then holds the iterations done, and its estimate the one to
+        go on from.
+        """
+        kind = 0 if error == "chordal" else 1
+        code, error_chi2, standard_chi2 = dense.start(R, t, kind, graph.measurement_rotations,
+                                                      graph.measurement_translations, graph.information,
+                                                      information if kind == 0 else None)
+        if code or not (np.isfinite(error_chi2) and np.isfinite(standard_chi2)):
+            return None
+        result.initial_chi2 = result.final_chi2 = standard_chi2
+        result.initial_error_chi2 = result.final_error_chi2 = error_chi2
+        for iteration in range(max_iterations):
+            t0 = time.perf_counter()
+            code, (model_chi2, new_error_chi2, std_chi2, step_norm, finite, linearize_s, factorize_s,
+                   solve_s) = dense.step(kind, error_chi2)
+            seconds = time.perf_counter() - t0
+            if code == accel.DENSE_NOT_POSITIVE_DEFINITE:
+                return self._fatal(result, f"iteration {offset + iteration}: dense Cholesky: the leading minor of "
+                                   f"order {int(model_chi2)} is not positive definite")
+            if code:
+                return None
+            if not (finite and np.isfinite(new_error_chi2)):
+                return self._fatal(result, f"iteration {offset + iteration}: non-finite step")
+            dense.accept()
+            R, t = dense.estimate()
+            record = IterationRecord(
+                iteration=offset + iteration, error=error, chi2=std_chi2, error_chi2=new_error_chi2, seconds=seconds,
+                linearize_seconds=linearize_s, factorize_seconds=factorize_s, solve_seconds=solve_s,
+                step_norm=step_norm)
+            if _recorded(result, record, R, t, callback, error_chi2, model_chi2, relative_tolerance, model_tolerance,
+                         opts.step_tolerance):
                 return result
-            if model_tolerance is not None and abs(new_error_chi2 - model_chi2) < model_tolerance * new_error_chi2:
-                result.status, result.message = STATUS_CONVERGED, "the step's model predicted the chi2 to tolerance"
-                return result
-            if step_norm < opts.step_tolerance:
-                result.status, result.message = STATUS_CONVERGED, "step norm below tolerance"
-                return result
+            error_chi2 = new_error_chi2
         result.message = f"stopped after {max_iterations} iterations"
         return result
 
@@ -714,6 +780,37 @@ class Optimizer:
                                              graph.measurement_rotations, graph.measurement_translations)
             found = np.union1d(found, suspect_edges(graph.information, e))
         return found
+
+
+def _recorded(result: OptimizationResult, record: IterationRecord, R: np.ndarray, t: np.ndarray, callback,
+              previous_chi2: float, model_chi2: float, relative_tolerance: float, model_tolerance: float | None,
+              step_tolerance: float) -> bool:
+    """Add an iteration's record and estimate to ``result``, hand the record to ``callback``; True (``result``
+    converged, with its message) when a stopping rule holds: the optimised chi2's relative change from
+    ``previous_chi2``, the step's model's prediction ``model_chi2`` (with ``model_tolerance``), the step norm."""
+    result.iterations.append(record)
+    result.rotations, result.translations = R, t
+    result.final_chi2, result.final_error_chi2 = float(record.chi2), float(record.error_chi2)
+    if callback is not None:
+        callback(record)
+    new_chi2 = record.error_chi2
+    if abs(previous_chi2 - new_chi2) / max(previous_chi2, 1e-300) < relative_tolerance:
+        result.status, result.message = STATUS_CONVERGED, "relative chi2 change below tolerance"
+    elif model_tolerance is not None and abs(new_chi2 - model_chi2) < model_tolerance * new_chi2:
+        result.status, result.message = STATUS_CONVERGED, "the step's model predicted the chi2 to tolerance"
+    elif record.step_norm < step_tolerance:
+        result.status, result.message = STATUS_CONVERGED, "step norm below tolerance"
+    else:
+        return False
+    return True
+
+
+def _continued(first: OptimizationResult, second: OptimizationResult) -> OptimizationResult:
+    """``second``, a run from where ``first`` ended, with ``first``'s iterations before its own and its start."""
+    second.iterations = first.iterations + second.iterations
+    second.damped_iterations = first.damped_iterations + second.damped_iterations
+    second.initial_chi2, second.initial_error_chi2 = first.initial_chi2, first.initial_error_chi2
+    return second
 
 
 def _named(edges: np.ndarray, limit: int = 5) -> str:

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from conftest import REPO, dataset_path
 
-from pgo_chordal.bench.graphs import synthetic_graph
+from pgo_chordal.bench.graphs import loop_graph, synthetic_graph
 from pgo_chordal.bench.workers import gtsam_information
 
 REFERENCE_CHI2 = 4.581538e02  # g2o, 30 GN iterations (the benchmarks' published reference)
@@ -92,6 +92,22 @@ def test_synthetic_graph_is_deterministic_and_connected():
     np.testing.assert_array_equal(a.edge_j, b.edge_j)
     assert a.num_vertices == 600 and a.num_edges > 600  # odometry chain plus loop closures
     assert np.all(a.edge_i < a.edge_j)
+
+
+def test_the_warm_up_loop_closes_and_its_optimum_is_the_circle():
+    """The 8-pose loop: odometry round a circle and one closure back to the start; the optimum lies within a
+    few noise sigmas of the true circle (1 m a pose: radius 8 / 2 pi), far closer than the composed odometry."""
+    from pgo_chordal.core.initialization import chordal_initialization
+    from pgo_chordal.core.solver import Optimizer, SolverOptions
+
+    g = loop_graph(8)
+    assert (g.num_vertices, g.num_edges) == (8, 8) and (g.edge_i[-1], g.edge_j[-1]) == (7, 0)
+    result = Optimizer(SolverOptions()).optimize(g, *chordal_initialization(g))
+    assert result.status == "converged"
+    radius = np.linalg.norm(result.translations[:, :2] - [0.0, 8 / (2 * np.pi)], axis=1)
+    np.testing.assert_allclose(radius, 8 / (2 * np.pi), atol=0.1)
+    assert np.abs(result.translations[:, 2]).max() < 0.1
+    assert result.final_chi2 < result.initial_chi2
 
 
 def test_scaling_slopes_and_the_factorisation_bound():

@@ -22,6 +22,7 @@ from conftest import dataset_path
 from g2o_reference import g2o_chi2
 
 from pgo_chordal.core import chordal_error, se3, standard_error
+from pgo_chordal.core import solver as solver_module
 from pgo_chordal.core.graph import PoseGraph
 from pgo_chordal.core.initialization import (
     chordal_initialization,
@@ -304,7 +305,8 @@ def test_backends_agree(error, backend):
     np.testing.assert_allclose(a.translations, b.translations, rtol=0, atol=1e-9)
 
 
-def test_pattern_is_reused_while_topology_is_unchanged(rng):
+def test_pattern_is_reused_while_topology_is_unchanged(rng, monkeypatch):
+    monkeypatch.setattr(solver_module, "DENSE_UP_TO", 0)  # the general path's pattern (the dense path has none)
     g = random_graph(rng)
     opt = Optimizer(SolverOptions(error="chordal", max_iterations=3))
     opt.optimize(g)
@@ -332,10 +334,11 @@ class InterruptAt:
 
 @pytest.mark.parametrize("backend", ["pardiso", "cholmod", "splu", "dense"])
 @pytest.mark.parametrize("error", ["standard", "chordal", "chordal-then-standard"])
-def test_an_interrupted_run_ends_at_its_last_completed_iteration(error, backend, rng):
+def test_an_interrupted_run_ends_at_its_last_completed_iteration(error, backend, rng, monkeypatch):
     """Asked before each iteration's linear system, analysis, numeric factorisation and step (four a GN iteration):
     true at question ``q`` ends the run with the estimate of the iterations completed before it, which a run with
     that many iterations gives; never true, the run is the one without an interrupt."""
+    monkeypatch.setattr(solver_module, "DENSE_UP_TO", 0)  # a run with an interrupt takes the general path at any size
     g = random_graph(rng)
     options = SolverOptions(error=error, max_iterations=4, finish_iterations=2, relative_chi2_tolerance=0,
                             linear_solver=backend)

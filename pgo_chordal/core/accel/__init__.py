@@ -24,12 +24,17 @@
   ``normal_equations``' sparse scatter operators do, without building them);
 * :func:`chordal_normal_assemble`: the chordal blocks and their assembly in one pass;
 * :func:`project_information`: the 12x12 information of every edge (``information.py``, set-up);
-  :func:`project_information_12d` is :func:`pgo_chordal.core.information.project_information_12d` on it.
+  :func:`project_information_12d` is :func:`pgo_chordal.core.information.project_information_12d` on it;
+* small graphs, dense (compiled only; the general path computes the same): :func:`dense_chordal_initialization`,
+  both stages of the chordal initialisation in one call, and :class:`DenseProblem`, a Gauss-Newton iteration in
+  one call (the linear system dense, factorised by a Cholesky in C). For a few poses the calls from Python, not
+  the arithmetic, are the cost of a run: tens of microseconds a kernel call against a few of arithmetic.
 
 The one dispatch point: every function here runs the compiled code when it is loaded and the numpy
-definition otherwise, so callers never ask which (:data:`ACTIVE` is for reports). Layering: this
-package imports core's numpy modules (the definitions, and ``linear_solver`` for MKL's runtime);
-none of them imports it -- the solver does.
+definition otherwise, so callers never ask which (:data:`ACTIVE` is for reports; the dense small-graph path
+is compiled only, its callers keep the general path for the rest). Layering: this package imports core's numpy
+modules (the definitions, and ``linear_solver`` for MKL's runtime) inside its functions; of them only
+``initialization`` imports it (its dense path), besides the solver.
 
 Threads: from :data:`PARALLEL_FROM_EDGES` edges both evaluations, the chordal and standard blocks
 and the assembly run on two threads of MKL's own OpenMP runtime (:func:`share_openmp_runtime`, once the
@@ -49,8 +54,10 @@ two to rounding). ``ACTIVE`` says which one runs.
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import importlib.machinery
+import itertools
 import os
 import warnings
 from pathlib import Path
@@ -59,10 +66,10 @@ import numpy as np
 
 from pgo_chordal.core import threads
 
-__all__ = ["ACTIVE", "PARALLEL_FROM_EDGES", "assemble_blocks", "chordal_evaluate", "chordal_normal_assemble",
-           "chordal_normal_blocks", "chordal_retract", "project_information", "quadratic_sum", "relative_poses",
-           "rotate_information", "share_openmp_runtime", "standard_chi2_of_relative", "standard_evaluate",
-           "standard_normal_blocks", "standard_retract"]
+__all__ = ["ACTIVE", "PARALLEL_FROM_EDGES", "DenseProblem", "assemble_blocks", "chordal_evaluate",
+           "chordal_normal_assemble", "chordal_normal_blocks", "chordal_retract", "dense_chordal_initialization",
+           "project_information", "quadratic_sum", "relative_poses", "rotate_information", "share_openmp_runtime",
+           "standard_chi2_of_relative", "standard_evaluate", "standard_normal_blocks", "standard_retract"]
 
 
 def _load() -> ctypes.CDLL | None:
@@ -98,6 +105,21 @@ def _load() -> ctypes.CDLL | None:
 def source_stamp(source: Path) -> str:
     """The first 16 hex digits of the file's sha256: what ``setup.py`` compiles into the library."""
     return hashlib.sha256(source.read_bytes()).hexdigest()[:16]
+
+
+_ADDRESS_PAIR = ctypes.c_void_p * 2  # the two estimate slots' arrays of struct dense_problem
+
+
+class _DenseProblemStruct(ctypes.Structure):
+    """``struct dense_problem`` of ``_kernels.c`` (:class:`DenseProblem`), field by field."""
+
+    _fields_ = [(name, ctypes.c_int64) for name in ("n", "m", "dim")] + \
+        [(name, ctypes.c_void_p) for name in ("edge_i", "edge_j", "free_index", "Z_flat", "omega12", "ZR", "Zt",
+                                              "omega6")] + \
+        [("g2o_compatible", ctypes.c_int64)] + \
+        [(name, ctypes.c_void_p) for name in ("H", "gradient", "dx", "dx_vertex")] + \
+        [(name, _ADDRESS_PAIR) for name in ("R", "t", "RA", "tA", "e", "RE", "q")] + \
+        [(name, ctypes.c_void_p) for name in ("slow", "bad")]
 
 
 def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
@@ -136,6 +158,16 @@ def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.pgo_standard_retract.restype = None
     lib.pgo_indices_outside.argtypes = [i64, ptr, i64]
     lib.pgo_indices_outside.restype = i64
+    lib.pgo_dense_chordal_initialization.argtypes = [i64, i64] + [ptr] * 3 + [i64] + [ptr] * 7
+    lib.pgo_dense_chordal_initialization.restype = i64
+    lib.pgo_dense_problem_size.argtypes = []
+    lib.pgo_dense_problem_size.restype = i64
+    lib.pgo_dense_evaluate.argtypes = [ptr, i64, i64, ptr]
+    lib.pgo_dense_evaluate.restype = i64
+    lib.pgo_dense_step.argtypes = [ptr, i64, i64, dbl, ptr]
+    lib.pgo_dense_step.restype = i64
+    if lib.pgo_dense_problem_size() != ctypes.sizeof(_DenseProblemStruct):
+        raise AttributeError("pgo_dense_problem: the C layout differs from _DenseProblemStruct")
     lib.pgo_source_stamp.argtypes = []
     lib.pgo_source_stamp.restype = ctypes.c_char_p
     return lib
@@ -433,6 +465,17 @@ def rotate_information(omega0: np.ndarray, index: np.ndarray, R: np.ndarray, use
     return out
 
 
+@functools.cache
+def _unscented_constants() -> tuple[float, float, float]:
+    """``(n + lambda, w_c[0], w_c[1])`` of the 6-D unscented transform (``information.unscented_weights``), as
+    ``pgo_project_information`` takes them."""
+    from pgo_chordal.core import information as info
+
+    n = 6
+    _, w_c = info.unscented_weights(n)
+    return n + info.UNSCENTED_ALPHA**2 * n, float(w_c[0]), float(w_c[1])
+
+
 def project_information(distinct: np.ndarray, index: np.ndarray, R: np.ndarray, epsilon,
                         use_compiled: bool = True) -> np.ndarray:
     """``K_k Omega_bar(I; distinct[index_k]) K_k^T`` ``(M,12,12)``: the 12x12 information of every edge.
@@ -451,12 +494,9 @@ def project_information(distinct: np.ndarray, index: np.ndarray, R: np.ndarray, 
         m = index.shape[0]
         _shapes("project_information", distinct=(distinct, (-1, 6, 6)), R=(R, (m, 3, 3)))
         _indices("project_information", distinct.shape[0], index)
-        n = 6
-        lam = info.UNSCENTED_ALPHA**2 * n
-        _, w_c = info.unscented_weights(n)
         # the C code's encoding: a negative epsilon is a relative one's factor
         floor = -epsilon.factor if isinstance(epsilon, info.RelativeEpsilon) else float(epsilon)
-        constants = (floor, info.FLOOR_RELATIVE_TOLERANCE, n + lam, float(w_c[0]), float(w_c[1]))
+        constants = (floor, info.FLOOR_RELATIVE_TOLERANCE, *_unscented_constants())
         out = np.empty((m, 12, 12))
         if 2 * distinct.shape[0] > m:
             per_edge = np.ascontiguousarray(distinct[index])
@@ -596,3 +636,128 @@ def chordal_linear_system(pattern, R: np.ndarray, t: np.ndarray, edge_i: np.ndar
 # signs of (H_ii, H_jj, H_ij, g_i, g_j) in the assembly: separate blocks; one block A with J_i = -J_j
 _PLUS_SIGNS = np.ones(5)
 _PAIR_SIGNS = np.array([1.0, 1.0, -1.0, -1.0, 1.0])
+
+
+# ----------------------------------------------------------------------------------------- small graphs, dense
+DENSE_NOT_POSITIVE_DEFINITE, DENSE_GENERAL, DENSE_NOT_FINITE = 1, 2, 3
+"""Return codes of :meth:`DenseProblem.step` other than 0 (``_kernels.c``: ``DENSE_*``)."""
+
+
+def dense_chordal_initialization(edge_i: np.ndarray, edge_j: np.ndarray, free_index: np.ndarray, num_free: int,
+                                 ZR: np.ndarray, Zt: np.ndarray, information: np.ndarray, R: np.ndarray,
+                                 t: np.ndarray) -> tuple[int, int] | None:
+    """Both stages of :func:`pgo_chordal.core.initialization.chordal_initialization` on dense ``3F x 3F`` systems,
+    writing the free vertices' poses into ``R (N,3,3)``, ``t (N,3)`` (contiguous float64; the held ones are read).
+
+    ``free_index (N,)``: each free vertex's place among the ``num_free`` (-1: held). Returns ``(code, order)``:
+    code 0 done; 1 / 2 the rotation / translation system is not positive definite (``order``: LAPACK potrf's
+    info); 3 a relaxed rotation has no positive-determinant polar factor by Newton's iteration (``R``, ``t`` partly
+    written: the numpy path, with its SVD, is the caller's). ``None`` without the compiled kernels.
+    """
+    if _LIB is None:
+        return None
+    n, m = R.shape[0], edge_i.shape[0]
+    edge_i, edge_j, free_index = _i64(edge_i), _i64(edge_j), _i64(free_index)
+    ZR, Zt, information = _f64(ZR), _f64(Zt), _f64(information)
+    _shapes("dense_chordal_initialization", R=(R, (n, 3, 3)), t=(t, (n, 3)), edge_j=(edge_j, (m,)),
+            free_index=(free_index, (n,)), ZR=(ZR, (m, 3, 3)), Zt=(Zt, (m, 3)), information=(information, (m, 6, 6)))
+    for label, out in (("R", R), ("t", t)):
+        if not (out.flags.c_contiguous and out.dtype == np.float64 and out.flags.writeable):
+            raise ValueError(f"dense_chordal_initialization: {label} must be a writable contiguous float64 array")
+    _indices("dense_chordal_initialization", n, edge_i, edge_j)
+    _indices("dense_chordal_initialization", num_free, free_index[free_index >= 0])
+    dim = 3 * num_free
+    work, order = np.empty(dim * dim + 3 * dim), np.zeros(1, dtype=np.int64)
+    code = _LIB.pgo_dense_chordal_initialization(n, m, _address(edge_i), _address(edge_j), _address(free_index),
+                                                 num_free, _address(ZR), _address(Zt), _address(information),
+                                                 _address(R), _address(t), _address(work), _address(order))
+    return int(code), int(order[0])
+
+
+class DenseProblem:
+    """A small graph's Gauss-Newton iterations on dense normal equations, each one C call (``pgo_dense_step``).
+
+    What :class:`pgo_chordal.core.solver.Optimizer` runs when the free vertices' unknowns fit a dense system
+    (``solver._run_dense``): the same linearisation, assembly, retraction and evaluation as the general path's
+    kernels, with the system dense and factorised by a Cholesky in C, and no array crossing into Python between
+    iterations. The estimate lives in two slots: :meth:`step` writes the one :meth:`accept` then makes current.
+
+    ``free_index (N,)``: each free vertex's place (-1: held, its increment zero). Built per topology; the
+    measurements and information are copied in by every run's :meth:`start`. Compiled kernels only.
+    """
+
+    def __init__(self, edge_i: np.ndarray, edge_j: np.ndarray, free_index: np.ndarray, num_free: int,
+                 g2o_compatible: bool = False) -> None:
+        if _LIB is None:
+            raise RuntimeError("DenseProblem needs the compiled kernels")
+        n, m = free_index.shape[0], edge_i.shape[0]
+        _shapes("DenseProblem", edge_j=(edge_j, (m,)))
+        integers = np.concatenate([_i64(edge_i), _i64(edge_j), _i64(free_index)])
+        _indices("DenseProblem", n, integers[:2 * m])
+        _indices("DenseProblem", num_free, integers[2 * m:][integers[2 * m:] >= 0])
+        dim = 6 * num_free
+        # one buffer for every float array, in the struct's order: one address to take, the others offsets
+        shared = (12 * m, 9 * m, 3 * m, 36 * m, dim * dim, dim, dim, 6 * n)  # Z_flat, ZR, Zt, omega6, H, ..
+        per_slot = (9 * n, 3 * n, 9 * m, 3 * m, 12 * m, 9 * m, 4 * m)  # R, t, RA, tA, e, RE, q
+        offsets = list(itertools.accumulate((*shared, *per_slot, *per_slot), initial=0))
+        self._buffer = np.empty(offsets[-1])
+        self._flags = np.zeros(m + n, dtype=np.uint8)
+        self._integers = integers
+        base, integer_base, flags_base = _address(self._buffer), _address(integers), _address(self._flags)
+        at = [base + 8 * offset for offset in offsets]
+        pairs = [_ADDRESS_PAIR(at[8 + k], at[15 + k]) for k in range(7)]
+        self._struct = _DenseProblemStruct(n, m, dim, integer_base, integer_base + 8 * m, integer_base + 16 * m,
+                                           at[0], None, at[1], at[2], at[3], int(g2o_compatible), *at[4:8],
+                                           *pairs, flags_base, flags_base + m)
+        self._struct_address = ctypes.addressof(self._struct)
+        buffer = self._buffer
+        self._measurements = buffer[:offsets[4]]  # Z_flat, ZR, Zt, omega6: each run's start copies them in
+        self._measurement_offsets = offsets[:5]
+        self._R = [buffer[offsets[8 + 7 * s]:offsets[9 + 7 * s]].reshape(n, 3, 3) for s in (0, 1)]
+        self._t = [buffer[offsets[9 + 7 * s]:offsets[10 + 7 * s]].reshape(n, 3) for s in (0, 1)]
+        self._out = np.zeros(8)
+        self._out_address = _address(self._out)
+        self._omega12: np.ndarray | None = None
+        self.current = 0
+        self.num_vertices, self.num_edges, self.dim = n, m, dim
+
+    def start(self, R: np.ndarray, t: np.ndarray, kind: int, ZR: np.ndarray, Zt: np.ndarray, information_6d: np.ndarray,
+              information_12d: np.ndarray | None = None) -> tuple[int, float, float]:
+        """A run's start: the measurements ``ZR (M,3,3)``, ``Zt (M,3)`` and their ``information_6d (M,6,6)`` in,
+        ``(R, t)`` the current estimate, evaluated with the chordal (``kind`` 0, with ``information_12d
+        (M,12,12)``) or the standard error (1). Returns ``(code, chi2, standard chi2)``, code 0 or
+        :data:`DENSE_GENERAL`."""
+        from pgo_chordal.core.se3 import flatten
+
+        m = self.num_edges
+        _shapes("DenseProblem.start", ZR=(ZR, (m, 3, 3)), Zt=(Zt, (m, 3)), information_6d=(information_6d, (m, 6, 6)),
+                R=(R, self._R[0].shape), t=(t, self._t[0].shape))
+        o = self._measurement_offsets
+        self._measurements[o[0]:o[1]] = flatten(ZR, Zt).reshape(-1)
+        self._measurements[o[1]:o[2]] = ZR.reshape(-1)
+        self._measurements[o[2]:o[3]] = Zt.reshape(-1)
+        self._measurements[o[3]:o[4]] = information_6d.reshape(-1)
+        if kind == 0:
+            information_12d = _f64(information_12d)
+            _shapes("DenseProblem.start", information_12d=(information_12d, (self.num_edges, 12, 12)))
+            self._omega12 = information_12d  # referenced by the struct: kept alive here
+            self._struct.omega12 = _address(information_12d)
+        self.current = 0
+        self._R[0][:], self._t[0][:] = R, t
+        code = _LIB.pgo_dense_evaluate(self._struct_address, kind, 0, self._out_address)
+        return int(code), float(self._out[0]), float(self._out[1])
+
+    def step(self, kind: int, chi2: float) -> tuple[int, list[float]]:
+        """One Gauss-Newton iteration from the current estimate (its optimised chi2 ``chi2``) into the other slot:
+        ``(code, [model chi2, new chi2, new standard chi2, |dx|, dx finite, linearise s, factorise s, solve s])``
+        (``pgo_dense_step`` in ``_kernels.c`` says what each code leaves computed)."""
+        code = _LIB.pgo_dense_step(self._struct_address, kind, self.current, chi2, self._out_address)
+        return int(code), self._out.tolist()
+
+    def accept(self) -> None:
+        """Make the last step's estimate the current one."""
+        self.current = 1 - self.current
+
+    def estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the current ``(R (N,3,3), t (N,3))``."""
+        return self._R[self.current].copy(), self._t[self.current].copy()

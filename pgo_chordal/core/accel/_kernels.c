@@ -13,6 +13,7 @@
 #include <float.h>
 #include <math.h>
 #include <stdint.h>
+#include <time.h>
 
 /* Two-way parallelism on the OpenMP runtime MKL already runs. After every PARDISO call MKL's worker thread spins
  * on the second core waiting for the next parallel region (KMP_BLOCKTIME), so a thread of our own would share
@@ -607,6 +608,32 @@ void pgo_chordal_normal_blocks(int64_t m, const int64_t *edge_i, const int64_t *
                            A + 36 * k, g + 6 * k);
 }
 
+/* One step of Newton's iteration for the polar factor, X <- (X + X^-T) / 2 (chordal_error.nearest_rotation), with
+ * det(X) X^-T from the cross products of X's columns. Returns det(X) before the step; *gram_error is
+ * max |X^T X - I| after it. */
+static inline double polar_step(double X[3][3], double *gram_error)
+{
+    double C[3][3];
+    for (int c = 0; c < 3; ++c) {
+        const int a = (c + 1) % 3, b = (c + 2) % 3;
+        C[0][c] = X[1][a] * X[2][b] - X[2][a] * X[1][b];
+        C[1][c] = X[2][a] * X[0][b] - X[0][a] * X[2][b];
+        C[2][c] = X[0][a] * X[1][b] - X[1][a] * X[0][b];
+    }
+    const double det = X[0][0] * C[0][0] + X[1][0] * C[1][0] + X[2][0] * C[2][0];
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c)
+            X[r][c] = 0.5 * (X[r][c] + C[r][c] / det);
+    double worst = 0.0;
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) {
+            const double gram = X[0][r] * X[0][c] + X[1][r] * X[1][c] + X[2][r] * X[2][c] - (r == c);
+            worst = fmax(worst, fabs(gram));
+        }
+    *gram_error = worst;
+    return det;
+}
+
 /* X <- ev2t(dx) X with the rotation made orthonormal again (chordal_error.retract): R' = polar(dR R),
  * t' = dR t + dt, dR = Rz(yaw) Ry(pitch) Rx(roll). The polar factor by Newton's iteration
  * X <- (X + X^-T) / 2 (chordal_error.nearest_rotation), at most max_iterations steps, stopping once
@@ -630,26 +657,9 @@ int64_t pgo_chordal_retract(int64_t n, const double *R, const double *t, const d
         }
         double det_first = 0.0, gram_error = 1.0;
         for (int64_t it = 0; it < max_iterations; ++it) {
-            /* det(X) X^-T: its columns are the cross products of X's columns */
-            double C[3][3];
-            for (int c = 0; c < 3; ++c) {
-                const int a = (c + 1) % 3, b = (c + 2) % 3;
-                C[0][c] = X[1][a] * X[2][b] - X[2][a] * X[1][b];
-                C[1][c] = X[2][a] * X[0][b] - X[0][a] * X[2][b];
-                C[2][c] = X[0][a] * X[1][b] - X[1][a] * X[0][b];
-            }
-            const double det = X[0][0] * C[0][0] + X[1][0] * C[1][0] + X[2][0] * C[2][0];
+            const double det = polar_step(X, &gram_error);
             if (it == 0)
                 det_first = det;
-            for (int r = 0; r < 3; ++r)
-                for (int c = 0; c < 3; ++c)
-                    X[r][c] = 0.5 * (X[r][c] + C[r][c] / det);
-            gram_error = 0.0;
-            for (int r = 0; r < 3; ++r)
-                for (int c = 0; c < 3; ++c) {
-                    const double gram = X[0][r] * X[0][c] + X[1][r] * X[1][c] + X[2][r] * X[2][c] - (r == c);
-                    gram_error = fmax(gram_error, fabs(gram));
-                }
             if (gram_error < 1e-12)
                 break;
         }
@@ -715,66 +725,70 @@ struct standard_blocks_args {
     int64_t m;
 };
 
+/* The five blocks of one edge: t_A (3), R_E (3x3), q_E (4), R_Z (3x3), Omega (6x6), e (6) in; H_ii, H_jj, H_ij
+ * (6x6, row-major), g_i, g_j (6) out. */
+static inline void standard_normal_one(const double *t, const double *E, const double *qk, const double *Z,
+                                       const double *O, const double *ek, double *Hii, double *Hjj, double *Hij,
+                                       double *gi_out, double *gj_out)
+{
+    const double v0 = qk[0], v1 = qk[1], v2 = qk[2], w = qk[3];
+    const double V[3][3] = {{0.0, -v2, v1}, {v2, 0.0, -v0}, {-v1, v0, 0.0}};
+    const double Tx[3][3] = {{0.0, -t[2], t[1]}, {t[2], 0.0, -t[0]}, {-t[1], t[0], 0.0}};
+    double Zt[3][3];
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c)
+            Zt[r][c] = Z[3 * c + r];
+    double Ji[6][6] = {{0.0}}, Jj[6][6] = {{0.0}};
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) {
+            Jj[r][c] = E[3 * r + c];
+            Jj[3 + r][3 + c] = w * (r == c) + V[r][c];
+            Ji[r][c] = -Zt[r][c];
+            double zt = 0.0, vz = 0.0;
+            for (int u = 0; u < 3; ++u) {
+                zt += Zt[r][u] * Tx[u][c];
+                vz += (V[r][u] - w * (r == u)) * Zt[u][c];
+            }
+            Ji[r][3 + c] = 2.0 * zt;
+            Ji[3 + r][3 + c] = vz;
+        }
+    double OJi[6][6], OJj[6][6];
+    for (int r = 0; r < 6; ++r)
+        for (int c = 0; c < 6; ++c) {
+            double si = 0.0, sj = 0.0;
+            for (int u = 0; u < 6; ++u) {
+                si += O[6 * r + u] * Ji[u][c];
+                sj += O[6 * r + u] * Jj[u][c];
+            }
+            OJi[r][c] = si, OJj[r][c] = sj;
+        }
+    for (int a = 0; a < 6; ++a) {
+        for (int b = 0; b < 6; ++b) {
+            double sii = 0.0, sjj = 0.0, sij = 0.0;
+            for (int u = 0; u < 6; ++u) {
+                sii += Ji[u][a] * OJi[u][b];
+                sjj += Jj[u][a] * OJj[u][b];
+                sij += Ji[u][a] * OJj[u][b];
+            }
+            Hii[6 * a + b] = sii, Hjj[6 * a + b] = sjj, Hij[6 * a + b] = sij;
+        }
+        double gi = 0.0, gj = 0.0;
+        for (int u = 0; u < 6; ++u) {
+            gi += ek[u] * OJi[u][a];
+            gj += ek[u] * OJj[u][a];
+        }
+        gi_out[a] = gi, gj_out[a] = gj;
+    }
+}
+
 static void standard_normal_part(void *data, int half)
 {
     const struct standard_blocks_args *s = data;
-    const double *tA = s->tA, *RE = s->RE, *q = s->q, *ZR = s->ZR, *omega = s->omega, *e = s->e;
-    double *H_ii = s->H_ii, *H_jj = s->H_jj, *H_ij = s->H_ij, *g_i = s->g_i, *g_j = s->g_j;
     int64_t lo, hi;
     half_range(s->m, half, &lo, &hi);
-    for (int64_t k = lo; k < hi; ++k) {
-        const double *t = tA + 3 * k, *E = RE + 9 * k, *qk = q + 4 * k, *Z = ZR + 9 * k, *O = omega + 36 * k;
-        const double *ek = e + 6 * k;
-        const double v0 = qk[0], v1 = qk[1], v2 = qk[2], w = qk[3];
-        const double V[3][3] = {{0.0, -v2, v1}, {v2, 0.0, -v0}, {-v1, v0, 0.0}};
-        const double Tx[3][3] = {{0.0, -t[2], t[1]}, {t[2], 0.0, -t[0]}, {-t[1], t[0], 0.0}};
-        double Zt[3][3];
-        for (int r = 0; r < 3; ++r)
-            for (int c = 0; c < 3; ++c)
-                Zt[r][c] = Z[3 * c + r];
-        double Ji[6][6] = {{0.0}}, Jj[6][6] = {{0.0}};
-        for (int r = 0; r < 3; ++r)
-            for (int c = 0; c < 3; ++c) {
-                Jj[r][c] = E[3 * r + c];
-                Jj[3 + r][3 + c] = w * (r == c) + V[r][c];
-                Ji[r][c] = -Zt[r][c];
-                double zt = 0.0, vz = 0.0;
-                for (int u = 0; u < 3; ++u) {
-                    zt += Zt[r][u] * Tx[u][c];
-                    vz += (V[r][u] - w * (r == u)) * Zt[u][c];
-                }
-                Ji[r][3 + c] = 2.0 * zt;
-                Ji[3 + r][3 + c] = vz;
-            }
-        double OJi[6][6], OJj[6][6];
-        for (int r = 0; r < 6; ++r)
-            for (int c = 0; c < 6; ++c) {
-                double si = 0.0, sj = 0.0;
-                for (int u = 0; u < 6; ++u) {
-                    si += O[6 * r + u] * Ji[u][c];
-                    sj += O[6 * r + u] * Jj[u][c];
-                }
-                OJi[r][c] = si, OJj[r][c] = sj;
-            }
-        double *Hii = H_ii + 36 * k, *Hjj = H_jj + 36 * k, *Hij = H_ij + 36 * k;
-        for (int a = 0; a < 6; ++a) {
-            for (int b = 0; b < 6; ++b) {
-                double sii = 0.0, sjj = 0.0, sij = 0.0;
-                for (int u = 0; u < 6; ++u) {
-                    sii += Ji[u][a] * OJi[u][b];
-                    sjj += Jj[u][a] * OJj[u][b];
-                    sij += Ji[u][a] * OJj[u][b];
-                }
-                Hii[6 * a + b] = sii, Hjj[6 * a + b] = sjj, Hij[6 * a + b] = sij;
-            }
-            double gi = 0.0, gj = 0.0;
-            for (int u = 0; u < 6; ++u) {
-                gi += ek[u] * OJi[u][a];
-                gj += ek[u] * OJj[u][a];
-            }
-            g_i[6 * k + a] = gi, g_j[6 * k + a] = gj;
-        }
-    }
+    for (int64_t k = lo; k < hi; ++k)
+        standard_normal_one(s->tA + 3 * k, s->RE + 9 * k, s->q + 4 * k, s->ZR + 9 * k, s->omega + 36 * k, s->e + 6 * k,
+                            s->H_ii + 36 * k, s->H_jj + 36 * k, s->H_ij + 36 * k, s->g_i + 6 * k, s->g_j + 6 * k);
 }
 
 /* The five blocks per edge, the two halves of the edges on two threads when parallel != 0 (run_halves). */
@@ -922,6 +936,327 @@ void pgo_chordal_normal_assemble(int64_t m, const int64_t *edge_i, const int64_t
         assemble_one(a[k], b[k], off[k], transposed[k], diag_start, off_start, A, A, A, g, g, PAIR_SIGNS, values,
                      gradient);
     }
+}
+
+/* ------------------------------------------------------------------------------------------- small graphs, dense
+ * A graph whose normal equations have at most linear_solver.DENSE_UP_TO unknowns costs the solver a few microseconds
+ * of arithmetic an iteration and tens of microseconds of calls from Python, one a kernel: its chordal initialisation
+ * and its Gauss-Newton iterations run here whole, on dense systems (solver._run_dense, initialization.py). */
+
+/* In-place Cholesky A = L L^T of a symmetric positive definite dim x dim row-major matrix: its lower triangle is read
+ * and L written over it. Returns 0, or the order of the first leading minor that is not positive definite (LAPACK
+ * potrf's info, as linear_solver.DenseCholeskySolver reports it). */
+static int64_t dense_cholesky(int64_t dim, double *A)
+{
+    for (int64_t j = 0; j < dim; ++j) {
+        double *Aj = A + dim * j;
+        double d = Aj[j];
+        for (int64_t k = 0; k < j; ++k)
+            d -= Aj[k] * Aj[k];
+        if (!(d > 0.0))
+            return j + 1;
+        d = sqrt(d);
+        Aj[j] = d;
+        for (int64_t i = j + 1; i < dim; ++i) {
+            double *Ai = A + dim * i;
+            double v = Ai[j];
+            for (int64_t k = 0; k < j; ++k)
+                v -= Ai[k] * Aj[k];
+            Ai[j] = v / d;
+        }
+    }
+    return 0;
+}
+
+/* x <- (L L^T)^-1 x for the factor of dense_cholesky; x is dim x columns, row-major. */
+static void dense_cholesky_solve(int64_t dim, const double *L, int64_t columns, double *x)
+{
+    for (int64_t i = 0; i < dim; ++i)
+        for (int64_t c = 0; c < columns; ++c) {
+            double v = x[columns * i + c];
+            for (int64_t k = 0; k < i; ++k)
+                v -= L[dim * i + k] * x[columns * k + c];
+            x[columns * i + c] = v / L[dim * i + i];
+        }
+    for (int64_t i = dim - 1; i >= 0; --i)
+        for (int64_t c = 0; c < columns; ++c) {
+            double v = x[columns * i + c];
+            for (int64_t k = i + 1; k < dim; ++k)
+                v -= L[dim * k + i] * x[columns * k + c];
+            x[columns * i + c] = v / L[dim * i + i];
+        }
+}
+
+/* H[3a.., 3b..] += sign * B (transposed: B^T) for the 3x3 block B of a dense matrix with dim columns. */
+static inline void add_block3(double *H, int64_t dim, int64_t a, int64_t b, const double B[3][3], double sign,
+                              int transposed)
+{
+    for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c)
+            H[dim * (3 * a + r) + 3 * b + c] += sign * (transposed ? B[c][r] : B[r][c]);
+}
+
+/* The chordal initialisation (initialization.chordal_initialization) with both stages' 3F x 3F systems dense:
+ * free_index (n) the free vertex's block (-1: held at its value in R, t); ZR (m,3,3), Zt (m,3), omega (m,6,6) the
+ * measurements and their information; R (n,3,3), t (n,3) the held poses in, the free ones written. work: 9F^2 + 9F
+ * doubles. Returns 0; 1 / 2 when the rotation / translation system is not positive definite (*order: potrf's info);
+ * 3 when a free vertex's relaxed rotation has no polar factor of positive determinant by Newton's iteration (R and t
+ * then partly written: the caller takes the SVD path). */
+int64_t pgo_dense_chordal_initialization(int64_t n, int64_t m, const int64_t *edge_i, const int64_t *edge_j,
+                                         const int64_t *free_index, int64_t F, const double *ZR, const double *Zt,
+                                         const double *omega, double *R, double *t, double *work, int64_t *order)
+{
+    const int64_t dim = 3 * F;
+    double *H = work, *x = work + dim * dim;
+    /* stage 1: sum_e w ||Y_j - Z^T Y_i||^2 over Y = R^T, w = trace(Omega_qq) / 3: H_ii = H_jj = w I, H_ij = -w Z,
+     * a held vertex's term on the right-hand side */
+    for (int64_t k = 0; k < dim * dim + 3 * dim; ++k)
+        work[k] = 0.0;
+    for (int64_t k = 0; k < m; ++k) {
+        const double *O = omega + 36 * k, *Zk = ZR + 9 * k;
+        const double w = (O[21] + O[28] + O[35]) / 3.0;
+        const int64_t i = edge_i[k], j = edge_j[k], a = free_index[i], b = free_index[j];
+        double C[3][3];
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c)
+                C[r][c] = -w * Zk[3 * r + c];
+        for (int r = 0; r < 3; ++r) {
+            if (a >= 0)
+                H[dim * (3 * a + r) + 3 * a + r] += w;
+            if (b >= 0)
+                H[dim * (3 * b + r) + 3 * b + r] += w;
+        }
+        if (a >= 0 && b >= 0) {
+            add_block3(H, dim, a, b, C, 1.0, 0);
+            add_block3(H, dim, b, a, C, 1.0, 1);
+        } else if (b >= 0 || a >= 0) {  /* -C^T Y_i into b's rows, or -C Y_j into a's (Y = R^T of the held one) */
+            const int64_t row = b >= 0 ? b : a;
+            const double *Rh = R + 9 * (b >= 0 ? i : j);
+            for (int r = 0; r < 3; ++r)
+                for (int c = 0; c < 3; ++c) {
+                    double v = 0.0;
+                    for (int u = 0; u < 3; ++u)
+                        v += (b >= 0 ? C[u][r] : C[r][u]) * Rh[3 * c + u];
+                    x[3 * (3 * row + r) + c] -= v;
+                }
+        }
+    }
+    if ((*order = dense_cholesky(dim, H)) != 0)
+        return 1;
+    dense_cholesky_solve(dim, H, 3, x);
+    for (int64_t v = 0; v < n; ++v) {
+        const int64_t a = free_index[v];
+        if (a < 0)
+            continue;
+        double X[3][3], gram_error = 1.0, det_first = 0.0;
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c)
+                X[r][c] = x[3 * (3 * a + c) + r];  /* Y^T */
+        /* to the polar factor: Newton's iteration until orthonormal to 1e-12, then one more step (quadratic
+         * convergence: to rounding), so that it is the SVD projection's rotation (se3.project_to_so3) to rounding */
+        int converged = 0;
+        for (int it = 0; it < 60 && converged < 2; ++it) {
+            const double det = polar_step(X, &gram_error);
+            if (it == 0)
+                det_first = det;
+            converged += converged || gram_error < 1e-12;
+        }
+        if (converged < 2 || !(det_first > 0.0))
+            return 3;
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c)
+                R[9 * v + 3 * r + c] = X[r][c];
+    }
+    /* stage 2: sum_e r^T W r, r = t_j - t_i - R_i Z_t, W = R_i Omega_tt R_i^T: H_ii = H_jj = W, H_ij = -W */
+    for (int64_t k = 0; k < dim * dim + dim; ++k)
+        work[k] = 0.0;
+    for (int64_t k = 0; k < m; ++k) {
+        const double *O = omega + 36 * k, *Zk = Zt + 3 * k;
+        const int64_t i = edge_i[k], j = edge_j[k], a = free_index[i], b = free_index[j];
+        if (a < 0 && b < 0)
+            continue;
+        const double *Ri = R + 9 * i;
+        double RO[3][3], W[3][3], d[3], Wd[3];
+        for (int r = 0; r < 3; ++r) {
+            d[r] = Ri[3 * r] * Zk[0] + Ri[3 * r + 1] * Zk[1] + Ri[3 * r + 2] * Zk[2];
+            for (int c = 0; c < 3; ++c)
+                RO[r][c] = Ri[3 * r] * O[c] + Ri[3 * r + 1] * O[6 + c] + Ri[3 * r + 2] * O[12 + c];
+        }
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c)
+                W[r][c] = RO[r][0] * Ri[3 * c] + RO[r][1] * Ri[3 * c + 1] + RO[r][2] * Ri[3 * c + 2];
+        for (int r = 0; r < 3; ++r)
+            Wd[r] = W[r][0] * d[0] + W[r][1] * d[1] + W[r][2] * d[2];
+        const double *ti = t + 3 * i, *tj = t + 3 * j;
+        if (a >= 0) {
+            add_block3(H, dim, a, a, W, 1.0, 0);
+            for (int r = 0; r < 3; ++r)
+                x[3 * a + r] -= Wd[r];
+        }
+        if (b >= 0) {
+            add_block3(H, dim, b, b, W, 1.0, 0);
+            for (int r = 0; r < 3; ++r)
+                x[3 * b + r] += Wd[r];
+        }
+        if (a >= 0 && b >= 0) {
+            add_block3(H, dim, a, b, W, -1.0, 0);
+            add_block3(H, dim, b, a, W, -1.0, 1);
+        } else if (b >= 0) {  /* -C^T t_i = W^T t_i */
+            for (int r = 0; r < 3; ++r)
+                x[3 * b + r] += W[0][r] * ti[0] + W[1][r] * ti[1] + W[2][r] * ti[2];
+        } else {  /* -C t_j = W t_j */
+            for (int r = 0; r < 3; ++r)
+                x[3 * a + r] += W[r][0] * tj[0] + W[r][1] * tj[1] + W[r][2] * tj[2];
+        }
+    }
+    if ((*order = dense_cholesky(dim, H)) != 0)
+        return 2;
+    dense_cholesky_solve(dim, H, 1, x);
+    for (int64_t v = 0; v < n; ++v)
+        if (free_index[v] >= 0)
+            for (int r = 0; r < 3; ++r)
+                t[3 * v + r] = x[3 * free_index[v] + r];
+    return 0;
+}
+
+/* A small graph's Gauss-Newton run (solver._run_dense): the graph, both errors' measurements and information, the
+ * free vertices' block index (-1: held) and two estimate slots, each with the per-edge state its evaluation leaves
+ * (solver._State: relative poses, residuals and, for the standard error, R_E and q_E). accel.DenseProblem builds it
+ * and owns every array; the layout is mirrored there (pgo_dense_problem_size checks it). */
+struct dense_problem {
+    int64_t n, m, dim;
+    const int64_t *edge_i, *edge_j, *free_index;
+    const double *Z_flat, *omega12, *ZR, *Zt, *omega6;
+    int64_t g2o_compatible;
+    double *H, *gradient, *dx, *dx_vertex;       /* dim x dim, dim, dim, (n,6) */
+    double *R[2], *t[2];                         /* (n,3,3), (n,3) */
+    double *RA[2], *tA[2], *e[2], *RE[2], *q[2]; /* (m,9), (m,3), (m,12) or (m,6), (m,9), (m,4) */
+    uint8_t *slow, *bad;                         /* (m), (n) */
+};
+
+int64_t pgo_dense_problem_size(void) { return (int64_t)sizeof(struct dense_problem); }
+
+enum { DENSE_OK = 0, DENSE_NOT_POSITIVE_DEFINITE = 1, DENSE_GENERAL = 2, DENSE_NOT_FINITE = 3 };
+
+static double seconds_now(void)
+{
+    struct timespec now;
+    clock_gettime(CLOCK_MONOTONIC, &now);
+    return (double)now.tv_sec + 1e-9 * (double)now.tv_nsec;
+}
+
+/* The evaluation of slot s (solver._Problem.evaluate) with the chordal (kind 0) or standard (1) error: out[0] its
+ * chi2, out[1] the standard chi2. Returns DENSE_GENERAL when an edge's error rotation is 120 degrees or more (its
+ * quaternion is the general routine's: the caller continues on the general path). */
+int64_t pgo_dense_evaluate(const struct dense_problem *p, int64_t kind, int64_t s, double *out)
+{
+    double standard = 0.0;
+    if (kind == 0) {
+        out[0] = pgo_chordal_evaluate(p->m, p->edge_i, p->edge_j, p->R[s], p->t[s], p->Z_flat, p->omega12, p->ZR, p->Zt,
+                                      p->omega6, p->RA[s], p->tA[s], p->e[s], p->slow, &standard, 0);
+        out[1] = standard;
+    } else {
+        out[0] = out[1] = pgo_standard_evaluate(p->m, p->edge_i, p->edge_j, p->R[s], p->t[s], p->ZR, p->Zt, p->omega6,
+                                                p->RA[s], p->tA[s], p->e[s], p->RE[s], p->q[s], p->slow, 0);
+    }
+    for (int64_t k = 0; k < p->m; ++k)
+        if (p->slow[k])
+            return DENSE_GENERAL;
+    return DENSE_OK;
+}
+
+/* One Gauss-Newton iteration (solver._run's) from the evaluated slot `from`, whose chi2 is chi2, into slot 1 - from:
+ * the dense H and gradient, H dx = -b, the retraction and the evaluation of the new estimate. out: [0] the step's
+ * model chi2 (chi2 + b.dx), [1] the new chi2, [2] the new standard chi2, [3] |dx|, [4] 1 if dx is finite (else
+ * nothing after it is computed), [5] [6] [7] the seconds of the linear system, the factorisation and the solve.
+ * Returns DENSE_OK; DENSE_NOT_POSITIVE_DEFINITE (out[0]: potrf's info); DENSE_NOT_FINITE (the linear system);
+ * DENSE_GENERAL (a retraction Newton's iteration did not make orthonormal, or an edge the new evaluation leaves to
+ * the general routine): the caller redoes the iteration on the general path. */
+int64_t pgo_dense_step(const struct dense_problem *p, int64_t kind, int64_t from, double chi2, double *out)
+{
+    const int64_t dim = p->dim, to = 1 - from;
+    const double *R = p->R[from], *t = p->t[from], *e = p->e[from];
+    double *H = p->H, *b = p->gradient;
+    const double start = seconds_now();
+    for (int64_t k = 0; k < dim * dim; ++k)
+        H[k] = 0.0;
+    for (int64_t k = 0; k < dim; ++k)
+        b[k] = 0.0;
+    for (int64_t k = 0; k < p->m; ++k) {
+        const int64_t i = p->edge_i[k], j = p->edge_j[k], a = p->free_index[i], c = p->free_index[j];
+        if (a < 0 && c < 0)
+            continue;
+        double Hii[36], Hjj[36], Hij[36], gi[6], gj[6];
+        if (kind == 0) {  /* J_i = -J_j: H_ii = H_jj = A, H_ij = -A, b_i = -g, b_j = g */
+            chordal_normal_one(R + 9 * i, R + 9 * j, t + 3 * j, p->omega12 + 144 * k, e + 12 * k, Hii, gj);
+            for (int u = 0; u < 36; ++u)
+                Hjj[u] = Hii[u], Hij[u] = -Hii[u];
+            for (int u = 0; u < 6; ++u)
+                gi[u] = -gj[u];
+        } else {
+            standard_normal_one(p->tA[from] + 3 * k, p->RE[from] + 9 * k, p->q[from] + 4 * k, p->ZR + 9 * k,
+                                p->omega6 + 36 * k, e + 6 * k, Hii, Hjj, Hij, gi, gj);
+        }
+        for (int r = 0; r < 6; ++r)
+            for (int s = 0; s < 6; ++s) {
+                if (a >= 0)
+                    H[dim * (6 * a + r) + 6 * a + s] += Hii[6 * r + s];
+                if (c >= 0)
+                    H[dim * (6 * c + r) + 6 * c + s] += Hjj[6 * r + s];
+                if (a >= 0 && c >= 0) {
+                    H[dim * (6 * a + r) + 6 * c + s] += Hij[6 * r + s];
+                    H[dim * (6 * c + s) + 6 * a + r] += Hij[6 * r + s];
+                }
+            }
+        for (int r = 0; r < 6; ++r) {
+            if (a >= 0)
+                b[6 * a + r] += gi[r];
+            if (c >= 0)
+                b[6 * c + r] += gj[r];
+        }
+    }
+    for (int64_t k = 0; k < dim * dim; ++k)
+        if (!isfinite(H[k]))
+            return DENSE_NOT_FINITE;
+    for (int64_t k = 0; k < dim; ++k)
+        if (!isfinite(b[k]))
+            return DENSE_NOT_FINITE;
+    const double linearised = seconds_now();
+    const int64_t info = dense_cholesky(dim, H);
+    const double factorised = seconds_now();
+    out[5] = linearised - start, out[6] = factorised - linearised;
+    if (info != 0) {
+        out[0] = (double)info;
+        return DENSE_NOT_POSITIVE_DEFINITE;
+    }
+    double model = chi2, norm2 = 0.0;
+    int finite = 1;
+    for (int64_t k = 0; k < dim; ++k)
+        p->dx[k] = -b[k];
+    dense_cholesky_solve(dim, H, 1, p->dx);
+    out[7] = seconds_now() - factorised;
+    for (int64_t k = 0; k < dim; ++k) {
+        model += b[k] * p->dx[k];
+        norm2 += p->dx[k] * p->dx[k];
+        finite &= isfinite(p->dx[k]) != 0;
+    }
+    out[0] = model, out[3] = sqrt(norm2), out[4] = finite;
+    out[1] = out[2] = NAN;
+    int64_t code = DENSE_OK;
+    if (finite) {
+        for (int64_t v = 0; v < p->n; ++v)
+            for (int r = 0; r < 6; ++r)
+                p->dx_vertex[6 * v + r] = p->free_index[v] >= 0 ? p->dx[6 * p->free_index[v] + r] : 0.0;
+        if (kind == 0) {
+            if (pgo_chordal_retract(p->n, R, t, p->dx_vertex, 3, p->R[to], p->t[to], p->bad))
+                code = DENSE_GENERAL;
+        } else {
+            pgo_standard_retract(p->n, R, t, p->dx_vertex, p->g2o_compatible, p->R[to], p->t[to]);
+        }
+        if (code == DENSE_OK)
+            code = pgo_dense_evaluate(p, kind, to, out + 1);
+    }
+    return code;
 }
 
 /* The first 16 hex digits of this file's sha256 when it was built (setup.py defines it): kernels.py compares it
