@@ -421,7 +421,7 @@ class Optimizer:
             self._pattern, self._pattern_key = pattern, key
         return self._pattern, self._linear_solver
 
-    def _dense_for(self, graph: PoseGraph, opts: SolverOptions, error: str) -> accel.DenseProblem | None:
+    def _dense_for(self, graph: PoseGraph, opts: SolverOptions) -> accel.DenseProblem | None:
         """The graph's :class:`~pgo_chordal.core.accel.DenseProblem` when a run of ``opts`` takes the dense path
         (:meth:`_run_dense`), else None (cached per graph topology, as the pattern)."""
         gauge = graph.gauge_indices()
@@ -561,7 +561,7 @@ class Optimizer:
         if relative_tolerance is None:
             relative_tolerance = opts.relative_chi2_tolerance
         # an interrupt is asked between an iteration's phases, which the dense path runs in one call
-        dense = None if general or interrupt is not None else self._dense_for(graph, opts, error)
+        dense = None if general or interrupt is not None else self._dense_for(graph, opts)
         if dense is None:
             pattern, linear_solver = self._pattern_for(graph, opts.linear_solver)
         result = OptimizationResult(
