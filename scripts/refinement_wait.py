@@ -8,9 +8,12 @@ so the step is the refinement's), the step is run as the back-end runs it -- a f
 analysis), the projected information given, the node's solver options, one iteration -- and an interrupt is
 set from another thread at ``TRIALS`` times spread over the step's length ``T``. Printed: ``T``, and the wait
 from the interrupt to the step's return, p50 / p95 / max, against ``T - tau`` (what the closure waits without
-it). ``--graph FILE``: the first ``N`` vertices of a saved graph instead (the node's ``~/save_graph`` of a soak
-replay: ``node_bench.py`` leaves it in ``OUT/<bag>_quiet/graph/graph.g2o``). ``--load``: one CPU-bound process
-beside it.
+it). Then what not waiting would give: a closure's run -- three chordal Gauss-Newton iterations of a
+``REGION``-pose graph, about the region a closure's local run optimises -- alone, and started at the interrupt
+on this thread while the interrupted step ends its phase on the other (the two share the cores and the
+interpreter), against the wait plus the run alone. ``--graph FILE``: the first ``N`` vertices of a saved graph
+instead (the node's ``~/save_graph`` of a soak replay: ``node_bench.py`` leaves it in
+``OUT/<bag>_quiet/graph/graph.g2o``). ``--load``: one CPU-bound process beside it.
 
     python scripts/refinement_wait.py [--sizes 5000 20000 50000] [--graph FILE] [--load]
 """
@@ -38,6 +41,7 @@ from pgo_chordal.core.solver import STATUS_INTERRUPTED, Optimizer  # noqa: E402
 from pgo_chordal.io.g2o import read_g2o  # noqa: E402
 
 TRIALS = 12
+REGION = 2000
 
 
 def refinement_step(graph, options, information_12d, interrupt=None):
@@ -67,8 +71,26 @@ def measure(num_vertices: int, saved: PoseGraph | None) -> dict:
     refinement_step(graph, options, information_12d)  # MKL's first calls in this process
     lengths = [refinement_step(graph, options, information_12d)[1] for _ in range(3)]
     step = float(np.median(lengths))
-    waits, without = [], []
+    region = synthetic_graph(REGION, seed=1)
+    region_options = replace(options, max_iterations=3, relative_chi2_tolerance=0.0, step_tolerance=0.0)
+    region_optimizer = Optimizer(region_options)
+
+    def closure_run() -> float:
+        start = time.perf_counter()
+        region_optimizer.optimize(region)
+        return time.perf_counter() - start
+
+    closure_run()
+    alone = float(np.median([closure_run() for _ in range(5)]))
+    waits, without, beside = [], [], []
     for tau in step * (np.arange(TRIALS) + 0.5) / TRIALS:
+        flag = threading.Event()
+        stepping = threading.Thread(target=refinement_step, args=(graph, options, information_12d, flag.is_set))
+        stepping.start()
+        time.sleep(tau)
+        flag.set()
+        beside.append(closure_run())
+        stepping.join()
         flag = threading.Event()
         set_at = []
 
@@ -90,7 +112,10 @@ def measure(num_vertices: int, saved: PoseGraph | None) -> dict:
         without.append(max(step - (set_at[0] - started), 0.0))
     return {"keyframes": graph.num_vertices, "edges": graph.num_edges, "step_ms": 1e3 * step,
             "wait_ms": np.percentile(1e3 * np.array(waits), [50, 95, 100]).tolist(),
-            "without_ms": np.percentile(1e3 * np.array(without), [50, 95, 100]).tolist()}
+            "without_ms": np.percentile(1e3 * np.array(without), [50, 95, 100]).tolist(),
+            "run_alone_ms": 1e3 * alone,
+            "wait_and_run_ms": np.percentile(1e3 * (np.array(waits) + alone), [50, 95, 100]).tolist(),
+            "beside_ms": np.percentile(1e3 * np.array(beside), [50, 95, 100]).tolist()}
 
 
 def main() -> int:
@@ -103,13 +128,16 @@ def main() -> int:
     busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if args.load else None
     try:
         print("| keyframes | refinement step [ms] | closure's wait without the interrupt p50 / p95 / max [ms] "
-              "| with it p50 / p95 / max [ms] |")
-        print("| --- | --- | --- | --- |")
+              "| with it p50 / p95 / max [ms] | closure's run alone [ms] | wait + run p50 / p95 / max [ms] "
+              "| the run beside the interrupted step p50 / p95 / max [ms] |")
+        print("| --- | --- | --- | --- | --- | --- | --- |")
         for size in args.sizes:
             row = measure(size, saved)
             print(f"| {row['keyframes']} | {row['step_ms']:.0f} | "
                   + " / ".join(f"{x:.0f}" for x in row["without_ms"]) + " | "
-                  + " / ".join(f"{x:.1f}" for x in row["wait_ms"]) + " |", flush=True)
+                  + " / ".join(f"{x:.1f}" for x in row["wait_ms"]) + f" | {row['run_alone_ms']:.1f} | "
+                  + " / ".join(f"{x:.1f}" for x in row["wait_and_run_ms"]) + " | "
+                  + " / ".join(f"{x:.1f}" for x in row["beside_ms"]) + " |", flush=True)
     finally:
         if busy is not None:
             busy.kill()
