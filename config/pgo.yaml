@@ -128,9 +128,12 @@ pgo_chordal:
     incremental_tolerance: 1.0e-07
     # After a local run, once nothing else is due, one whole-graph Gauss-Newton step: local runs leave the estimate
     # ~5e-4 of the chi2 above the batch optimum, a smooth deformation of the whole map that one step removes
-    # (docs/design.md §5.11). A loop closure arriving during it interrupts it at the step's next phase; it runs
-    # again after the closure's run.
+    # (docs/design.md §5.11). A loop closure arriving during it interrupts it; it runs again after the closure's run.
     idle_refinement: true
+    # The refinement's step in a child process at the lowest CPU priority, one MKL thread: a loop closure's run
+    # starts at once instead of waiting for the step's factorisation to end. false: in this process (interrupted
+    # between the step's phases).
+    refinement_process: true
 
     # --- wrong loop closures ----------------------------------------------------------------
     # Robust kernel on the loop closures: dcs (dynamic covariance scaling) | huber | cauchy | none.

@@ -164,8 +164,13 @@ class BackendConfig:
     idle_refinement: bool = setting(
         True, "After a local run, once nothing else is due, one whole-graph Gauss-Newton step (a refinement run): "
         "local runs leave the estimate ~5e-4 of the chi2 above the batch optimum, a smooth deformation of the "
-        "whole map that one step removes. A loop closure arriving during it interrupts it (at the step's next "
-        "phase); it runs again after the closure's run.", group=_SOLVER)
+        "whole map that one step removes. A loop closure arriving during it interrupts it (its run starts at once "
+        "with refinement_process, else at the step's next phase); it runs again after the closure's run.",
+        group=_SOLVER)
+    refinement_process: bool = setting(
+        True, "Take the refinement's step in a child process at the lowest CPU priority with one MKL thread "
+        "(pgo_chordal.backend.refiner): a loop closure's run starts at once instead of waiting for the step's "
+        "factorisation to end. false: in this process (interrupted between the step's phases).", group=_SOLVER)
 
     # -- wrong loop closures (pgo_chordal.core.robust, pgo_chordal.core.consistency; §5.6)
     robust_kernel: str = setting(

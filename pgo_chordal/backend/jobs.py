@@ -34,7 +34,8 @@ import numpy as np
 from pgo_chordal.backend import bridges
 from pgo_chordal.backend.config import BackendConfig
 from pgo_chordal.backend.keyframes import KeyframeGraph
-from pgo_chordal.core.consistency import GateResult, optimize_with_gate
+from pgo_chordal.backend.refiner import RefinementProcess
+from pgo_chordal.core.consistency import GateResult, optimize_with_gate, plain_stage_options
 from pgo_chordal.core.errors import PgoError, Reason
 from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, PoseGraph
 from pgo_chordal.core.incremental import IncrementalOptimizer
@@ -87,6 +88,8 @@ class OptimizationJob:
     """One whole-graph Gauss-Newton step after local runs, nothing new in it (``idle_refinement``)."""
     interrupt: threading.Event = field(default_factory=threading.Event, repr=False)
     """Set when a run became due while this refinement goes: it stops at the next phase."""
+    fallback: str = ""
+    """Why the refinement ran in this process, though it has its own (``refinement_process``)."""
 
 
 class Jobs:
@@ -98,6 +101,8 @@ class Jobs:
         self._loop_rejected = loop_closures_rejected
         self._optimizer = (IncrementalOptimizer(config.solver_options(), config.local_options()) if config.incremental
                            else Optimizer(config.solver_options()))
+        # started at the first refinement
+        self._refiner = RefinementProcess() if config.incremental and config.refinement_process else None
         # the mirror when a run was last applied: what changed since seeds the next incremental run
         self._applied_vertices = 0
         self._applied_edges = 0
@@ -262,6 +267,10 @@ class Jobs:
         if job.refinement:
             options = replace(options, max_iterations=1)
             interrupt = job.interrupt.is_set
+            if self._refiner is not None and job.gate_candidates.size == 0:
+                result = self._refined_elsewhere(job, options)
+                if result is not None:
+                    return result
         try:
             if not config.consistency_gate:
                 return self._optimizer.optimize(job.graph, job.rotations, job.translations, options=options,
@@ -278,6 +287,26 @@ class Jobs:
                 error=config.error_function, algorithm=config.solver, backend="",
                 initial_chi2=float("nan"), final_chi2=float("nan"), initial_error_chi2=float("nan"),
                 final_error_chi2=float("nan"), rotations=job.rotations, translations=job.translations)
+
+    def _refined_elsewhere(self, job: OptimizationJob, options) -> OptimizationResult | None:
+        """The refinement's step in its own process (:mod:`pgo_chordal.backend.refiner`), taken as this process's
+        optimizer's last run; ``None`` when that process cannot be used (counted once; the step is taken here)."""
+        if self.config.consistency_gate:  # what optimize_with_gate runs without candidates
+            options = plain_stage_options(options, self.config.gate_options())
+        result = self._refiner.step(job.graph, job.rotations, job.translations, options, job.interrupt)
+        if result is None:
+            self._counts["refinement_process_failures"] += 1
+            job.fallback = f"the refinement's process failed ({self._refiner.failure}): refined in this process"
+            self._refiner = None
+            return None
+        if isinstance(self._optimizer, IncrementalOptimizer):
+            self._optimizer.adopt(job.graph, result, options, "no seeds")
+        return result
+
+    def close(self) -> None:
+        """End the refinement's process, if one runs (a later refinement starts it again)."""
+        if self._refiner is not None:
+            self._refiner.close()
 
     def _to_isolate(self, job: OptimizationJob, result: OptimizationResult) -> tuple[np.ndarray, bool]:
         """The edges to disable after an unusable attempt, and whether the solver named them: the edges whose terms
@@ -337,7 +366,7 @@ class Jobs:
             "loop_closures_rejected": int(rejected.size), "rejected_edges": rejected.tolist(),
             "edges_isolated": isolated.tolist(), "isolation": job.isolation,
             "bridges_released": job.released.tolist() if usable else [],
-            "refinement": job.refinement,
+            "refinement": job.refinement, "fallback": job.fallback,
             **self._local_record(),
             "wall_time": time.time(),
         }

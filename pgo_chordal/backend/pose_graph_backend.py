@@ -150,6 +150,11 @@ class PoseGraphBackend:
     def config(self) -> BackendConfig:
         return self._config
 
+    def close(self) -> None:
+        """End the refinement's process (``refinement_process``), if one runs; the back-end stays usable (a later
+        refinement starts another)."""
+        self._jobs.close()
+
     # ================================================================== inputs
     def add_odometry(self, stamp_ns: int, R, t, covariance_standard=None, *, frame_id: str | None = None) -> Outcome:
         """One cumulative odometry pose ``odom_T_base`` at ``stamp_ns``; an accepted one carries the current pose.

@@ -108,6 +108,7 @@ def statistics(keyframes: KeyframeGraph, jobs: Jobs, counts: Counts, config: Bac
         "optimizations_fatal": events["optimizations_fatal"],
         "refinements": events["refinements"],
         "refinements_interrupted": events["refinements_interrupted"],
+        "refinement_process_failures": events["refinement_process_failures"],
         "optimization_running": jobs.running is not None,
         "optimization_seconds": [r["seconds"] for r in history if r["applied"] and not r.get("refinement")],
         "last_optimization": None if last is None else dict(last),

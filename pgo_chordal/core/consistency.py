@@ -55,7 +55,7 @@ from pgo_chordal.core.robust import per_edge_chi2
 from pgo_chordal.core.solver import STATUS_FATAL, STATUS_INTERRUPTED, OptimizationResult, Optimizer, SolverOptions
 
 __all__ = ["GateOptions", "GateResult", "GatedOptimization", "edge_standard_chi2", "normalized_residual_gate",
-           "optimize_with_gate"]
+           "optimize_with_gate", "plain_stage_options"]
 
 STANDARD_DOF = 6
 DEFAULT_QUANTILE = 0.99
@@ -144,6 +144,12 @@ def _merged(stages: list[OptimizationResult]) -> OptimizationResult:
                    iterations=[it for stage in stages for it in stage.iterations])
 
 
+def plain_stage_options(options: SolverOptions, gate_options: GateOptions | None = None) -> SolverOptions:
+    """The options of :func:`optimize_with_gate`'s plain stage (its only stage when there is no candidate): ``options``
+    without a kernel, the gate's ``robust_delta``."""
+    return replace(options, robust_kernel="none", robust_delta=(gate_options or GateOptions()).robust_delta)
+
+
 def optimize_with_gate(graph: PoseGraph, options: SolverOptions | None = None, candidates=None, *,
                        gate_options: GateOptions | None = None, optimizer: Optimizer | None = None,
                        rotations: np.ndarray | None = None, translations: np.ndarray | None = None,
@@ -162,7 +168,7 @@ def optimize_with_gate(graph: PoseGraph, options: SolverOptions | None = None, c
     if candidates is None:
         candidates = np.flatnonzero((graph.edge_kinds == EDGE_KIND_LOOP_CLOSURE) & (graph.edge_weights > 0))
     candidates = np.asarray(candidates, dtype=np.int64).reshape(-1)
-    plain_options = replace(base, robust_kernel="none", robust_delta=gate_options.robust_delta)
+    plain_options = plain_stage_options(base, gate_options)
     robust_options = replace(base, robust_kernel=gate_options.robust_kernel, robust_delta=gate_options.robust_delta)
     plain_options.validate()
     robust_options.validate()

@@ -401,18 +401,25 @@ class IncrementalOptimizer:
 
     def _whole(self, graph, R, t, callback, opts, why: str, run: LocalRun | None = None,
                interrupt=None) -> OptimizationResult:
-        carried, self._carried = self._carried, np.zeros(0, dtype=np.int64)
-        last, self.last = self.last, LocalRun(full=True, why=why, rounds=0 if run is None else run.rounds)
         result = self.whole.optimize(graph, R, t, callback, options=opts, interrupt=interrupt)
+        self.adopt(graph, result, opts, why, 0 if run is None else run.rounds)
+        return result
+
+    def adopt(self, graph: PoseGraph, result: OptimizationResult, options: SolverOptions | None = None,
+              why: str = "", rounds: int = 0) -> None:
+        """Take ``result``, a whole-graph run of ``graph`` with ``options`` (made here or elsewhere: the refinement's
+        own process, :mod:`pgo_chordal.backend.refiner`), as this optimizer's last run: what the last local run left
+        to do is done, and its chi2 is what the next run starts from. An interrupted run changes nothing (the
+        estimate, the chi2 remembered and what the last local run left to do stand)."""
         if result.status == STATUS_INTERRUPTED:
-            # not applied: the estimate, the chi2 remembered and what the last local run left to do stand
-            self._carried, self.last = carried, last
-            return result
+            return
+        opts = options or self.whole.options
+        self._carried = np.zeros(0, dtype=np.int64)
+        self.last = LocalRun(full=True, why=why, rounds=rounds)
         self._memo = None
         if result.status != STATUS_FATAL and np.isfinite(result.final_error_chi2):
             self._remember(graph, result.rotations, result.translations, opts,
                            (result.final_chi2, result.final_error_chi2), 0)
-        return result
 
     def _remember(self, graph: PoseGraph, R: np.ndarray, t: np.ndarray, opts: SolverOptions,
                   chi2: tuple[float, float], runs: int) -> None:

@@ -7,9 +7,11 @@ docs/performance.md, "Threads on a shared CPU"). So each new PARDISO analysis as
 cap (``MKL_NUM_THREADS``, :func:`pgo_chordal.core.linear_solver.set_mkl_threads`, else the CPUs this
 process may run on).
 The load is what other processes kept busy since the last look (``/proc/stat`` less this
-process's own CPU time), so a steady competitor counts and a passing one does not; the first look in a
-process counts the runnable threads of other processes (``procs_running`` less this process's own running
-threads). ``PGO_ADAPTIVE_THREADS=0`` keeps the cap.
+process's own CPU time), so a steady competitor counts and a passing one does not. Niced work
+(the refinement's own process, :mod:`pgo_chordal.backend.refiner`) does not count while this
+process is not niced itself: the scheduler gives its core to our threads when they wake. The
+first look in a process counts the runnable threads of other processes (``procs_running`` less
+this process's own running threads). ``PGO_ADAPTIVE_THREADS=0`` keeps the cap.
 """
 
 from __future__ import annotations
@@ -61,7 +63,9 @@ def _ticks() -> tuple[int, int, int] | None:
             text = own.read()
         mine = text[text.rindex(b")") + 2:].split()
         user, nice, system, idle, iowait, irq, softirq, steal = fields
-        busy = user + nice + system + irq + softirq + steal
+        busy = user + system + irq + softirq + steal
+        if os.getpriority(os.PRIO_PROCESS, 0) > 0:  # niced ourselves: our own time is in ``nice``
+            busy += nice
         return busy, busy + idle + iowait, int(mine[11]) + int(mine[12])
     except (OSError, ValueError, IndexError):
         return None

@@ -424,6 +424,8 @@ class _Worker:
             self._node.get_logger().info(text)
         else:
             self._node.get_logger().warning(f"{text} (not applied: {record['message']})")
+        if record.get("fallback"):
+            self._node.get_logger().warning(f"optimisation {record['sequence']} [fallback]: {record['fallback']}")
         if record.get("isolation"):  # edges disabled (or bridges kept) after an unusable first attempt
             self._node.get_logger().warning(f"optimisation {record['sequence']} [isolated]: {record['isolation']}")
         for waiter in waiters:
@@ -908,6 +910,7 @@ class PgoNode(Node):
         """Stop the worker (a running optimisation finishes) and the saver; the requests waiting are answered."""
         self._worker.stop()
         self._saver.stop()
+        self.backend.close()
 
     def close(self) -> None:
         """Stop the threads (:meth:`stop_threads`), write the final checkpoint and summary, close the logs."""

@@ -132,3 +132,23 @@ def optimum_without_junction(run: SimulatedRun, backend: PoseGraphBackend, junct
     result = Optimizer(options).optimize(graph)
     assert result.status == "converged", result.message
     return ate(run, stamps, result.rotations, result.translations)
+
+
+@cache
+def garage_messages() -> list:
+    """The garage drive's messages in arrival order (odometry, loop closures at their publication stamps)."""
+    run = drive("garage")
+    return arrivals(run, odometry(run), loop_closures(run))
+
+
+def before_a_late_closure(config: BackendConfig) -> tuple[PoseGraphBackend, LoopClosure]:
+    """A back-end fed the garage drive up to two seconds after a loop closure that comes after a local run, but not
+    that closure, its refinement due; and the closure."""
+    messages = garage_messages()
+    closures = [k for k, m in enumerate(messages) if isinstance(m, LoopClosure)]
+    late = closures[len(closures) // 3]  # after a local run (the runs at the middle of this drive are whole)
+    until = messages[late].stamp_j_ns + 2_000_000_000
+    before = [m for k, m in enumerate(messages) if k != late and (k < late or getattr(m, "stamp_ns", 0) < until)]
+    backend = feed(before, config, final=False)
+    assert backend.refinement_due(), backend.optimization_history()[-1]
+    return backend, messages[late]

@@ -8,7 +8,7 @@ from functools import cache
 
 import numpy as np
 import pytest
-from simulated import LoopClosure, arrivals, backend_ate, drive, feed, loop_closures, odometry
+from simulated import arrivals, backend_ate, before_a_late_closure, drive, feed, loop_closures, odometry
 
 from pgo_chordal.backend import BackendConfig
 from pgo_chordal.core.linear_solver import DENSE_UP_TO, make_solver
@@ -78,15 +78,8 @@ def test_a_loop_closure_interrupts_the_refinement_which_runs_again_after_the_clo
     """A loop closure accepted while the refinement runs stops it at its next phase (docs/design.md §5.11): nothing
     applied, published or recorded but the count, the closure's run next (with the sequence number the refinement
     had), then the refinement again. The refinement is held in its analysis until the closure is in."""
-    run = drive("garage")
-    messages = arrivals(run, odometry(run), loop_closures(run))
-    closures = [k for k, m in enumerate(messages) if isinstance(m, LoopClosure)]
-    late = closures[len(closures) // 3]  # after a local run (the runs at the middle of this drive are whole)
-    # everything before the late closure and two seconds of odometry after it (its keyframes sealed), not the closure
-    until = messages[late].stamp_j_ns + 2_000_000_000
-    before = [m for k, m in enumerate(messages) if k != late and (k < late or getattr(m, "stamp_ns", 0) < until)]
-    backend = feed(before, BackendConfig(), final=False)
-    assert backend.refinement_due(), backend.optimization_history()[-1]
+    # in this process: the held analysis below is this process's (test_refiner.py: the refinement's own process)
+    backend, closure = before_a_late_closure(BackendConfig(refinement_process=False))
     history = backend.optimization_history()
     estimate = backend.snapshot()
     stats = backend.statistics()
@@ -107,7 +100,6 @@ def test_a_loop_closure_interrupts_the_refinement_which_runs_again_after_the_clo
     worker = threading.Thread(target=lambda: refinement.update(run=backend.optimize_pending(refinement=True)))
     worker.start()
     assert in_analysis.wait(60)
-    closure = messages[late]
     assert backend.add_loop_closure(closure.stamp_i_ns, closure.stamp_j_ns, closure.R, closure.t,
                                     closure.covariance).accepted
     release.set()
