@@ -11,7 +11,10 @@ from the interrupt to the step's return, p50 / p95 / max, against ``T - tau`` (w
 it). Then what not waiting would give: a closure's run -- three chordal Gauss-Newton iterations of a
 ``REGION``-pose graph, about the region a closure's local run optimises -- alone, and started at the interrupt
 on this thread while the interrupted step ends its phase on the other (the two share the cores and the
-interpreter), against the wait plus the run alone. ``--graph FILE``: the first ``N`` vertices of a saved graph
+interpreter), against the wait plus the run alone; and started at the interrupt while the step goes on in the
+refinement's own process (:mod:`pgo_chordal.backend.refiner`, what the back-end runs by default: the graph
+grown by a keyframe before each step, so each step analyses afresh), with the wait from the interrupt to the
+step's return there. ``--graph FILE``: the first ``N`` vertices of a saved graph
 instead (the node's ``~/save_graph`` of a soak replay: ``node_bench.py`` leaves it in
 ``OUT/<bag>_quiet/graph/graph.g2o``). ``--load``: one CPU-bound process beside it.
 
@@ -35,6 +38,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from pgo_chordal.backend import BackendConfig  # noqa: E402
+from pgo_chordal.backend.refiner import RefinementProcess  # noqa: E402
 from pgo_chordal.bench.graphs import synthetic_graph  # noqa: E402
 from pgo_chordal.core.graph import PoseGraph  # noqa: E402
 from pgo_chordal.core.solver import STATUS_INTERRUPTED, Optimizer  # noqa: E402
@@ -110,12 +114,43 @@ def measure(num_vertices: int, saved: PoseGraph | None) -> dict:
         else:  # the step ended before the interrupt came: nothing waited
             waits.append(0.0)
         without.append(max(step - (set_at[0] - started), 0.0))
+    own_waits, own_beside = own_process(graph, options, step, closure_run)
     return {"keyframes": graph.num_vertices, "edges": graph.num_edges, "step_ms": 1e3 * step,
             "wait_ms": np.percentile(1e3 * np.array(waits), [50, 95, 100]).tolist(),
             "without_ms": np.percentile(1e3 * np.array(without), [50, 95, 100]).tolist(),
             "run_alone_ms": 1e3 * alone,
             "wait_and_run_ms": np.percentile(1e3 * (np.array(waits) + alone), [50, 95, 100]).tolist(),
-            "beside_ms": np.percentile(1e3 * np.array(beside), [50, 95, 100]).tolist()}
+            "beside_ms": np.percentile(1e3 * np.array(beside), [50, 95, 100]).tolist(),
+            "own_wait_ms": np.percentile(1e3 * np.array(own_waits), [50, 95, 100]).tolist(),
+            "own_beside_ms": np.percentile(1e3 * np.array(own_beside), [50, 95, 100]).tolist()}
+
+
+def own_process(graph: PoseGraph, options, step: float, closure_run) -> tuple[list[float], list[float]]:
+    """The refinement's step in its own process, interrupted at ``TRIALS`` times spread over ``step``: the wait
+    from the interrupt to the step's return, and the closure's run started then (the child still in its phase)."""
+    grown = graph.copy()
+    refiner = RefinementProcess()
+    waits, beside = [], []
+    try:
+        refiner.step(grown, grown.rotations, grown.translations, options, threading.Event())  # started, projected
+        for tau in step * (np.arange(TRIALS) + 0.5) / TRIALS:
+            last, new = grown.num_vertices - 1, int(grown.ids.max()) + 1  # a keyframe more: a fresh analysis
+            grown.add_vertex(new, grown.rotations[last], grown.translations[last])
+            grown.add_edge(int(grown.ids[last]), new, np.eye(3), np.zeros(3), np.eye(6))
+            flag, set_at = threading.Event(), []
+            stepping = threading.Thread(target=refiner.step,
+                                        args=(grown, grown.rotations, grown.translations, options, flag))
+            stepping.start()
+            time.sleep(tau)
+            set_at.append(time.perf_counter())
+            flag.set()
+            stepping.join()
+            waits.append(time.perf_counter() - set_at[0])
+            beside.append(closure_run())
+            refiner.settle(threading.Event())  # the abandoned step's answer: the child idle again
+    finally:
+        refiner.close()
+    return waits, beside
 
 
 def main() -> int:
@@ -129,15 +164,18 @@ def main() -> int:
     try:
         print("| keyframes | refinement step [ms] | closure's wait without the interrupt p50 / p95 / max [ms] "
               "| with it p50 / p95 / max [ms] | closure's run alone [ms] | wait + run p50 / p95 / max [ms] "
-              "| the run beside the interrupted step p50 / p95 / max [ms] |")
-        print("| --- | --- | --- | --- | --- | --- | --- |")
+              "| the run beside the interrupted step p50 / p95 / max [ms] "
+              "| own process: wait p50 / p95 / max [ms] | the run beside its step p50 / p95 / max [ms] |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
         for size in args.sizes:
             row = measure(size, saved)
             print(f"| {row['keyframes']} | {row['step_ms']:.0f} | "
                   + " / ".join(f"{x:.0f}" for x in row["without_ms"]) + " | "
                   + " / ".join(f"{x:.1f}" for x in row["wait_ms"]) + f" | {row['run_alone_ms']:.1f} | "
                   + " / ".join(f"{x:.1f}" for x in row["wait_and_run_ms"]) + " | "
-                  + " / ".join(f"{x:.1f}" for x in row["beside_ms"]) + " |", flush=True)
+                  + " / ".join(f"{x:.1f}" for x in row["beside_ms"]) + " | "
+                  + " / ".join(f"{x:.1f}" for x in row["own_wait_ms"]) + " | "
+                  + " / ".join(f"{x:.1f}" for x in row["own_beside_ms"]) + " |", flush=True)
     finally:
         if busy is not None:
             busy.kill()

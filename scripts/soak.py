@@ -11,8 +11,9 @@
    are still rate-limited to one per ``loop_min_interval_s`` (3 s) of a revisit, as on the sample bag.
 2. **Replay.** ``pgo-chordal replay BAG --fast --json`` (or ``--rate X``) as a subprocess on a
    private ``ROS_DOMAIN_ID``; the node is the replay's child, found with ``psutil``.
-3. **Observation, from outside the node.** A sampler thread reads the node's RSS (``psutil``,
-   ``VmRSS``) every ``--sample-period`` seconds, stamped with the newest ``/diagnostics`` of the node
+3. **Observation, from outside the node.** A sampler thread reads the node's RSS and its child
+   processes' (``psutil``, ``VmRSS``: the refinement's process, ``refinement_process``) every
+   ``--sample-period`` seconds, stamped with the newest ``/diagnostics`` of the node
    (keyframes, ``input_messages_taken``, optimisations, odometry history size). A subscriber takes
    every ``/pgo_chordal/optimization`` record (seconds, keyframes, edges, latencies of its loop closures).
 4. **Result** (``DIR/soak.json``): the replay's JSON summary, the samples, the optimisation records,
@@ -30,6 +31,7 @@ stamps and odometry poses, and the odometry history of ~112 bytes per odometry s
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import random
@@ -167,7 +169,8 @@ def _find_node(replay: subprocess.Popen):
 
 def sample_replay(replay: subprocess.Popen, monitor: NodeMonitor, period_s: float,
                   start: float, on_node=None) -> tuple[list[dict], int | None]:
-    """RSS of the node with its newest diagnostics every ``period_s`` until the replay exits (times from ``start``).
+    """RSS of the node (and its child processes') with its newest diagnostics every ``period_s`` until the replay
+    exits (times from ``start``).
 
     ``on_node(pid)`` is called once, when the node process is found (e.g. to attach a profiler).
     """
@@ -185,6 +188,10 @@ def sample_replay(replay: subprocess.Popen, monitor: NodeMonitor, period_s: floa
         if node is not None:
             try:
                 rss = node.memory_info().rss
+                if rss:  # and its own processes' (the refinement's, refinement_process)
+                    for child in node.children(recursive=True):
+                        with contextlib.suppress(psutil.Error):
+                            rss += child.memory_info().rss
             except psutil.Error:  # the node has exited (shutdown): the replay is finishing
                 rss = 0
             if rss == 0:  # gone, or a zombie not yet reaped (psutil reports 0 then): nothing to sample

@@ -198,7 +198,7 @@ class RefinementProcess:
         try:
             if self._process is None:
                 self._start()
-            if not self._settle(interrupt):
+            if not self.settle(interrupt):
                 return _interrupted(rotations, translations, options, "interrupted while the refinement's process "
                                     "finished its last step")
             for _ in range(2):  # a child that lost track of the graph is sent the whole of it once
@@ -256,7 +256,7 @@ class RefinementProcess:
         self._process, self._connection = process, Connection(ours.detach())
         self._finalizer = weakref.finalize(self, _stop, process, self._connection)
 
-    def _settle(self, interrupt: threading.Event) -> bool:
+    def settle(self, interrupt: threading.Event) -> bool:
         """Wait (interruptibly) until the child is ready for a step: started, the abandoned step's answer read.
         False when ``interrupt`` was set first."""
         while not self._ready or self._outstanding:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["differing_rows"]
+__all__ = ["differing_rows", "positions_in"]
 
 
 def differing_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -27,3 +27,11 @@ def differing_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     first = np.ones(row.size, dtype=bool)
     first[1:] = row[1:] != row[:-1]
     return row[first]
+
+
+def positions_in(num: int, members: np.ndarray) -> np.ndarray:
+    """``(num,)`` int64: each index's position in ``members`` (ascending indices in ``[0, num)``), -1 for the
+    indices not in it -- a free vertex's block among the unknowns, say."""
+    position = np.full(num, -1, dtype=np.int64)
+    position[members] = np.arange(len(members))
+    return position

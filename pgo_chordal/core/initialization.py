@@ -25,6 +25,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from pgo_chordal.core import accel, se3
+from pgo_chordal.core.arrays import positions_in
 from pgo_chordal.core.errors import GraphError
 from pgo_chordal.core.graph import PoseGraph
 from pgo_chordal.core.linear_solver import DENSE_UP_TO, NotPositiveDefiniteError, make_solver
@@ -263,8 +264,7 @@ def _dense_chordal_initialization(graph: PoseGraph, free: np.ndarray, R: np.ndar
     """Both stages on dense systems in one compiled call (:func:`pgo_chordal.core.accel.dense_chordal_initialization`:
     for a few poses the sparse path's set-up costs far more than its arithmetic); None where the numpy path is to
     run: no compiled kernels, or a relaxed rotation whose projection needs the SVD."""
-    free_index = np.full(graph.num_vertices, -1, dtype=np.int64)
-    free_index[free] = np.arange(free.size)
+    free_index = positions_in(graph.num_vertices, free)
     R_out, t_out = R.copy(), t.copy()
     done = accel.dense_chordal_initialization(graph.edge_i, graph.edge_j, free_index, free.size,
                                               graph.measurement_rotations, graph.measurement_translations,

@@ -34,6 +34,8 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
+from pgo_chordal.core.arrays import positions_in
+
 __all__ = ["NormalEquationsPattern"]
 
 _ENTRIES = np.arange(36)
@@ -59,8 +61,7 @@ class NormalEquationsPattern:
         self.free_vertices = np.flatnonzero(free)
         self.num_free = int(self.free_vertices.size)
         self.dim = 6 * self.num_free
-        free_index = np.full(num_vertices, -1, dtype=np.int64)
-        free_index[self.free_vertices] = np.arange(self.num_free)
+        free_index = positions_in(num_vertices, self.free_vertices)
         a, b = free_index[edge_i], free_index[edge_j]
         both = (a >= 0) & (b >= 0) & (not diagonal_only)
 

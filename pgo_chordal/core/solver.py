@@ -47,6 +47,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 
 from pgo_chordal.core import accel, chordal_error, standard_error
+from pgo_chordal.core.arrays import positions_in
 from pgo_chordal.core.errors import PgoError, SolverError
 from pgo_chordal.core.graph import PoseGraph
 from pgo_chordal.core.information import DEFAULT_EPSILON, Epsilon, RelativeEpsilon
@@ -434,8 +435,7 @@ class Optimizer:
         if key != self._dense_key:
             free = np.ones(graph.num_vertices, dtype=bool)
             free[gauge] = False
-            free_index = np.full(graph.num_vertices, -1, dtype=np.int64)
-            free_index[free] = np.arange(num_free)
+            free_index = positions_in(graph.num_vertices, np.flatnonzero(free))
             self._dense = accel.DenseProblem(graph.edge_i, graph.edge_j, free_index, num_free, opts.g2o_compatible)
             self._dense_key = key
         return self._dense

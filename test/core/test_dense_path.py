@@ -38,6 +38,16 @@ def general_path(monkeypatch) -> None:
     monkeypatch.setattr(initialization, "DENSE_UP_TO", 0)
 
 
+def both_initialisations(graph, monkeypatch):
+    """The chordal initialisation of ``graph`` by the dense path (asserted to be the one that ran), then by the
+    general path (switched to for the rest of the test)."""
+    codes = dense_initialisations(monkeypatch)
+    dense = chordal_initialization(graph)
+    assert codes == [0]
+    general_path(monkeypatch)
+    return dense, chordal_initialization(graph)
+
+
 def run(graph, options, R=None, t=None):
     """``(result, optimizer, records handed to the callback)``."""
     optimizer, records = Optimizer(options), []
@@ -85,11 +95,7 @@ def test_the_dense_chordal_initialisation_is_the_sparse_one(fixed, rng, monkeypa
     g = random_graph(rng, n=14, extra=12, noise=0.1)
     for v in fixed:
         g.set_fixed(v)  # held vertices: their terms move to the right-hand side
-    codes = dense_initialisations(monkeypatch)
-    dense = chordal_initialization(g)
-    assert codes == [0]
-    general_path(monkeypatch)
-    general = chordal_initialization(g)
+    dense, general = both_initialisations(g, monkeypatch)
     np.testing.assert_allclose(dense[0], general[0], rtol=0, atol=1e-12)
     np.testing.assert_allclose(dense[1], general[1], rtol=0, atol=1e-10)
     held = g.gauge_indices()
@@ -101,11 +107,7 @@ def test_a_vertex_no_edge_joins_to_the_gauge_keeps_its_pose(rng, monkeypatch):
     g.add_vertex(50, np.eye(3), np.ones(3))
     g.add_vertex(51, np.eye(3), np.zeros(3))
     g.add_edge(50, 51, np.eye(3), np.ones(3), np.eye(6))
-    codes = dense_initialisations(monkeypatch)
-    dense = chordal_initialization(g)
-    assert codes == [0]
-    general_path(monkeypatch)
-    general = chordal_initialization(g)
+    dense, general = both_initialisations(g, monkeypatch)
     np.testing.assert_allclose(dense[1], general[1], rtol=0, atol=1e-10)
     np.testing.assert_array_equal(dense[1][-2:], g.translations[-2:])
 
