@@ -27,7 +27,8 @@ gives the 20 000-keyframe bag):
 
 Printed and written (``DIR/node_bench.json``): per keyframe-count bin, the node's latency p50 / p95 / max and
 iSAM2's update p50 / p95 and estimate p50, the chi2 of each against the batch optimum, and the node's memory
-(its RSS sampled during the replay, fitted as ``a + b * keyframes``).
+(its RSS and its child processes', sampled during the replay, fitted as ``a + b * keyframes``); and
+``DIR/<bag>_<load>/optimizations.json``, every run's record (latencies, wall time, region).
 """
 
 from __future__ import annotations
@@ -162,6 +163,8 @@ def run_one(bag: Path, out: Path, load: bool, params: list[str], rate: float | N
         if hog is not None:
             hog.kill()
             hog.wait()
+    # every run's record (its closures' latencies, wall time, region), for a closer look than the bins
+    (out / "optimizations.json").write_text(json.dumps(replay["optimizations"]))
     keyframes, latency = node_latencies(replay["optimizations"])
     isam_k = np.array([c["keyframes"] for c in isam["closures"]], dtype=float)
     update_ms = 1e3 * np.array([c["update_s"] for c in isam["closures"]])

@@ -4,15 +4,18 @@ The refinement (``idle_refinement``, docs/design.md §5.11) is one Gauss-Newton 
 thousands of keyframes its sparse factorisation takes longer than a loop closure's local run, and it cannot stop
 inside it: run in the back-end's process, a closure arriving then waits for the phase to end (the interrupt is
 checked between phases), and a closure's run started beside it would share the interpreter and both cores with it.
-:class:`RefinementProcess` runs the step in a child process instead, at the lowest CPU priority (``nice`` 19, so the
-scheduler gives a closure's run the cores it needs) and with one MKL thread:
+:class:`RefinementProcess` runs the step in a child process instead, at the lowest CPU priority (``nice`` 19) and
+with one MKL thread:
 
 * the child keeps its own copy of the solver's graph: each step sends the vertices and edges added since the last
   one and the edge weights (the graph only grows), so the child's optimizer keeps its projected information and
   factorisation analysis from one step to the next, as the back-end's does;
 * :meth:`RefinementProcess.step` sends the estimate and waits for the result, and returns an ``interrupted`` result
-  as soon as its interrupt is set: the child stops at its next phase, its answer is dropped when it comes, and the
-  closure's run starts at once;
+  as soon as its interrupt is set: the child is stopped (``SIGSTOP``) where it is, told to stop at its next phase,
+  and continued (``SIGCONT``) when the next step is to start, which reads and drops the abandoned step's answer
+  first. The closure's run so starts at once and has the machine to itself: a niced child still computing would
+  take no CPU time from it but would share the memory bandwidth and caches (docs/performance.md, "A loop closure
+  during the refinement");
 * a child that cannot start, or dies, is reported (:attr:`RefinementProcess.failure`); the caller runs the
   refinement in its own process from then on.
 
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -46,6 +50,16 @@ POLL_SECONDS = 0.002
 
 _NICE = 19
 _STOP_SECONDS = 2.0
+_CHILD = (
+    "import ctypes, os, signal, sys\n"
+    "try:\n"  # Linux: killed with the thread that started it (the keeper: as long as the parent process lives)
+    "    ctypes.CDLL(None).prctl(1, signal.SIGKILL)\n"  # PR_SET_PDEATHSIG
+    "except (AttributeError, OSError):\n"
+    "    pass\n"
+    "if os.getppid() != int(sys.argv[2]):\n"  # the parent ended before the line above
+    "    sys.exit(0)\n"
+    "from pgo_chordal.backend.refiner import serve\n"
+    "serve(int(sys.argv[1]))\n")
 
 
 @dataclass
@@ -96,10 +110,10 @@ def _grown(graph: PoseGraph | None, delta: _Delta, R: np.ndarray, t: np.ndarray)
 def serve(fd: int) -> None:
     """The child (``python -c``, not :mod:`multiprocessing`'s start methods, which import the parent's main module):
     apply each step's delta, take the step, answer ``(kind, step, payload)`` on the socket ``fd``; ends at ``stop``
-    or when the parent is gone, however it ended (its end of the socket closes: ``recv`` ends, and a step going on
-    stops, as for ``abandon``). A step stops at its next phase once anything is there to read: the parent sends
-    nothing during a step but ``abandon`` (or ``stop``). (Not ``PR_SET_PDEATHSIG``: it fires when the parent's
-    *thread* that started the child ends.)"""
+    or when the parent is gone (its end of the socket closes: ``recv`` ends, and a step going on stops, as for
+    ``abandon``; a child the parent had stopped is killed by the kernel, ``PR_SET_PDEATHSIG``). A step stops at its
+    next phase once anything is there to read: the parent sends nothing during a step but ``abandon`` (or
+    ``stop``)."""
     from pgo_chordal.core.linear_solver import set_mkl_threads
     set_mkl_threads(1)
     connection = Connection(fd)
@@ -136,7 +150,8 @@ class _Broken(Exception):
     pass
 
 
-def _stop(process: subprocess.Popen, connection: Connection) -> None:
+def _stop(process: subprocess.Popen, connection: Connection, keeper: threading.Event) -> None:
+    _signal(process, "SIGCONT")
     with contextlib.suppress(Exception):
         connection.send(("stop",))
     with contextlib.suppress(Exception):
@@ -147,6 +162,15 @@ def _stop(process: subprocess.Popen, connection: Connection) -> None:
             process.wait(_STOP_SECONDS)
     with contextlib.suppress(Exception):
         connection.close()
+    keeper.set()
+
+
+def _signal(process: subprocess.Popen, name: str) -> None:
+    """Send the signal ``name`` to ``process`` if the platform has it and the process runs."""
+    number = getattr(signal, name, None)
+    if number is not None and process.poll() is None:
+        with contextlib.suppress(OSError):
+            os.kill(process.pid, number)
 
 
 def _interrupted(R: np.ndarray, t: np.ndarray, options: SolverOptions, message: str) -> OptimizationResult:
@@ -170,6 +194,7 @@ class RefinementProcess:
         self._ready = False
         self._step = 0
         self._outstanding = False  # the last step's answer is still to come (the step was abandoned)
+        self._paused = False  # the child was stopped (SIGSTOP) when a step was interrupted
         self._sent: tuple[PoseGraph, int, int] | None = None  # the graph the child holds, its vertices and edges
         self.failure = ""
         """Why the child is not used (empty while it is)."""
@@ -198,7 +223,8 @@ class RefinementProcess:
         try:
             if self._process is None:
                 self._start()
-            if not self.settle(interrupt):
+            if not self.settle(interrupt) or interrupt.is_set():
+                self._pause()
                 return _interrupted(rotations, translations, options, "interrupted while the refinement's process "
                                     "finished its last step")
             for _ in range(2):  # a child that lost track of the graph is sent the whole of it once
@@ -218,6 +244,7 @@ class RefinementProcess:
                 if answer is None:
                     self._connection.send(("abandon", self._step))
                     self._outstanding = True
+                    self._pause()
                     return _interrupted(rotations, translations, options, "interrupted: a run became due while "
                                         "the refinement's process stepped")
                 kind, payload = answer
@@ -244,21 +271,47 @@ class RefinementProcess:
         package_root = str(Path(__file__).resolve().parents[2])
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(
             [package_root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
-        try:
-            process = subprocess.Popen(
-                [sys.executable, "-c", "import sys; from pgo_chordal.backend.refiner import serve; "
-                 "serve(int(sys.argv[1]))", str(theirs.fileno())],
-                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=env)
-        finally:
-            theirs.close()
+        started, keeper = threading.Event(), threading.Event()
+        box: dict = {}
+
+        def keep() -> None:
+            # the child's PR_SET_PDEATHSIG follows the thread that started it: this one, alive until the child ends
+            try:
+                box["process"] = subprocess.Popen(
+                    [sys.executable, "-c", _CHILD, str(theirs.fileno()), str(os.getpid())],
+                    pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=env)
+            except (OSError, subprocess.SubprocessError) as exc:
+                box["error"] = exc
+            finally:
+                theirs.close()
+                started.set()
+            keeper.wait()
+
+        threading.Thread(target=keep, name="pgo_chordal refinement keeper", daemon=True).start()
+        started.wait()
+        if "error" in box:
+            keeper.set()
+            raise box["error"]
+        process = box["process"]
         with contextlib.suppress(OSError):  # from its first import on: the child's work yields to everyone's
             os.setpriority(os.PRIO_PROCESS, process.pid, _NICE)
         self._process, self._connection = process, Connection(ours.detach())
-        self._finalizer = weakref.finalize(self, _stop, process, self._connection)
+        self._finalizer = weakref.finalize(self, _stop, process, self._connection, keeper)
+
+    def _pause(self) -> None:
+        """Stop the child while it still works (starting, or ending an abandoned step): the closure's run that
+        interrupted the step then has the cores, memory bandwidth and caches alone (nice alone leaves it sharing
+        the last two). :meth:`settle` continues it."""
+        if self._process is not None and (self._outstanding or not self._ready):
+            _signal(self._process, "SIGSTOP")
+            self._paused = True
 
     def settle(self, interrupt: threading.Event) -> bool:
         """Wait (interruptibly) until the child is ready for a step: started, the abandoned step's answer read.
         False when ``interrupt`` was set first."""
+        if self._paused:
+            _signal(self._process, "SIGCONT")
+            self._paused = False
         while not self._ready or self._outstanding:
             if interrupt.is_set():
                 return False
@@ -287,5 +340,5 @@ class RefinementProcess:
         if self._finalizer is not None:
             self._finalizer()
         self._process = self._connection = self._finalizer = None
-        self._ready = self._outstanding = False
+        self._ready = self._outstanding = self._paused = False
         self._sent = None

@@ -116,6 +116,40 @@ def test_a_step_returns_interrupted_at_once_while_the_child_is_stopped_and_the_n
         refiner.close()
 
 
+def _state(pid: int) -> str:
+    with open(f"/proc/{pid}/stat") as stat:
+        return stat.read().rsplit(")", 1)[1].split()[0]
+
+
+def test_an_interrupted_step_leaves_the_child_stopped_until_the_next_step():
+    """The closure's run that interrupted the step has the machine alone: the child is stopped where it was (not
+    only niced), and continued by the next step, which answers as this process's step."""
+    graph = synthetic_graph(5000, seed=4)
+    refiner = RefinementProcess()
+    try:
+        refiner.step(graph, graph.rotations, graph.translations, STEP, threading.Event())  # started, projected
+        for _ in range(5):  # the interrupt must come while the child steps (~0.1 s), not after its answer
+            interrupt, answer = threading.Event(), {}
+            waiting = threading.Thread(target=lambda event=interrupt, box=answer: box.update(
+                result=refiner.step(graph, graph.rotations, graph.translations, STEP, event)))
+            waiting.start()
+            while not refiner.stepping and waiting.is_alive():
+                threading.Event().wait(0.0005)
+            interrupt.set()
+            waiting.join(30)
+            if answer["result"].status == STATUS_INTERRUPTED:
+                break
+        assert answer["result"].status == STATUS_INTERRUPTED
+        assert _state(refiner.pid) == "T"  # stopped
+        threading.Event().wait(0.2)
+        assert _state(refiner.pid) == "T"
+        _same_step(refiner.step(graph, graph.rotations, graph.translations, STEP, threading.Event()),
+                   Optimizer(STEP).optimize(graph, options=STEP))
+        assert _state(refiner.pid) != "T" and not refiner.failure
+    finally:
+        refiner.close()
+
+
 def test_a_drive_refined_in_the_childs_process_equals_one_refined_in_this_one():
     messages = garage_messages()
     own, here = (feed(messages, BackendConfig(refinement_process=elsewhere), refine=True)
@@ -193,8 +227,7 @@ def test_a_dead_refinement_process_leaves_the_refinement_to_this_process():
 def _gone(pid: int) -> bool:
     """The process ended (a zombie nobody reaps counts: it runs nothing)."""
     try:
-        with open(f"/proc/{pid}/stat") as stat:
-            return stat.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+        return _state(pid) in ("Z", "X")
     except FileNotFoundError:
         return True
 
