@@ -10,10 +10,12 @@ are coalesced into one next run). Only one job runs at a time; a fatal or non-fi
 an exception in the optimiser, leaves the estimate unchanged and is counted.
 
 The refinement run (``idle_refinement``, §5.11) gives way: a loop closure that makes a run due while it
-goes interrupts it at the next phase of its iteration (:meth:`Jobs.loop_closure_accepted`), and it ends
-not applied, out of the history, counted in ``refinements_interrupted``, still due once the closure's run
-is done. So a closure waits for at most one phase of it (the whole graph's analysis, when it grew), not
-the whole step.
+goes interrupts it (:meth:`Jobs.loop_closure_accepted`), and it ends not applied, out of the history, counted
+in ``refinements_interrupted``, still due once the closure's run is done. Its step runs in its own process
+(``refinement_process``, :mod:`pgo_chordal.backend.refiner`), which the interrupt stops where it is: the
+closure's run starts at once. In this process instead (the option off, or that process failed) the step
+ends at the next phase of its iteration, so a closure waits for at most one phase of it (the whole graph's
+analysis, when it grew), not the whole step.
 
 With ``consistency_gate`` a run whose snapshot holds loop closures not yet gated follows
 :func:`pgo_chordal.core.consistency.optimize_with_gate` (§5.6); its rejections are applied with
