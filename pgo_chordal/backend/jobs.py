@@ -131,6 +131,14 @@ class Jobs:
                 and self.loop_closures_pending >= self.config.loop_closures_per_optimization):
             running.interrupt.set()
 
+    def interrupt_refinement(self) -> bool:
+        """Interrupt the refinement going on, if one is (the node shutting down); whether one was."""
+        running = self.running
+        if running is None or not running.refinement:
+            return False
+        running.interrupt.set()
+        return True
+
     def due(self, graph: PoseGraph) -> bool:
         """True when a run should start now: enough new loop closures (or a request) and none running."""
         if self.running is not None or graph.num_vertices < 2:

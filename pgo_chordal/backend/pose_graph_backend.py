@@ -150,6 +150,11 @@ class PoseGraphBackend:
     def config(self) -> BackendConfig:
         return self._config
 
+    def interrupt_refinement(self) -> bool:
+        """Interrupt the refinement run going on, if one is (it ends not applied, still due); whether one was."""
+        with self._lock:
+            return self._jobs.interrupt_refinement()
+
     def close(self) -> None:
         """End the refinement's process (``refinement_process``), if one runs; the back-end stays usable (a later
         refinement starts another)."""

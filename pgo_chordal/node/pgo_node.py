@@ -343,13 +343,15 @@ class _Worker:
             return not (self._busy or self._waiters or self._path.dirty)
 
     def stop(self) -> None:
-        """Answer the requests waiting, let a running optimisation finish, end the thread."""
+        """Answer the requests waiting, let a running optimisation finish (a refinement step is interrupted:
+        shutting down does not wait for it, the estimate stays the last applied run's), end the thread."""
         with self._wake:
             self._stopping = True
             waiters, self._waiters = self._waiters, []
             self._wake.notify_all()
         for waiter in waiters:
             waiter.finish(False, "the node is shutting down")
+        self._backend.interrupt_refinement()
         self._thread.join()
 
     def _pending(self) -> bool:

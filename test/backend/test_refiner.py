@@ -252,3 +252,27 @@ def test_the_child_ends_when_its_parent_is_killed():
     while not _gone(child):
         assert time.monotonic() < deadline, f"the refinement's process {child} outlived its parent"
         time.sleep(0.05)
+
+
+def test_the_back_end_interrupts_a_refinement_going_on_when_asked_and_nothing_else():
+    """What the node's worker asks when it stops: the refinement returns at once (its child stopped mid-step here, so
+    nothing but the interrupt can end it), not applied and still due."""
+    backend, _ = before_a_late_closure(BackendConfig())
+    assert not backend.interrupt_refinement()  # nothing running
+    refiner = backend._jobs._refiner
+    history = backend.optimization_history()
+    refinement = {}
+    worker = threading.Thread(target=lambda: refinement.update(run=backend.optimize_pending(refinement=True)))
+    worker.start()
+    while not refiner.stepping:
+        assert worker.is_alive()
+        threading.Event().wait(0.001)
+    os.kill(refiner.pid, signal.SIGSTOP)
+    try:
+        assert backend.interrupt_refinement()
+        worker.join(30)
+        assert not worker.is_alive() and refinement["run"] is None
+        assert backend.optimization_history() == history and backend.refinement_due()
+    finally:
+        os.kill(refiner.pid, signal.SIGCONT)
+    backend.close()
