@@ -220,8 +220,7 @@ class Jobs:
         if live.edge_weights_version != self._synced_weights_version or not np.array_equal(
                 live.edge_weights, mirror.edge_weights):
             differs = np.flatnonzero(live.edge_weights != mirror.edge_weights)
-            for w in np.unique(live.edge_weights[differs]):
-                mirror.set_edge_weight(differs[live.edge_weights[differs] == w], float(w))
+            mirror.set_edge_weight(differs, live.edge_weights[differs])
             self._synced_weights_version = live.edge_weights_version
 
     def run(self, job: OptimizationJob) -> OptimizationResult:
@@ -266,8 +265,7 @@ class Jobs:
     @staticmethod
     def _reset_attempt(job: OptimizationJob) -> None:
         """Undo what an attempt did to the mirror: the gate's rejections."""
-        for w in np.unique(job.candidate_weights):
-            job.graph.set_edge_weight(job.gate_candidates[job.candidate_weights == w], float(w))
+        job.graph.set_edge_weight(job.gate_candidates, job.candidate_weights)
         job.gate = None
 
     def _attempt(self, job: OptimizationJob) -> OptimizationResult:
@@ -292,11 +290,8 @@ class Jobs:
             job.gate = gated.gate
             return gated.result
         except Exception as exc:  # a worker thread must report, not die
-            return OptimizationResult(
-                status=STATUS_FATAL, message=f"optimiser raised {type(exc).__name__}: {exc}",
-                error=config.error_function, algorithm=config.solver, backend="",
-                initial_chi2=float("nan"), final_chi2=float("nan"), initial_error_chi2=float("nan"),
-                final_error_chi2=float("nan"), rotations=job.rotations, translations=job.translations)
+            return OptimizationResult.not_run(STATUS_FATAL, f"optimiser raised {type(exc).__name__}: {exc}", options,
+                                              job.rotations, job.translations)
 
     def _refined_elsewhere(self, job: OptimizationJob, options) -> OptimizationResult | None:
         """The refinement's step in its own process (:mod:`pgo_chordal.backend.refiner`), taken as this process's

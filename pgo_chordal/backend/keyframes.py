@@ -440,8 +440,7 @@ class KeyframeGraph:
             weights = np.asarray(arrays["edge_weight"], dtype=float)
             if weights.shape != (self.graph.num_edges,):
                 raise ValueError(f"{self.graph.num_edges} edges but {weights.shape} edge weights")
-            for w in np.unique(weights[weights != 1.0]):
-                self.graph.set_edge_weight(np.flatnonzero(weights == w), float(w))
+            self.graph.set_edge_weight(np.arange(weights.size), weights)
         odom_R = np.asarray(arrays["keyframe_odom_R"], dtype=float)
         odom_t = np.asarray(arrays["keyframe_odom_t"], dtype=float)
         path = np.asarray(arrays["keyframe_path_length"], dtype=float)

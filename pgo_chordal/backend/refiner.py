@@ -102,8 +102,7 @@ def _grown(graph: PoseGraph | None, delta: _Delta, R: np.ndarray, t: np.ndarray)
         graph.add_edge(int(delta.edge_i[k]), int(delta.edge_j[k]), delta.measurement_rotations[k],
                        delta.measurement_translations[k], delta.information[k], kind=int(delta.kinds[k]))
     differs = np.flatnonzero(graph.edge_weights != delta.weights)
-    for w in np.unique(delta.weights[differs]):
-        graph.set_edge_weight(differs[delta.weights[differs] == w], float(w))
+    graph.set_edge_weight(differs, delta.weights[differs])
     return graph
 
 
@@ -173,13 +172,6 @@ def _signal(process: subprocess.Popen, name: str) -> None:
             os.kill(process.pid, number)
 
 
-def _interrupted(R: np.ndarray, t: np.ndarray, options: SolverOptions, message: str) -> OptimizationResult:
-    nan = float("nan")
-    return OptimizationResult(status=STATUS_INTERRUPTED, message=message, error=options.error,
-                              algorithm=options.algorithm, backend="", initial_chi2=nan, final_chi2=nan,
-                              initial_error_chi2=nan, final_error_chi2=nan, rotations=R, translations=t)
-
-
 class RefinementProcess:
     """A child process that takes whole-graph Gauss-Newton steps of the graphs it is sent (module docstring).
 
@@ -225,8 +217,8 @@ class RefinementProcess:
                 self._start()
             if not self.settle(interrupt) or interrupt.is_set():
                 self._pause()
-                return _interrupted(rotations, translations, options, "interrupted while the refinement's process "
-                                    "finished its last step")
+                return OptimizationResult.not_run(STATUS_INTERRUPTED, "interrupted while the refinement's process "
+                                                  "finished its last step", options, rotations, translations)
             for _ in range(2):  # a child that lost track of the graph is sent the whole of it once
                 self._step += 1
                 n, m = graph.num_vertices, graph.num_edges
@@ -245,20 +237,17 @@ class RefinementProcess:
                     self._connection.send(("abandon", self._step))
                     self._outstanding = True
                     self._pause()
-                    return _interrupted(rotations, translations, options, "interrupted: a run became due while "
-                                        "the refinement's process stepped")
+                    return OptimizationResult.not_run(STATUS_INTERRUPTED, "interrupted: a run became due while the "
+                                                      "refinement's process stepped", options, rotations,
+                                                      translations)
                 kind, payload = answer
                 if kind == "result":
                     self.steps += 1
                     return payload
                 self._sent = None
                 if kind == "error":
-                    nan = float("nan")
-                    return OptimizationResult(
-                        status=STATUS_FATAL, message=f"optimiser raised {payload} (refinement's process)",
-                        error=options.error, algorithm=options.algorithm, backend="", initial_chi2=nan,
-                        final_chi2=nan, initial_error_chi2=nan, final_error_chi2=nan, rotations=rotations,
-                        translations=translations)
+                    return OptimizationResult.not_run(STATUS_FATAL, f"optimiser raised {payload} (refinement's "
+                                                      "process)", options, rotations, translations)
             raise _Broken("the child lost track of the graph sent to it whole")
         except (_Broken, OSError, EOFError, ValueError, subprocess.SubprocessError) as exc:
             self.failure = f"{type(exc).__name__}: {exc}"

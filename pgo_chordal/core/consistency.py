@@ -191,8 +191,7 @@ def optimize_with_gate(graph: PoseGraph, options: SolverOptions | None = None, c
         saved = graph.edge_weights[candidates].copy()
         graph.set_edge_weight(candidates, 0.0)
         without = optimizer.optimize(graph, rotations, translations, options=plain_options, interrupt=interrupt)
-        for w in np.unique(saved):
-            graph.set_edge_weight(candidates[saved == w], float(w))
+        graph.set_edge_weight(candidates, saved)
         stages += [plain, without]
         interrupted = [stage for stage in (plain, without) if stage.status == STATUS_INTERRUPTED]
         if interrupted:

@@ -210,15 +210,18 @@ class PoseGraph:
         self.topology_version += 1
         return k
 
-    def set_edge_weight(self, k, weight: float) -> None:
-        """Scale the information of edge(s) ``k`` (index or index array) by ``weight >= 0`` (0: disabled)."""
+    def set_edge_weight(self, k, weight) -> None:
+        """Scale the information of edge(s) ``k`` (index or index array) by ``weight >= 0`` (0: disabled): one
+        number for all, or one per index (restoring weights saved earlier)."""
         k = np.asarray(k, dtype=np.int64)
-        weight = float(weight)
-        if not (np.isfinite(weight) and weight >= 0.0):
+        weights = np.asarray(weight, dtype=float)
+        if weights.ndim and weights.shape != k.shape:
+            raise GraphError(f"{weights.size} edge weights for {k.size} edge indices")
+        if not np.all(np.isfinite(weights) & (weights >= 0.0)):
             raise GraphError(f"edge weight must be a finite number >= 0, got {weight!r}")
         if k.size and (k.min() < 0 or k.max() >= self._m):
             raise GraphError(f"edge index out of range (graph has {self._m} edges): {k.tolist()}")
-        self._weight[k] = weight
+        self._weight[k] = weights
         self.edge_weights_version += 1
 
     def set_fixed(self, vertex_id: int, fixed: bool = True) -> None:

@@ -181,6 +181,16 @@ class OptimizationResult:
     damped_iterations: list[int] = field(default_factory=list)
     """The Gauss-Newton iterations redone as LM ones (``SolverOptions.damped_fallback``)."""
 
+    @classmethod
+    def not_run(cls, status: str, message: str, options: SolverOptions, rotations: np.ndarray,
+                translations: np.ndarray) -> OptimizationResult:
+        """A result with no iteration and no chi2 (NaN), the estimate given: what a caller reports when the solver
+        raised, or a step elsewhere was interrupted."""
+        nan = float("nan")
+        return cls(status=status, message=message, error=options.error, algorithm=options.algorithm, backend="",
+                   initial_chi2=nan, final_chi2=nan, initial_error_chi2=nan, final_error_chi2=nan,
+                   rotations=rotations, translations=translations)
+
     @property
     def num_iterations(self) -> int:
         return len(self.iterations)

@@ -302,7 +302,10 @@ def test_edge_weight_bookkeeping():
     copy = g.copy()
     g.set_edge_weight(3, 1.0)
     assert copy.edge_weights[3] == 0.0 and copy.edge_weights[5] == 0.5 and g.edge_weights[3] == 1.0
-    for bad_k, bad_w in [(19, 1.0), (-1, 1.0), (2, -0.5), (2, float("nan")), (2, float("inf"))]:
+    g.set_edge_weight(np.array([7, 8, 9]), np.array([0.25, 0.0, 2.0]))  # one weight per index
+    np.testing.assert_array_equal(g.edge_weights[7:10], [0.25, 0.0, 2.0])
+    for bad_k, bad_w in [(19, 1.0), (-1, 1.0), (2, -0.5), (2, float("nan")), (2, float("inf")),
+                         (np.array([2, 4]), np.array([1.0, -1.0])), (np.array([2, 4]), np.array([1.0, 1.0, 1.0]))]:
         with pytest.raises(GraphError):
             g.set_edge_weight(bad_k, bad_w)
     arrays = PoseGraph.from_arrays(g.ids, g.rotations, g.translations, g.fixed, g.ids[g.edge_i], g.ids[g.edge_j],
