@@ -126,6 +126,10 @@ pgo_chordal:
     # A vertex next to the optimised region joins it while moving it alone would lower the chi2 by more than
     # this times the whole graph's chi2.
     incremental_tolerance: 1.0e-07
+    # With idle_refinement: the tolerance of the first loop closure's run after a refinement (or any whole-graph
+    # run), ten times tighter for each run after it down to incremental_tolerance: what such a run leaves is what
+    # the refinement's step removes (docs/design.md §5.11). 0: incremental_tolerance for every run.
+    incremental_loose_tolerance: 1.0e-05
     # After a local run, once nothing else is due, one whole-graph Gauss-Newton step: local runs leave the estimate
     # ~5e-4 of the chi2 above the batch optimum, a smooth deformation of the whole map that one step removes
     # (docs/design.md §5.11). A loop closure arriving during it interrupts it; it runs again after the closure's run.

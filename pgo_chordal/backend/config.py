@@ -161,6 +161,11 @@ class BackendConfig:
         LocalOptions.relative_tolerance, "A vertex next to the optimised region joins it while moving it "
         "alone would lower the chi2 by more than this times the whole graph's chi2.", group=_SOLVER, above=0,
         maximum=1)
+    incremental_loose_tolerance: float = setting(
+        1e-5, "With idle_refinement: the incremental tolerance of the first loop closure's run after a refinement "
+        "(or any whole-graph run), ten times tighter for each run after it down to incremental_tolerance. What such "
+        "a run leaves is what the refinement's step removes; 0: incremental_tolerance for every run.", group=_SOLVER,
+        minimum=0, maximum=1)
     idle_refinement: bool = setting(
         True, "After a local run, once nothing else is due, one whole-graph Gauss-Newton step (a refinement run): "
         "local runs leave the estimate ~5e-4 of the chi2 above the batch optimum, a smooth deformation of the "
@@ -208,7 +213,8 @@ class BackendConfig:
                              robust_delta=self.robust_delta or None)
 
     def local_options(self) -> LocalOptions:
-        return LocalOptions(relative_tolerance=self.incremental_tolerance)
+        loose = self.incremental_loose_tolerance if self.idle_refinement and self.incremental_loose_tolerance else None
+        return LocalOptions(relative_tolerance=self.incremental_tolerance, loose_tolerance=loose)
 
     def gate_options(self) -> GateOptions:
         return GateOptions(robust_kernel=self.robust_kernel, robust_delta=self.robust_delta or None,

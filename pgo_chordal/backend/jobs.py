@@ -381,10 +381,12 @@ class Jobs:
     def _local_record(self) -> dict:
         """What the run optimised: the whole graph, or a region of it (incremental)."""
         if not isinstance(self._optimizer, IncrementalOptimizer):
-            return {"local": False, "active_vertices": None, "local_rounds": 0, "whole_because": "incremental is off"}
+            return {"local": False, "active_vertices": None, "local_rounds": 0, "local_tolerance": None,
+                    "whole_because": "incremental is off"}
         last = self._optimizer.last
         return {"local": not last.full, "active_vertices": None if last.full else last.active_vertices,
-                "local_rounds": last.rounds, "whole_because": last.why if last.full else ""}
+                "local_rounds": last.rounds, "local_tolerance": None if last.full else last.tolerance,
+                "whole_because": last.why if last.full else ""}
 
     def _isolate(self, edges: np.ndarray, graph: PoseGraph) -> None:
         """After a usable retry: disable the edges it ran without (live graph) and count them; a loop closure among

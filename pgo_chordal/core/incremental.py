@@ -16,7 +16,7 @@ optimises a region around the change, the rest held, instead of the whole graph:
    chi2 by less than the boundary test's tolerance (step 3).
 3. **Boundary test.** The Gauss-Newton decrement of each boundary vertex over *all* its edges
    (:meth:`~pgo_chordal.core.solver.Optimizer.vertex_decrements`: the chi2 it would give up moving alone).
-   Vertices above :attr:`LocalOptions.relative_tolerance` times the whole graph's chi2 join the region with
+   Vertices above the tolerance (:meth:`LocalOptions.tolerance`) times the whole graph's chi2 join the region with
    their neighbours as far again as the region reached, and 2-3 repeat; none above after the converged
    solve: done. Boundary vertices left above :attr:`LocalOptions.carry_fraction` of the tolerance seed the
    next run.
@@ -77,6 +77,18 @@ class LocalOptions:
     carry_fraction: float = 0.1
     """Boundary vertices left with a decrement above this fraction of the tolerance are seeds of the next run too, so
     what each run leaves behind does not add up over many runs."""
+    loose_tolerance: float | None = None
+    """The tolerance (in place of :attr:`relative_tolerance`) of the first change's run after a whole-graph run,
+    tightened tenfold for each change after it down to :attr:`relative_tolerance`. For a caller that follows local
+    runs with a whole-graph step (the back-end's refinement, docs/design.md §5.11): what a loose run leaves is a
+    smooth deformation of the map that step removes, and changes with no such step between them do not pile it up.
+    None: :attr:`relative_tolerance` for every run."""
+
+    def tolerance(self, changes: int) -> float:
+        """The relative tolerance of the run of the ``changes``-th change (0: the first) after a whole-graph run."""
+        if self.loose_tolerance is None:
+            return self.relative_tolerance
+        return max(self.relative_tolerance, self.loose_tolerance * 10.0 ** -changes)
 
 
 def adjacency(num_vertices: int, edge_i: np.ndarray, edge_j: np.ndarray) -> sp.csr_matrix:
@@ -157,6 +169,8 @@ class LocalRun:
     why: str = ""
     rounds: int = 0
     active_vertices: int = 0
+    tolerance: float = 0.0
+    """The relative tolerance of a local run's boundary test (:meth:`LocalOptions.tolerance`)."""
 
 
 @dataclass
@@ -212,6 +226,7 @@ class IncrementalOptimizer:
         self._memo: _Chi2Memo | None = None
         self._kernel_memo: _KernelMemo | None = None
         self._links: tuple[PoseGraph, int, sp.csr_matrix] | None = None  # graph, its edges then, their adjacency
+        self._changes = 0  # changes (calls of changed with seeds) since the last whole-graph run
         self.last = LocalRun()
 
     @property
@@ -221,6 +236,8 @@ class IncrementalOptimizer:
     def changed(self, seeds: np.ndarray | None) -> None:
         """The vertices whose edges changed since the estimate was last at the optimum (``None``: unknown)."""
         self._seeds = None if seeds is None else np.unique(np.asarray(seeds, dtype=np.int64))
+        if seeds is not None:
+            self._changes += 1
 
     def robust_weights(self, graph: PoseGraph, rotations, translations, *, options=None) -> np.ndarray:
         """The whole graph's IRLS weights, from the kernel's edges only (a few percent of a drive's: the loop
@@ -306,9 +323,10 @@ class IncrementalOptimizer:
         while radius > self.local.hops and np.count_nonzero(active) > self.local.full_fraction * n:
             radius = max(self.local.hops, radius // 2)
             active = grow(links, seeded, radius)
-        run = LocalRun(full=False)
+        # every stage of one change's run (the gate's) with the same tolerance
+        run = LocalRun(full=False, tolerance=self.local.tolerance(max(self._changes - 1, 0)))
         start = self._start_chi2(graph, R, t, opts, info12)
-        tolerance = self.local.relative_tolerance * start[1]
+        tolerance = run.tolerance * start[1]
         probe = replace(opts, max_iterations=1)
         iterations, backend, status, message = [], "", STATUS_CONVERGED, ""
         carried = np.zeros(0, dtype=np.int64)
@@ -418,6 +436,7 @@ class IncrementalOptimizer:
         self.last = LocalRun(full=True, why=why, rounds=rounds)
         self._memo = None
         if result.status != STATUS_FATAL and np.isfinite(result.final_error_chi2):
+            self._changes = 0
             self._remember(graph, result.rotations, result.translations, opts,
                            (result.final_chi2, result.final_error_chi2), 0)
 
