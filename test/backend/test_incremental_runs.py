@@ -74,6 +74,28 @@ def test_the_refinement_after_each_local_run_returns_the_estimate_to_the_optimum
     assert len(with_refinements) == len(backends()[1][True].optimization_history()) - 1
 
 
+def test_a_closures_run_after_a_refinement_is_loose_and_tightens_until_the_next_one():
+    """``incremental_loose_tolerance``: the first closure's run after a whole-graph run has it, each run after it a
+    tenth of the one before, down to ``incremental_tolerance``; without ``idle_refinement`` every run has that."""
+    config = BackendConfig()
+    run = drive("garage")
+    messages = arrivals(run, odometry(run), loop_closures(run))
+    refined = feed(messages, config, refine=True).optimization_history()[:-1]
+    after = [r for before, r in zip(refined, refined[1:]) if before["refinement"] and r["local"]]
+    assert after and all(r["local_tolerance"] == config.incremental_loose_tolerance for r in after)
+    # fed without the refinement runs: each local run since the last whole-graph one ten times tighter
+    since_whole, seen = 0, set()
+    for r in backends()[1][True].optimization_history()[:-1]:
+        if r["local"]:
+            expected = max(config.incremental_tolerance, config.incremental_loose_tolerance * 10.0 ** -since_whole)
+            assert r["local_tolerance"] == pytest.approx(expected, rel=1e-12)
+            seen.add(r["local_tolerance"])
+        since_whole = 0 if not r["local"] else since_whole + 1
+    assert config.incremental_tolerance in seen
+    without = feed(messages, BackendConfig(idle_refinement=False)).optimization_history()[:-1]
+    assert {r["local_tolerance"] for r in without if r["local"]} == {config.incremental_tolerance}
+
+
 def test_a_loop_closure_interrupts_the_refinement_which_runs_again_after_the_closures_run(monkeypatch):
     """A loop closure accepted while the refinement runs stops it at its next phase (docs/design.md §5.11): nothing
     applied, published or recorded but the count, the closure's run next (with the sequence number the refinement

@@ -4,11 +4,13 @@ By property: the region's growth is a breadth-first search limited in depth (aga
 paths); the boundary test's decrement is the one-coordinate Newton decrement of the cost (against finite
 differences of the chi2 along the solver's own retraction) and vanishes at the optimum; a run without seeds
 is the whole graph's; a drive of loop closures optimised incrementally stays at the batch optimum of every
-graph along it, while most runs solve a part of the graph.
+graph along it, while most runs solve a part of the graph; the loose tolerance after a whole-graph run solves
+less, and the whole-graph step after each run returns to the optimum.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from functools import cache
 
 import numpy as np
@@ -17,7 +19,7 @@ from scipy.sparse.csgraph import shortest_path
 
 from pgo_chordal.core import chordal_error, se3
 from pgo_chordal.core.graph import EDGE_KIND_LOOP_CLOSURE, PoseGraph
-from pgo_chordal.core.incremental import IncrementalOptimizer, adjacency, extend_adjacency, grow
+from pgo_chordal.core.incremental import IncrementalOptimizer, LocalOptions, adjacency, extend_adjacency, grow
 from pgo_chordal.core.solver import Optimizer, SolverOptions
 
 OPTIONS = SolverOptions(error="chordal", max_iterations=30, relative_chi2_tolerance=1e-12)
@@ -159,6 +161,64 @@ def test_loop_closures_optimised_incrementally_stay_near_the_batch_optimum_solvi
     # measured: largest gap 1.1e-4 (relative_tolerance 1e-7), 0.73 of the vertices whole-graph runs would solve
     assert np.all(gaps > -1e-9) and gaps.max() < 1e-3
     assert sum(solved) < 0.85 * sum(sizes)
+
+
+def test_the_tolerance_is_loose_after_a_whole_graph_run_and_ten_times_tighter_for_each_change_after_it():
+    local = LocalOptions(relative_tolerance=1e-7, loose_tolerance=1e-5)
+    assert [local.tolerance(k) for k in range(4)] == pytest.approx([1e-5, 1e-6, 1e-7, 1e-7], rel=1e-12)
+    assert LocalOptions(relative_tolerance=1e-7).tolerance(0) == 1e-7
+    incremental = IncrementalOptimizer(OPTIONS, local)
+    step = replace(OPTIONS, max_iterations=1)
+    since_whole, tolerances, second_stages = 0, [], 0
+    for k, (result, grown, last) in enumerate(replay_incrementally(drive_graph(), incremental)):
+        if k == 40:
+            break
+        if not last.full:
+            assert last.tolerance == local.tolerance(since_whole)
+            tolerances.append(last.tolerance)
+            # a second stage of the same change (the gate's): the same tolerance, unless it became a whole-graph run
+            again = incremental.optimize(grown, result.rotations, result.translations)
+            if not incremental.last.full:
+                assert incremental.last.tolerance == last.tolerance
+                second_stages += 1
+            grown.set_poses(again.rotations, again.translations)
+        since_whole = 0 if incremental.last.full else since_whole + 1
+        if k % 4 == 3:  # a refinement step: the next change's run is loose again
+            incremental.changed(None)
+            refined = incremental.optimize(grown, options=step)
+            grown.set_poses(refined.rotations, refined.translations)
+            since_whole = 0
+    assert set(np.round(np.log10(tolerances)).astype(int)) == {-5, -6, -7} and second_stages > 5
+
+
+def refined_replay(loose: float | None) -> tuple[int, np.ndarray]:
+    """What the back-end does with ``idle_refinement``: a whole-graph Gauss-Newton step after each local run. The
+    vertices the local runs solved, and every tenth closure's gap to the batch optimum after its run and after its
+    step (relative, in the optimised error's chi2)."""
+    incremental = IncrementalOptimizer(OPTIONS, LocalOptions(loose_tolerance=loose))
+    batch = Optimizer(OPTIONS)
+    step = replace(OPTIONS, max_iterations=1)
+    solved, gaps = 0, []
+    for k, (result, grown, last) in enumerate(replay_incrementally(drive_graph(), incremental)):
+        solved += grown.num_vertices if last.full else last.active_vertices
+        incremental.changed(None)
+        refined = incremental.optimize(grown, options=step)
+        grown.set_poses(refined.rotations, refined.translations)
+        if k % 10 == 0:
+            optimum = batch.optimize(grown).final_error_chi2
+            gaps.append((result.final_error_chi2 / optimum - 1.0, refined.final_error_chi2 / optimum - 1.0))
+    return solved, np.array(gaps)
+
+
+def test_loose_runs_each_followed_by_a_refinement_step_solve_less_and_the_step_returns_to_the_optimum():
+    tight, tight_gaps = refined_replay(None)
+    loose, loose_gaps = refined_replay(1e-5)
+    print(f"vertices solved {loose} loose / {tight} tight; largest gap after the run / its step: loose "
+          f"{loose_gaps[:, 0].max():.2e} / {loose_gaps[:, 1].max():.2e}, tight {tight_gaps[:, 0].max():.2e} / "
+          f"{tight_gaps[:, 1].max():.2e}")
+    # measured: 12 377 against 56 105 vertices; after the step at most 1.0e-7 (loose) and 1.6e-10 (tight)
+    assert loose < 0.7 * tight
+    assert loose_gaps[:, 1].max() < 1e-6 and tight_gaps[:, 1].max() < 1e-6
 
 
 def test_a_run_starts_from_the_whole_graphs_chi2_after_any_change_between_runs(rng):
