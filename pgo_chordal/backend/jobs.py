@@ -126,13 +126,12 @@ class Jobs:
         self.loop_closures_pending += 1
         if arrival is not None:
             self._arrivals.append(arrival)
-        running = self.running
-        if (running is not None and running.refinement
-                and self.loop_closures_pending >= self.config.loop_closures_per_optimization):
-            running.interrupt.set()
+        if self.loop_closures_pending >= self.config.loop_closures_per_optimization:
+            self.interrupt_refinement()
 
     def interrupt_refinement(self) -> bool:
-        """Interrupt the refinement going on, if one is (the node shutting down); whether one was."""
+        """Interrupt the refinement going on, if one is (a run became due, the node shutting down); whether one
+        was."""
         running = self.running
         if running is None or not running.refinement:
             return False

@@ -227,6 +227,7 @@ class IncrementalOptimizer:
         self._kernel_memo: _KernelMemo | None = None
         self._links: tuple[PoseGraph, int, sp.csr_matrix] | None = None  # graph, its edges then, their adjacency
         self._changes = 0  # changes (calls of changed with seeds) since the last whole-graph run
+        self._tolerance = self.local.tolerance(0)  # the relative tolerance of the runs of the last change
         self.last = LocalRun()
 
     @property
@@ -237,6 +238,8 @@ class IncrementalOptimizer:
         """The vertices whose edges changed since the estimate was last at the optimum (``None``: unknown)."""
         self._seeds = None if seeds is None else np.unique(np.asarray(seeds, dtype=np.int64))
         if seeds is not None:
+            # every run of one change (the gate's stages) with the same tolerance
+            self._tolerance = self.local.tolerance(self._changes)
             self._changes += 1
 
     def robust_weights(self, graph: PoseGraph, rotations, translations, *, options=None) -> np.ndarray:
@@ -323,8 +326,7 @@ class IncrementalOptimizer:
         while radius > self.local.hops and np.count_nonzero(active) > self.local.full_fraction * n:
             radius = max(self.local.hops, radius // 2)
             active = grow(links, seeded, radius)
-        # every stage of one change's run (the gate's) with the same tolerance
-        run = LocalRun(full=False, tolerance=self.local.tolerance(max(self._changes - 1, 0)))
+        run = LocalRun(full=False, tolerance=self._tolerance)
         start = self._start_chi2(graph, R, t, opts, info12)
         tolerance = run.tolerance * start[1]
         probe = replace(opts, max_iterations=1)
