@@ -20,7 +20,10 @@ The bag is what a front-end would have published for the graph (topics and frame
 * an MCAP metadata record ``pgo_chordal.node_parameters`` (:data:`NODE_PARAMETERS_RECORD`) holds the
   node parameters under which the node solves the file's problem: the message covariances are the
   edges' information (``odometry_covariance_source: message``) and every vertex is a keyframe
-  (``keyframe_interval_s`` half the vertex period, the distance and angle thresholds off).
+  (``keyframe_interval_s`` half the vertex period, the distance and angle thresholds off), and no odometry step
+  is a discontinuity (``odometry_max_speed_m_s`` and ``odometry_max_angular_speed_rad_s`` 0): the file's
+  odometry edges are measurements, not a front-end's glitches, whatever speed the vertex rate gives them
+  (sphere2500 at 10 vertices/s has steps the node's defaults reject as spikes).
   ``pgo-chordal replay`` passes them to the node (a ``-p`` of its own wins).
 
 The vertex estimates of ``IN.g2o`` other than the first are not used: the bag's odometry
@@ -57,9 +60,10 @@ NODE_PARAMETERS_RECORD = "pgo_chordal.node_parameters"
 
 def node_parameters(rate_hz: float) -> dict[str, str]:
     """The node parameters under which the node's graph is the file's (module docstring): the message
-    covariances as they are (no floor, no ceiling but a far one), every vertex a keyframe."""
+    covariances as they are (no floor, no ceiling but a far one), every vertex a keyframe, every step taken."""
     return {"odometry_covariance_source": "message", "keyframe_interval_s": repr(0.5 / rate_hz),
             "keyframe_distance_m": "0.0", "keyframe_angle_rad": "0.0",
+            "odometry_max_speed_m_s": "0.0", "odometry_max_angular_speed_rad_s": "0.0",
             "odometry_message_floor_sigma_translation_m": repr(FLOOR_SIGMA),
             "odometry_message_floor_sigma_rotation_rad": repr(FLOOR_SIGMA),
             "odometry_bridge_sigma_translation_m": "1000000.0", "odometry_bridge_sigma_rotation_rad": "1000000.0"}

@@ -15,7 +15,7 @@ from scipy.stats import chi2
 from msg_adapters.bag import BagWriter, bag_topics, deserialize, read_bag
 from msg_adapters.loop_closure import parse_loop_closure
 from msg_adapters.odometry import odometry_to_pose
-from pgo_chordal.cli.g2o_to_bag import g2o_to_bag, invert_measurements
+from pgo_chordal.cli.g2o_to_bag import g2o_to_bag, invert_measurements, node_parameters
 from pgo_chordal.cli.make_bag import SAMPLE_BAGS, write_run_bag
 from pgo_chordal.core import se3
 from pgo_chordal.core.errors import PgoError
@@ -382,6 +382,46 @@ def test_g2o_to_bag_round_trip_tiny_grid(tmp_path):
         np.testing.assert_allclose(t, Zt, atol=1e-9)
         np.testing.assert_allclose(info, Z_info, rtol=1e-9, atol=1e-9 * np.abs(Z_info).max())
     assert remaining == []
+
+
+def test_a_g2o_bag_is_taken_whole_under_its_node_parameters_whatever_the_speed_of_its_steps(tmp_path):
+    """sphere2500 (a file we did not make) at 10 vertices/s has odometry steps the node's defaults take for
+    discontinuities; under the bag's node parameters every message is taken, every vertex is a keyframe and
+    the back-end ends at the file's chordal optimum."""
+    from pgo_chordal.backend import BackendConfig, PoseGraphBackend
+    from pgo_chordal.backend.parameters import from_values
+    from pgo_chordal.core.solver import Optimizer, SolverOptions
+
+    graph = read_g2o(dataset_path("sphere2500"))
+    rate = 10.0
+    bag = tmp_path / "sphere.mcap"
+    g2o_to_bag(graph, bag, rate_hz=rate)
+    odometry, closures = [], []
+    for message in read_bag(bag):
+        if message.topic == "/odom":
+            odometry.append(odometry_to_pose(deserialize(message))[0])
+        elif message.topic == "/loop_closure":
+            closures.append(parse_loop_closure(deserialize(message))[0])
+    assert len(odometry) == graph.num_vertices and len(closures) == graph.num_edges - graph.num_vertices + 1
+
+    def taken(config: BackendConfig) -> dict:
+        backend = PoseGraphBackend(config)
+        for sample in odometry:
+            backend.add_odometry(sample.stamp_ns, sample.rotation, sample.translation, sample.covariance_standard)
+        for closure in closures:
+            backend.add_loop_closure(closure.stamp_i_ns, closure.stamp_j_ns, closure.rotation, closure.translation,
+                                     closure.covariance_standard)
+        backend.optimize_pending(force=True)
+        return backend.statistics(), backend.graph_copy()
+
+    defaults, _ = taken(BackendConfig())
+    assert defaults["odometry_rejected"] > 0  # what the bag's parameters are for
+    stats, ours = taken(from_values(BackendConfig, node_parameters(rate)))
+    assert stats["odometry_rejected"] == 0 and stats["loop_closures_rejected"] == 0
+    assert stats["keyframes"] == graph.num_vertices and stats["odometry_segments"] == 1
+    options = SolverOptions(error="chordal", relative_chi2_tolerance=1e-12, max_iterations=50)
+    file_optimum = Optimizer(options).optimize(graph).final_error_chi2
+    assert Optimizer(options).optimize(ours).final_error_chi2 == pytest.approx(file_optimum, rel=1e-6)
 
 
 def test_g2o_to_bag_needs_the_odometry_chain(tmp_path):
