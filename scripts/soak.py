@@ -129,6 +129,8 @@ class NodeMonitor:
                       "status": values.get("status", ""), "latency_ms": latencies,
                       "final_chi2": float(values.get("final_chi2", "nan")), "local": values.get("local", ""),
                       "active_vertices": values.get("active_vertices", ""),
+                      "local_rounds": values.get("local_rounds", ""),
+                      "local_tolerance": values.get("local_tolerance", ""),
                       "refinement": values.get("refinement", "") == "True"}
             with self._lock:
                 self.optimizations.append(record)

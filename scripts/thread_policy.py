@@ -6,9 +6,17 @@ at MKL's default and at 0); the default, threads chosen by the load at each PARD
 (:mod:`pgo_chordal.core.threads`, at most two); and GTSAM's Gauss-Newton (``iterate()``, median of 10, from
 the file's estimate, as ``pgo-chordal bench`` times it). The fixed settings run with
 ``PGO_ADAPTIVE_THREADS=0``. Each in a fresh process; the load is a Python busy loop started half a second
-before. docs/performance.md, "Threads on a shared CPU", tables the outcome.
+before. ``--repeats K`` runs the settings of a row K times, interleaved (one process of each setting, then
+the next round), and prints each cell's median over the K processes with their range.
 
-    python scripts/thread_policy.py [--datasets DIR] [NAME ...]
+With ``--paired K`` the settings but ``KMP_BLOCKTIME`` (read once, when MKL starts) run in one process per
+dataset and condition instead, with GTSAM, in K rounds of a block each (a fresh optimizer per block, so
+each block's PARDISO analysis chooses its threads; its first iteration, the analysis's, left out): a node
+is one long-lived process, and beside the load what the host does to a process (here one thread's iteration
+is 9 or 17 ms from one process to the next, on either core) is then the same for every setting.
+docs/performance.md, "Threads on a shared CPU", tables the outcome.
+
+    python scripts/thread_policy.py [--datasets DIR] [--repeats K | --paired K] [NAME ...]
 """
 
 from __future__ import annotations
@@ -16,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -56,6 +65,45 @@ r = run_worker({"solver": "gtsam-gn", "path": sys.argv[1], "mode": "periter", "r
 print(json.dumps(1e3 * statistics.median(r["repeats"][0])))
 """
 
+PAIRED = {"1 thread": (1, "0"), "2 threads": (2, "0"), "by the load (default)": (2, "1")}  # threads, adaptive
+PAIRED_RUN = """
+import json, os, statistics, sys
+from pgo_chordal.bench.workers import run_worker
+from pgo_chordal.core.initialization import chordal_initialization
+from pgo_chordal.core.linear_solver import set_mkl_threads
+from pgo_chordal.core.solver import Optimizer, SolverOptions, keep_freed_memory
+from pgo_chordal.io.g2o import read_g2o
+settings = json.loads(sys.argv[3])
+keep_freed_memory()
+graph = read_g2o(sys.argv[1])
+R0, t0 = chordal_initialization(graph)
+options = SolverOptions(error="chordal", max_iterations=10, relative_chi2_tolerance=0, step_tolerance=0)
+seconds = {label: [] for label in [*settings, "GTSAM GN"]}
+for _ in range(int(sys.argv[2])):
+    for label, (threads, adaptive) in settings.items():
+        os.environ["PGO_ADAPTIVE_THREADS"] = adaptive
+        set_mkl_threads(threads)
+        seconds[label] += Optimizer(options).optimize(graph, R0, t0).seconds_per_iteration[1:]
+    gtsam = run_worker({"solver": "gtsam-gn", "path": sys.argv[1], "mode": "periter", "repeats": 1, "iterations": 10})
+    seconds["GTSAM GN"] += gtsam["repeats"][0]
+print(json.dumps({label: 1e3 * statistics.median(s) for label, s in seconds.items()}))
+"""
+
+
+def paired_ms(path: Path, blocks: int, load: bool) -> dict[str, float]:
+    """The median iteration of each of :data:`PAIRED`'s settings and GTSAM's, alternated in one process."""
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load else None
+    try:
+        time.sleep(0.5 if load else 0.0)
+        env = {k: v for k, v in os.environ.items() if k not in ("KMP_BLOCKTIME", "PGO_ADAPTIVE_THREADS")}
+        done = subprocess.run([sys.executable, "-c", PAIRED_RUN, str(path), str(blocks), json.dumps(PAIRED)],
+                              env=env, capture_output=True, text=True, cwd=REPO, check=True)
+        return json.loads(done.stdout.strip().splitlines()[-1])
+    finally:
+        if hog is not None:
+            hog.kill()
+            hog.wait()
+
 
 def iteration_ms(path: Path, threads: int, extra: dict, load: bool) -> float:
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load else None
@@ -77,16 +125,40 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("names", nargs="*", default=["sphere2500", "parking-garage", "torus3D"])
     parser.add_argument("--datasets", type=Path, default=Path(os.environ.get("PGO_DATASETS", REPO.parent / "shared"
                                                                                             / "datasets")))
+    parser.add_argument("--repeats", type=int, default=1, help="processes per setting and row (default 1)")
+    parser.add_argument("--paired", type=int, default=0, metavar="K",
+                        help="the settings alternated in one process, K blocks each (module docstring)")
     args = parser.parse_args(argv)
+    if args.paired > 0:
+        labels = [*PAIRED, "GTSAM GN"]
+        print("| dataset | condition | " + " | ".join(labels) + " | default / 1 thread | default / GTSAM GN |")
+        print("| --- | --- | " + " | ".join("---" for _ in labels) + " | --- | --- |")
+        for name in args.names:
+            for load in (False, True):
+                ms = paired_ms(args.datasets / f"{name}.g2o", args.paired, load)
+                default = ms["by the load (default)"]
+                print(f"| {name} | {'one CPU-bound process beside' if load else 'quiet'} | "
+                      + " | ".join(f"{ms[k]:.1f} ms" for k in labels)
+                      + f" | {default / ms['1 thread']:.2f} | {default / ms['GTSAM GN']:.2f}x |", flush=True)
+        return 0
     print("| dataset | condition | " + " | ".join(SETTINGS) + " |")
     print("| --- | --- | " + " | ".join("---" for _ in SETTINGS) + " |")
     for name in args.names:
         for load in (False, True):
-            cells = [f"{iteration_ms(args.datasets / f'{name}.g2o', n, extra, load):.1f} ms"
-                     for n, extra in SETTINGS.values()]
+            path = args.datasets / f"{name}.g2o"
+            rounds = [[iteration_ms(path, n, extra, load) for n, extra in SETTINGS.values()]
+                      for _ in range(max(1, args.repeats))]
+            cells = [cell([r[k] for r in rounds]) for k in range(len(SETTINGS))]
             print(f"| {name} | {'one CPU-bound process beside' if load else 'quiet'} | " + " | ".join(cells) + " |",
                   flush=True)
     return 0
+
+
+def cell(ms: list[float]) -> str:
+    """The median of the processes' figures, with their range when there are several."""
+    if len(ms) == 1:
+        return f"{ms[0]:.1f} ms"
+    return f"{statistics.median(ms):.1f} ms ({min(ms):.1f}-{max(ms):.1f})"
 
 
 if __name__ == "__main__":
