@@ -133,8 +133,9 @@ class BackendConfig:
     loop_closures_per_optimization: int = setting(
         1, "Accepted loop closures that make an optimisation due.", group=_L, minimum=1)
     loop_closure_hold_max_count: int = setting(
-        1000, "Loop closures with a stamp ahead of the newest odometry are held, at most this many, and matched "
-        "when the odometry reaches their stamps; when full, the one furthest ahead is rejected (hold_overflow). "
+        20000, "Loop closures with a stamp ahead of the newest odometry are held, at most this many (about 1 kB "
+        "each), and matched when the odometry reaches their stamps; when full, the one furthest ahead is rejected "
+        "(hold_overflow). "
         "0: not held (rejected as unmatched_stamp_i / unmatched_stamp_j).", group=_L, minimum=0)
     loop_closure_hold_max_s: float = setting(
         300.0, "A loop closure is held for at most this much odometry [s, odometry stamps]: one further ahead of the "

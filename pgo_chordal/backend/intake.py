@@ -14,7 +14,9 @@ odometry stamps, not the clock: the result does not depend on the pace. (As the 
 advances, a closure held within the bound is placed once the odometry has advanced that far; while
 no odometry comes, the held ones wait, bounded in number; ``PoseGraphBackend.flush_held_loop_closures``
 places them against the odometry there is.) Closures reached by one odometry sample are placed in
-stamp order.
+stamp order. The held ones are kept in that order, so holding one, the duplicate test against them and
+the odometry's look for those it reached cost a binary search each, not a pass over all of them: a burst
+of a few thousand closures taken before their odometry (a bag replayed unpaced) is held whole.
 
 **Duplicates.** A loop closure with the stamps and the measurement (rotation, translation and
 covariance, to 1e-9 relative) of one taken before -- an edge, or held -- is merged into it: counted
@@ -27,6 +29,7 @@ recognises the same duplicates.
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,6 +63,15 @@ class HeldLoopClosure:
         return _same(self.R, self.t, self.covariance, R, t, covariance)
 
 
+def _latest(h: HeldLoopClosure) -> int:
+    return h.latest_ns
+
+
+def _stamp_order(h: HeldLoopClosure) -> tuple[int, int]:
+    """The order the held closures are kept and placed in: latest stamp, then earliest."""
+    return h.latest_ns, min(h.stamp_i, h.stamp_j)
+
+
 def _same(R1, t1, cov1, R2, t2, cov2) -> bool:
     if (cov1 is None) != (cov2 is None):
         return False
@@ -76,7 +88,7 @@ class LoopClosureIntake:
 
     def __init__(self, config: BackendConfig) -> None:
         self.config = config
-        self.held: list[HeldLoopClosure] = []
+        self.held: list[HeldLoopClosure] = []  # in _stamp_order, in arrival order among equals
         self._taken: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]] = {}
 
     # ---------------------------------------------------------------- duplicates
@@ -85,8 +97,13 @@ class LoopClosureIntake:
         for R0, t0, cov0 in self._taken.get((stamp_i, stamp_j), ()):
             if _same(R0, t0, cov0, R, t, covariance):
                 return "an edge"
-        if any(h.stamp_i == stamp_i and h.stamp_j == stamp_j and h.same_as(R, t, covariance) for h in self.held):
-            return "a held loop closure"
+        latest = max(stamp_i, stamp_j)
+        k = bisect.bisect_left(self.held, latest, key=_latest)
+        while k < len(self.held) and self.held[k].latest_ns == latest:
+            h = self.held[k]
+            if h.stamp_i == stamp_i and h.stamp_j == stamp_j and h.same_as(R, t, covariance):
+                return "a held loop closure"
+            k += 1
         return None
 
     def remember(self, stamp_i: int, stamp_j: int, R, t, covariance) -> None:
@@ -114,14 +131,12 @@ class LoopClosureIntake:
                            f"more than loop_closure_hold_max_s ({self.config.loop_closure_hold_max_s} s)"), []
         evicted = []
         if len(self.held) >= self.config.loop_closure_hold_max_count:
-            furthest = max(self.held, key=lambda h: h.latest_ns)
-            if closure.latest_ns >= furthest.latest_ns:
+            if closure.latest_ns >= self.held[-1].latest_ns:
                 return Outcome(False, Reason.HOLD_OVERFLOW,
                                f"{len(self.held)} loop closures held already (loop_closure_hold_max_count) and this "
                                f"one is the furthest ahead"), []
-            self.held.remove(furthest)
-            evicted.append(furthest)
-        self.held.append(closure)
+            evicted.append(self.held.pop())
+        bisect.insort_right(self.held, closure, key=_stamp_order)
         ahead = "no odometry yet" if lead is None else f"{lead * 1e-9:.3f} s ahead of the newest odometry"
         return Outcome(True, detail=f"held: t {stamp_text(closure.latest_ns)} is {ahead}", held=True), evicted
 
@@ -129,21 +144,17 @@ class LoopClosureIntake:
         """Remove and return ``(placeable, expired)``: the held closures the odometry (newest sample
         ``newest_ns``) has reached, in stamp order, and those further ahead than ``loop_closure_hold_max_s``
         (held before any odometry)."""
-        placeable, expired, kept = [], [], []
-        for h in self.held:
-            if h.latest_ns <= newest_ns:
-                placeable.append(h)
-            elif h.latest_ns - newest_ns > self.config.loop_closure_hold_max_ns:
-                expired.append(h)
-            else:
-                kept.append(h)
-        self.held = kept
-        placeable.sort(key=lambda h: (h.latest_ns, min(h.stamp_i, h.stamp_j)))
+        reached = bisect.bisect_right(self.held, newest_ns, key=_latest)
+        beyond = bisect.bisect_right(self.held, newest_ns + self.config.loop_closure_hold_max_ns, lo=reached,
+                                     key=_latest)
+        placeable, expired = self.held[:reached], self.held[beyond:]
+        if reached or beyond < len(self.held):
+            self.held = self.held[reached:beyond]
         return placeable, expired
 
     def take_all(self) -> list[HeldLoopClosure]:
         """Remove and return every held closure, in stamp order."""
-        held, self.held = sorted(self.held, key=lambda h: (h.latest_ns, min(h.stamp_i, h.stamp_j))), []
+        held, self.held = self.held, []
         return held
 
     # --------------------------------------------------------------- checkpoints
@@ -174,6 +185,7 @@ class LoopClosureIntake:
                 self.held.append(HeldLoopClosure(
                     int(stamps[k, 0]), int(stamps[k, 1]), np.asarray(arrays["held_loop_closure_R"][k], dtype=float),
                     np.asarray(arrays["held_loop_closure_t"][k], dtype=float), None if np.isnan(cov[0, 0]) else cov))
+            self.held.sort(key=_stamp_order)  # stable: a checkpoint in this order stays as it is
         if "taken_loop_closure_stamps" in arrays:
             stamps = np.asarray(arrays["taken_loop_closure_stamps"], dtype=np.int64)
             for k in range(stamps.shape[0]):

@@ -384,10 +384,13 @@ def test_g2o_to_bag_round_trip_tiny_grid(tmp_path):
     assert remaining == []
 
 
-def test_a_g2o_bag_is_taken_whole_under_its_node_parameters_whatever_the_speed_of_its_steps(tmp_path):
+@pytest.mark.parametrize("closures_first", [False, True], ids=["odometry first", "loop closures first"])
+def test_a_g2o_bag_is_taken_whole_under_its_node_parameters_whatever_the_speed_of_its_steps(tmp_path, closures_first):
     """sphere2500 (a file we did not make) at 10 vertices/s has odometry steps the node's defaults take for
     discontinuities; under the bag's node parameters every message is taken, every vertex is a keyframe and
-    the back-end ends at the file's chordal optimum."""
+    the back-end ends at the file's chordal optimum. Also with its 2 450 loop closures all taken before any
+    odometry (what an unpaced replay's executor comes near: the closures' stream ahead of the odometry's):
+    all are held and placed."""
     from pgo_chordal.backend import BackendConfig, PoseGraphBackend
     from pgo_chordal.backend.parameters import from_values
     from pgo_chordal.core.solver import Optimizer, SolverOptions
@@ -406,11 +409,20 @@ def test_a_g2o_bag_is_taken_whole_under_its_node_parameters_whatever_the_speed_o
 
     def taken(config: BackendConfig) -> dict:
         backend = PoseGraphBackend(config)
-        for sample in odometry:
-            backend.add_odometry(sample.stamp_ns, sample.rotation, sample.translation, sample.covariance_standard)
+
+        def feed_odometry():
+            for sample in odometry:
+                backend.add_odometry(sample.stamp_ns, sample.rotation, sample.translation,
+                                     sample.covariance_standard)
+
+        if not closures_first:
+            feed_odometry()
         for closure in closures:
             backend.add_loop_closure(closure.stamp_i_ns, closure.stamp_j_ns, closure.rotation, closure.translation,
                                      closure.covariance_standard)
+        if closures_first:
+            assert backend.statistics()["loop_closures_held"] == len(closures)
+            feed_odometry()
         backend.optimize_pending(force=True)
         return backend.statistics(), backend.graph_copy()
 
