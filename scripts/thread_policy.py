@@ -10,10 +10,12 @@ before. ``--repeats K`` runs the settings of a row K times, interleaved (one pro
 the next round), and prints each cell's median over the K processes with their range.
 
 With ``--paired K`` the settings but ``KMP_BLOCKTIME`` (read once, when MKL starts) run in one process per
-dataset and condition instead, with GTSAM, in K rounds of a block each (a fresh optimizer per block, so
-each block's PARDISO analysis chooses its threads; its first iteration, the analysis's, left out): a node
-is one long-lived process, and beside the load what the host does to a process (here one thread's iteration
-is 9 or 17 ms from one process to the next, on either core) is then the same for every setting.
+dataset and condition instead, with GTSAM, in K rounds of a block of 4 iterations each (a fresh optimizer
+per block, so each block's PARDISO analysis chooses its threads; its first iteration, the analysis's, left
+out; a pause of 0.3 s after each, so that no block runs beside the last one's OpenMP worker still spinning
+for ``KMP_BLOCKTIME``, 200 ms): a node is one long-lived process, and beside the load what the host does
+(here one thread's iteration is 9 or 17 ms from one process to the next, on either core, and drifts by a
+third within one) then falls on every setting alike.
 docs/performance.md, "Threads on a shared CPU", tables the outcome.
 
     python scripts/thread_policy.py [--datasets DIR] [--repeats K | --paired K] [NAME ...]
@@ -66,8 +68,9 @@ print(json.dumps(1e3 * statistics.median(r["repeats"][0])))
 """
 
 PAIRED = {"1 thread": (1, "0"), "2 threads": (2, "0"), "by the load (default)": (2, "1")}  # threads, adaptive
-PAIRED_RUN = """
-import json, os, statistics, sys
+BLOCK_ITERATIONS = 4  # short blocks: the host's slow and fast spells fall on every setting alike
+PAIRED_RUN = f"BLOCK_ITERATIONS = {BLOCK_ITERATIONS}\n" + """
+import json, os, statistics, sys, time
 from pgo_chordal.bench.workers import run_worker
 from pgo_chordal.core.initialization import chordal_initialization
 from pgo_chordal.core.linear_solver import set_mkl_threads
@@ -77,14 +80,16 @@ settings = json.loads(sys.argv[3])
 keep_freed_memory()
 graph = read_g2o(sys.argv[1])
 R0, t0 = chordal_initialization(graph)
-options = SolverOptions(error="chordal", max_iterations=10, relative_chi2_tolerance=0, step_tolerance=0)
+options = SolverOptions(error="chordal", max_iterations=BLOCK_ITERATIONS, relative_chi2_tolerance=0, step_tolerance=0)
 seconds = {label: [] for label in [*settings, "GTSAM GN"]}
 for _ in range(int(sys.argv[2])):
     for label, (threads, adaptive) in settings.items():
         os.environ["PGO_ADAPTIVE_THREADS"] = adaptive
         set_mkl_threads(threads)
         seconds[label] += Optimizer(options).optimize(graph, R0, t0).seconds_per_iteration[1:]
-    gtsam = run_worker({"solver": "gtsam-gn", "path": sys.argv[1], "mode": "periter", "repeats": 1, "iterations": 10})
+        time.sleep(0.3)  # longer than KMP_BLOCKTIME: the last block's OpenMP worker stops spinning first
+    gtsam = run_worker({"solver": "gtsam-gn", "path": sys.argv[1], "mode": "periter", "repeats": 1,
+                        "iterations": BLOCK_ITERATIONS})
     seconds["GTSAM GN"] += gtsam["repeats"][0]
 print(json.dumps({label: 1e3 * statistics.median(s) for label, s in seconds.items()}))
 """
