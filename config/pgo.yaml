@@ -98,8 +98,9 @@ pgo_chordal:
     # Accepted loop closures that make an optimisation due (more arriving during a run are coalesced).
     loop_closures_per_optimization: 1
     # Loop closures with a stamp ahead of the newest odometry (ROS 2 gives no order between two topics)
-    # are held, at most this many (about 1 kB each), and placed when the odometry reaches their stamps; when full, the one
-    # furthest ahead is rejected (hold_overflow). 0: not held (rejected as unmatched_stamp_i / _j).
+    # are held, at most this many (about 1 kB each), and placed when the odometry reaches their stamps;
+    # when full, the one furthest ahead is rejected (hold_overflow). 0: not held (rejected as
+    # unmatched_stamp_i / _j).
     loop_closure_hold_max_count: 20000
     # A loop closure is held for at most this much odometry [s, odometry stamps]: one further ahead of the
     # newest odometry is rejected (hold_expired) when it arrives (held before any odometry: when that arrives).
