@@ -95,34 +95,31 @@ print(json.dumps({label: 1e3 * statistics.median(s) for label, s in seconds.item
 """
 
 
-def paired_ms(path: Path, blocks: int, load: bool) -> dict[str, float]:
-    """The median iteration of each of :data:`PAIRED`'s settings and GTSAM's, alternated in one process."""
+def run_beside(load: bool, script: str, args: list[str], extra: dict | None = None):
+    """The JSON value ``script`` prints last, run in a fresh interpreter (``KMP_BLOCKTIME`` and
+    ``PGO_ADAPTIVE_THREADS`` only as ``extra`` sets them), beside a busy loop started half a second before when
+    ``load``."""
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load else None
     try:
         time.sleep(0.5 if load else 0.0)
         env = {k: v for k, v in os.environ.items() if k not in ("KMP_BLOCKTIME", "PGO_ADAPTIVE_THREADS")}
-        done = subprocess.run([sys.executable, "-c", PAIRED_RUN, str(path), str(blocks), json.dumps(PAIRED)],
-                              env=env, capture_output=True, text=True, cwd=REPO, check=True)
-        return json.loads(done.stdout.strip().splitlines()[-1])
-    finally:
-        if hog is not None:
-            hog.kill()
-            hog.wait()
-
-
-def iteration_ms(path: Path, threads: int, extra: dict, load: bool) -> float:
-    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load else None
-    try:
-        time.sleep(0.5 if load else 0.0)
-        env = {k: v for k, v in os.environ.items() if k not in ("KMP_BLOCKTIME", "PGO_ADAPTIVE_THREADS")}
-        script, args = (GTSAM_RUN, [str(path)]) if threads == 0 else (ONE_RUN, [str(path), str(threads)])
-        done = subprocess.run([sys.executable, "-c", script, *args], env={**env, **extra},
+        done = subprocess.run([sys.executable, "-c", script, *args], env={**env, **(extra or {})},
                               capture_output=True, text=True, cwd=REPO, check=True)
         return json.loads(done.stdout.strip().splitlines()[-1])
     finally:
         if hog is not None:
             hog.kill()
             hog.wait()
+
+
+def paired_ms(path: Path, blocks: int, load: bool) -> dict[str, float]:
+    """The median iteration of each of :data:`PAIRED`'s settings and GTSAM's, alternated in one process."""
+    return run_beside(load, PAIRED_RUN, [str(path), str(blocks), json.dumps(PAIRED)])
+
+
+def iteration_ms(path: Path, threads: int, extra: dict, load: bool) -> float:
+    script, args = (GTSAM_RUN, [str(path)]) if threads == 0 else (ONE_RUN, [str(path), str(threads)])
+    return run_beside(load, script, args, extra)
 
 
 def main(argv: list[str] | None = None) -> int:

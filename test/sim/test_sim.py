@@ -407,7 +407,7 @@ def test_a_g2o_bag_is_taken_whole_under_its_node_parameters_whatever_the_speed_o
             closures.append(parse_loop_closure(deserialize(message))[0])
     assert len(odometry) == graph.num_vertices and len(closures) == graph.num_edges - graph.num_vertices + 1
 
-    def taken(config: BackendConfig) -> dict:
+    def taken(config: BackendConfig) -> tuple[dict, PoseGraph]:
         backend = PoseGraphBackend(config)
 
         def feed_odometry():
